@@ -1,0 +1,204 @@
+"""Scoring a kinematic structure against ground truth: the paper's Eq. 7-9 and two companions.
+
+For one frame, with structure joints ``n_j`` and scored ground-truth joints ``m_i``
+(``i_max`` of them, 22 for a human) and body height ``H``:
+
+- ``R_detection`` (Eq. 7-8): the number ``S`` of mutual nearest-neighbour pairs ``(m_i, n_j)``
+  (``m_i``'s nearest structure joint is ``n_j`` and ``n_j``'s nearest scored joint is ``m_i``),
+  divided by the number of scored joints. A ratio; it is not divided by ``H``.
+- ``E_dist`` (Eq. 9): the mean distance from each scored joint to its nearest structure joint,
+  divided by ``H``.
+- ``chamfer``: the symmetric joint chamfer distance, the mean of the two directed mean
+  nearest-neighbour distances, divided by ``H``. Extra joints always lower ``E_dist``; they raise
+  the chamfer distance, so the two together with the joint count tell the whole story.
+
+Sequence figures are the means over frames, also over the coherent and the contact frames.
+Run ``python -m core.evaluate RESULT.json GROUND_TRUTH.json`` to print them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import InputError, ReebRigError
+from .result import KinematicResult, load_json, read_result
+
+GROUND_TRUTH_FORMAT = "reebrig-ground-truth"
+
+
+@dataclass
+class FrameScore:
+    r_detection: float
+    e_dist: float
+    chamfer: float
+    n_joints: int
+
+
+@dataclass
+class GroundTruth:
+    """The ``ground_truth.json`` contract: scored joints per frame, contact flags, extremities."""
+
+    height: float
+    joint_names: list
+    parents: list
+    frames: list
+    positions: np.ndarray            # (F, J, 3)
+    contact: np.ndarray              # (F,) bool
+    extremities: list = field(default_factory=list)   # per frame: name -> (3,)
+    parameters: dict = field(default_factory=dict)
+
+    def frame_index(self, frame: int) -> int:
+        return self.frames.index(int(frame))
+
+
+def score_frame(structure: np.ndarray, truth: np.ndarray, height: float) -> FrameScore:
+    """Eq. 7-9 for one frame: structure joints (N, 3) against scored joints (M, 3)."""
+    structure = np.asarray(structure, dtype=float).reshape(-1, 3)
+    truth = np.asarray(truth, dtype=float).reshape(-1, 3)
+    if len(truth) == 0:
+        raise ValueError("no scored ground-truth joints")
+    if len(structure) == 0:
+        return FrameScore(0.0, float("inf"), float("inf"), 0)
+    dist_truth, nearest_structure = cKDTree(structure).query(truth)
+    dist_structure, nearest_truth = cKDTree(truth).query(structure)
+    mutual = nearest_truth[nearest_structure] == np.arange(len(truth))
+    return FrameScore(
+        r_detection=float(np.count_nonzero(mutual)) / len(truth),
+        e_dist=float(dist_truth.mean()) / height,
+        chamfer=0.5 * (float(dist_truth.mean()) + float(dist_structure.mean())) / height,
+        n_joints=len(structure),
+    )
+
+
+@dataclass
+class SequenceScore:
+    """Per-frame scores and their means over all, coherent and contact frames."""
+
+    frames: list
+    per_frame: list
+    coherent: np.ndarray
+    contact: np.ndarray
+
+    def mean(self, subset: str = "all") -> dict:
+        mask = {"all": np.ones(len(self.frames), bool), "coherent": self.coherent,
+                "contact": self.contact}[subset]
+        chosen = [s for s, keep in zip(self.per_frame, mask) if keep]
+        if not chosen:
+            return {"frames": 0}
+        return {
+            "frames": len(chosen),
+            "r_detection": float(np.mean([s.r_detection for s in chosen])),
+            "e_dist": float(np.mean([s.e_dist for s in chosen])),
+            "chamfer": float(np.mean([s.chamfer for s in chosen])),
+            "joints": float(np.mean([s.n_joints for s in chosen])),
+        }
+
+    def report(self) -> str:
+        lines = [f"{'frames':<10}{'n':>5}{'R_detection':>13}{'E_dist':>9}{'chamfer':>9}"
+                 f"{'joints':>8}"]
+        for subset in ("all", "coherent", "contact"):
+            m = self.mean(subset)
+            if m["frames"] == 0:
+                lines.append(f"{subset:<10}{0:>5}{'-':>13}{'-':>9}{'-':>9}{'-':>8}")
+                continue
+            lines.append(f"{subset:<10}{m['frames']:>5}{m['r_detection']:>13.3f}"
+                         f"{m['e_dist']:>9.4f}{m['chamfer']:>9.4f}{m['joints']:>8.1f}")
+        return "\n".join(lines)
+
+
+def score_sequence(result: KinematicResult, truth: GroundTruth) -> SequenceScore:
+    """Score every ground-truth frame; the result must have an entry for each of them."""
+    missing = [f for f in truth.frames if f not in set(result.frames)]
+    if missing:
+        raise InputError(f"result: no entry for ground-truth frame {missing[0]} "
+                         f"({len(missing)} frames missing)")
+    coherent_flags = result.extras.get("coherent")
+    scores, coherent = [], []
+    for gi, frame in enumerate(truth.frames):
+        ri = result.frame_index(frame)
+        scores.append(score_frame(result.positions[ri], truth.positions[gi], truth.height))
+        coherent.append(bool(coherent_flags[ri]) if coherent_flags is not None
+                        else _in_coherent_interval(result.intervals, frame))
+    return SequenceScore(frames=list(truth.frames), per_frame=scores,
+                         coherent=np.array(coherent, bool), contact=truth.contact.copy())
+
+
+def _in_coherent_interval(intervals, frame) -> bool:
+    return any(i["coherent"] and i["start"] <= frame <= i["end"] for i in intervals)
+
+
+def ground_truth_from_dict(data: dict, source: str = "ground truth") -> GroundTruth:
+    """Validate the ``ground_truth.json`` contract (DESIGN.md) and build a GroundTruth."""
+
+    def fail(problem: str):
+        raise InputError(f"{source}: {problem}")
+
+    if data.get("format") != GROUND_TRUTH_FORMAT:
+        fail(f"'format' is {data.get('format')!r}, expected {GROUND_TRUTH_FORMAT!r}")
+    for key in ("height", "joints", "frames"):
+        if key not in data:
+            fail(f"missing '{key}'")
+    height = data["height"]
+    if not isinstance(height, (int, float)) or not height > 0:
+        fail(f"'height' must be a positive number, got {height!r}")
+    joints = data["joints"]
+    if not isinstance(joints, list) or not joints or not all(
+            isinstance(j, dict) and isinstance(j.get("name"), str) for j in joints):
+        fail("'joints' must be a non-empty list of objects with a 'name'")
+    names = [j["name"] for j in joints]
+    index = {n: i for i, n in enumerate(names)}
+    parents = []
+    for j in joints:
+        if j.get("parent") is not None and j["parent"] not in index:
+            fail(f"joint {j['name']!r} has unknown parent {j['parent']!r}")
+        parents.append(index.get(j.get("parent"), -1))
+    frames, positions, contact, extremities = [], [], [], []
+    for k, entry in enumerate(data["frames"]):
+        if not isinstance(entry, dict) or not isinstance(entry.get("frame"), int):
+            fail(f"frame entry {k} needs an integer 'frame'")
+        pos = np.asarray(entry.get("positions", []), dtype=float)
+        if pos.shape != (len(names), 3):
+            fail(f"frame {entry['frame']}: positions have shape {pos.shape}, "
+                 f"expected ({len(names)}, 3)")
+        frames.append(entry["frame"])
+        positions.append(pos)
+        contact.append(bool(entry.get("contact", False)))
+        extremities.append({k2: np.asarray(v, float)
+                            for k2, v in (entry.get("extremities") or {}).items()})
+    if not frames:
+        fail("no frames")
+    if len(set(frames)) != len(frames):
+        fail("a frame number appears twice")
+    return GroundTruth(height=float(height), joint_names=names, parents=parents, frames=frames,
+                       positions=np.stack(positions), contact=np.array(contact, bool),
+                       extremities=extremities, parameters=data.get("parameters", {}) or {})
+
+
+def read_ground_truth(path) -> GroundTruth:
+    """Read and validate a ``ground_truth.json`` file."""
+    return ground_truth_from_dict(load_json(path, "ground-truth file"), source=str(path))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m core.evaluate",
+        description="Score a ReebRig result JSON against a ground_truth.json (paper Eq. 7-9).")
+    parser.add_argument("result", help="result JSON written by batch.py --json")
+    parser.add_argument("ground_truth", help="ground_truth.json beside a synthetic capture")
+    args = parser.parse_args(argv)
+    try:
+        score = score_sequence(read_result(args.result), read_ground_truth(args.ground_truth))
+    except ReebRigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.exit_status
+    print(score.report())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
