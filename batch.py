@@ -1,0 +1,290 @@
+"""Headless ReebRig: the DESIGN.md batch contract.
+
+::
+
+    python batch.py (--meshes DIR|FILE.abc | --multiview DIR | --demo) [--json OUT.json]
+                    [--blend OUT.blend] [--bvh OUT.bvh] [--fbx OUT.fbx] [--frames FIRST:LAST]
+                    [--topology human|auto] [--ends N] [--up Z|Y] [--scale S] [--fps F]
+                    [--jobs N] [--cache DIR] [--progress text|json] [--naming PRESET]
+    blender -b --python-exit-code 1 --python batch.py -- <the same arguments>
+
+Exit status: 0 success; 2 bad input or usage (one line naming the file or option); 3 the data
+cannot give a structure; 1 an internal error. Outputs are written to temporary files and renamed
+into place only when the whole run succeeded, so a failure leaves no partial file. ``--blend``,
+``--bvh`` and ``--fbx`` are written by the same functions as the sidebar's operators.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import sys
+import tempfile
+import traceback
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+PACKAGE = "reebrig"
+
+
+def package():
+    """The extension as a package (``reebrig``), so ``operators`` can import ``..core``.
+
+    Inside an installed extension the package is already loaded under its own name; from a
+    source tree the folder holding this file is loaded as ``reebrig``.
+    """
+    if __package__:
+        return sys.modules[__package__]
+    if PACKAGE in sys.modules:
+        return sys.modules[PACKAGE]
+    spec = importlib.util.spec_from_file_location(
+        PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[PACKAGE] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def script_argv(argv: list[str]) -> list[str]:
+    """The script's own arguments from ``sys.argv`` in either invocation form.
+
+    ``blender -b --python-exit-code 1 --python batch.py -- ARGS`` passes Blender's whole
+    command line; the script's arguments are those after the first ``--``. ``python batch.py
+    ARGS`` passes ``[batch.py, ARGS...]``.
+    """
+    if "--" in argv:
+        return argv[argv.index("--") + 1:]
+    return argv[1:]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit status 2
+        raise UsageError(message)
+
+
+class UsageError(Exception):
+    pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="batch.py", description="ReebRig headless: capture -> kinematic "
+                     "structure -> JSON/BVH/FBX/.blend.")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--meshes", metavar="DIR|FILE.abc", help="mesh sequence folder or Alembic file")
+    source.add_argument("--multiview", metavar="DIR", help="multi-view capture folder")
+    source.add_argument("--demo", action="store_true",
+                        help="generate the built-in demo capture into demo_output/ and run on it")
+    parser.add_argument("--json", metavar="OUT.json", help="write the result JSON")
+    parser.add_argument("--blend", metavar="OUT.blend", help="write a .blend with the rig")
+    parser.add_argument("--bvh", metavar="OUT.bvh", help="write a Y-up BVH")
+    parser.add_argument("--fbx", metavar="OUT.fbx", help="write an FBX")
+    parser.add_argument("--frames", metavar="FIRST:LAST", help="frame range (inclusive)")
+    parser.add_argument("--topology", choices=("human", "auto"), default="human")
+    parser.add_argument("--ends", type=int, help="expected number of end points")
+    parser.add_argument("--up", choices=("Z", "Y"), default="Z")
+    parser.add_argument("--scale", type=float, default=1.0)
+    parser.add_argument("--fps", type=float, default=30.0)
+    parser.add_argument("--jobs", type=int)
+    parser.add_argument("--cache", metavar="DIR")
+    parser.add_argument("--rest-frame", type=int)
+    parser.add_argument("--progress", choices=("text", "json"), default="text")
+    parser.add_argument("--naming", choices=("blender", "mixamo", "unreal"), default="blender",
+                        help="bone naming preset of the BVH/FBX")
+    parser.add_argument("--output-dir", metavar="DIR", help="--demo: where to write (default demo_output/)")
+    return parser
+
+
+def parse_frames(text: str | None):
+    if text is None:
+        return None
+    try:
+        first, last = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise UsageError(f"--frames: expected FIRST:LAST integers, got {text!r}") from None
+    if last < first:
+        raise UsageError(f"--frames: LAST ({last}) is before FIRST ({first})")
+    return (first, last)
+
+
+def check_args(args) -> None:
+    if not args.fps > 0:
+        raise UsageError(f"--fps: must be positive, got {args.fps}")
+    if not args.scale > 0:
+        raise UsageError(f"--scale: must be positive, got {args.scale}")
+    if args.ends is not None and args.ends < 1:
+        raise UsageError(f"--ends: must be at least 1, got {args.ends}")
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs: must be at least 1, got {args.jobs}")
+    for option in ("json", "blend", "bvh", "fbx"):
+        value = getattr(args, option)
+        if value is not None:
+            folder = Path(value).resolve().parent
+            if not folder.is_dir():
+                raise UsageError(f"--{option}: folder {folder} does not exist")
+    source = args.meshes or args.multiview
+    if source is not None and not Path(source).exists():
+        option = "--meshes" if args.meshes else "--multiview"
+        raise UsageError(f"{option}: {source} not found")
+
+
+class Reporter:
+    """Progress lines on stderr: human text or one JSON object per line."""
+
+    def __init__(self, mode: str, stream=None):
+        self.mode = mode
+        self.stream = stream or sys.stderr
+        self._last = None
+
+    def __call__(self, progress) -> None:
+        if self.mode == "json":
+            self.stream.write(json.dumps({
+                "stage": progress.stage, "done": progress.done, "total": progress.total,
+                "message": progress.message, "fraction": round(float(progress.fraction), 4)}) + "\n")
+        else:
+            key = (progress.stage, progress.done)
+            if key == self._last:
+                return
+            self._last = key
+            self.stream.write(f"[{100 * progress.fraction:5.1f}%] {progress.stage}: "
+                              f"{progress.message}\n")
+        self.stream.flush()
+
+
+class Outputs:
+    """Temporary files beside the requested outputs, renamed into place by :meth:`commit`."""
+
+    def __init__(self):
+        self.pending: list[tuple[str, str]] = []
+
+    def temp(self, final: str) -> str:
+        final_path = Path(final).resolve()
+        fd, tmp = tempfile.mkstemp(prefix=f".{final_path.stem}.", suffix=final_path.suffix,
+                                   dir=final_path.parent)
+        os.close(fd)
+        os.unlink(tmp)
+        self.pending.append((tmp, str(final_path)))
+        return tmp
+
+    def commit(self) -> None:
+        for tmp, final in self.pending:
+            os.replace(tmp, final)
+        self.pending.clear()
+
+    def discard(self) -> None:
+        for tmp, _ in self.pending:
+            for path in (tmp, tmp + "1"):
+                if os.path.exists(path):
+                    os.unlink(path)
+        self.pending.clear()
+
+
+def demo_source(pkg, output_dir: Path, out=sys.stdout):
+    """Generate the built-in demo capture (core.synthetic) into ``output_dir``."""
+    from importlib import import_module
+    try:
+        synthetic = import_module(f"{pkg.__name__}.core.synthetic")
+    except ImportError as exc:
+        raise pkg.core.errors.ReebRigError(f"--demo: core.synthetic is not available ({exc})")
+    maker = getattr(synthetic, "demo_capture", None) or getattr(synthetic, "write_demo", None)
+    if maker is None:
+        raise pkg.core.errors.ReebRigError("--demo: core.synthetic has no demo_capture()")
+    output_dir.mkdir(parents=True, exist_ok=True)
+    made = maker(output_dir)
+    return made
+
+
+def run(args, out=sys.stdout, err=sys.stderr) -> int:
+    """Run the parsed batch arguments; returns the exit status."""
+    pkg = package()
+    from importlib import import_module
+    errors = import_module(f"{pkg.__name__}.core.errors")
+    outputs = Outputs()
+    try:
+        check_args(args)
+        frames = parse_frames(args.frames)
+        ground_truth = None
+        source, kind = args.meshes or args.multiview, "multiview" if args.multiview else "meshes"
+        if args.demo:
+            out_dir = Path(args.output_dir or ROOT / "demo_output")
+            made = demo_source(pkg, out_dir, out)
+            source = str(getattr(made, "path", made) if not isinstance(made, (str, os.PathLike))
+                         else made)
+            kind = getattr(made, "kind", "meshes")
+            gt = Path(source) / "ground_truth.json"
+            ground_truth = gt if gt.exists() else None
+            if args.json is None:
+                args.json = str(out_dir / "result.json")
+            if args.bvh is None:
+                args.bvh = str(out_dir / "result.bvh")
+            print(f"demo capture: {source}", file=out)
+        pipeline = import_module(f"{pkg.__name__}.core.pipeline")
+        options = pipeline.PipelineOptions(
+            source=source, kind=kind, frames=frames, topology=args.topology, ends=args.ends,
+            up=args.up, scale=args.scale, fps=args.fps, jobs=args.jobs, cache=args.cache,
+            rest_frame=args.rest_frame)
+        output = pipeline.run_pipeline(options, on_progress=Reporter(args.progress, err))
+        write_outputs(pkg, output, args, outputs)
+        outputs.commit()
+        result = output.result
+        print(f"{len(result.frames)} frames, {result.n_joints} joints, "
+              f"{sum(1 for i in result.intervals if i.get('coherent'))} coherent interval(s)",
+              file=out)
+        if ground_truth is not None:
+            evaluate = import_module(f"{pkg.__name__}.core.evaluate")
+            score = evaluate.score_sequence(result, evaluate.read_ground_truth(ground_truth))
+            print(f"R_detection {score.r_detection:.3f}  E_dist {score.e_dist:.4f}"
+                  if hasattr(score, "r_detection") else str(score), file=out)
+        return 0
+    except UsageError as exc:
+        outputs.discard()
+        print(f"batch.py: {exc}", file=err)
+        return 2
+    except errors.ReebRigError as exc:
+        outputs.discard()
+        print(f"batch.py: {exc}", file=err)
+        return exc.exit_status
+    except KeyboardInterrupt:
+        outputs.discard()
+        print("batch.py: interrupted", file=err)
+        return 1
+    except Exception as exc:  # internal error: one line, details only with REEBRIG_DEBUG
+        outputs.discard()
+        if os.environ.get("REEBRIG_DEBUG"):
+            traceback.print_exc(file=err)
+        print(f"batch.py: internal error: {type(exc).__name__}: {exc}", file=err)
+        return 1
+
+
+def write_outputs(pkg, output, args, outputs: Outputs) -> None:
+    """Write every requested output to temporary files (committed by the caller)."""
+    from importlib import import_module
+    result = output.result
+    if args.json:
+        import_module(f"{pkg.__name__}.core.result").write_result(result, outputs.temp(args.json))
+    if args.bvh:
+        import_module(f"{pkg.__name__}.core.bvh_export").write_bvh(
+            result, outputs.temp(args.bvh), fps=args.fps, naming=args.naming)
+    if args.blend or args.fbx:
+        writers = import_module(f"{pkg.__name__}.operators.writers")
+        scene_objects = writers.scene_from_output(output, fps=args.fps)
+        if args.fbx:
+            writers.write_fbx(outputs.temp(args.fbx), scene_objects, naming=args.naming,
+                              fps=args.fps)
+        if args.blend:
+            writers.write_blend(outputs.temp(args.blend))
+
+
+def main(argv: list[str] | None = None, out=sys.stdout, err=sys.stderr) -> int:
+    argv = script_argv(sys.argv if argv is None else argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except UsageError as exc:
+        print(f"batch.py: {exc}", file=err)
+        return 2
+    return run(args, out=out, err=err)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
