@@ -1,0 +1,605 @@
+"""Rigid segments and joints from node motion: the piecewise kinematic structure (paper step 5,
+sec. 2.3, Eq. 5-6).
+
+After :mod:`core.deform` the initial model's nodes correspond over a coherent interval, so each
+node has a trajectory. This module
+
+1. takes the node velocities over the interval and the cross-correlation ``r(i, j)`` of
+   neighbouring nodes (Eq. 5, mean-removed velocity 3-vectors, Eq. 6 means, dot products
+   normalised by the two norms);
+2. merges neighbours into rigid segments, Kruskal-style: model edges in order of rigidity
+   evidence (the rigid-fit residual of the nodes around the edge, i.e. how constant the
+   inter-node distances are, and ``1 - r``), a merge being accepted when the neighbours'
+   correlation is high enough and the merged node set still moves rigidly (best rigid
+   transform per frame, RMS residual below a tolerance). Real rigid segments keep their node
+   distances constant, which adjacent-node velocity correlation alone cannot tell apart from a
+   joint (velocities are continuous across a joint);
+3. places a joint where two segments meet and refines its position as the point that moves
+   rigidly with both segments over the interval (least-squares functional joint centre,
+   O'Brien et al. 2000 / SCoRE, Ehrig et al. 2006), kept near the pERG path between the
+   segments (a hinge leaves the centre free along its axis; a weak prior and a clamp hold it
+   on the path);
+4. builds the tree of joints: a root joint on the trunk, articulations, and the ends (the
+   model's degree-1 nodes), and labels every joint with the branch (trunk -> end path) it is on.
+
+References
+----------
+Mukasa et al., "Finding Kinematic Structure in Time Series Volume Data", sec. 2.3, Eq. 5-6.
+J. F. O'Brien, R. E. Bodenheimer, G. J. Brostow, J. K. Hodgins, "Automatic Joint Parameter
+Estimation from Magnetic Motion Capture Data", Graphics Interface 2000.
+R. M. Ehrig, W. R. Taylor, G. N. Duda, M. O. Heller, "A survey of formal methods for determining
+the centre of rotation of ball joints", J. Biomech. 39, 2006 (SCoRE).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import networkx as nx
+import numpy as np
+import scipy.sparse as sp
+from scipy.ndimage import gaussian_filter1d
+from scipy.sparse.csgraph import dijkstra, minimum_spanning_tree
+
+from .errors import InputError, StructureError
+
+__all__ = ["ClusterParams", "PiecewiseStructure", "node_velocities", "velocity_correlation",
+           "rigid_fit", "segment_nodes", "functional_joint", "piecewise_structure"]
+
+
+@dataclass(frozen=True)
+class ClusterParams:
+    """Thresholds of the clustering (lengths in the input's units, metres by default).
+
+    Attributes
+    ----------
+    rigid_tol : float
+        Largest RMS residual, over each of the two parts of a merge, of the best per-frame rigid
+        transform of their union.
+    node_tol : float
+        Largest RMS residual (over the frames) of any single node of a merged segment.
+    min_correlation : float
+        Neighbours whose velocity correlation ``r(i, j)`` (Eq. 5) is below this are never merged.
+    smooth : float
+        Gaussian smoothing (in frames) of the trajectories before the velocities of Eq. 5 are
+        taken (differences amplify capture noise); 0 for none.
+    window_hops : int
+        Half-width, in hops, of the node window whose rigidity ranks an edge for merging.
+    min_segment_nodes : int
+        Segments with fewer nodes are absorbed by their most rigid neighbour.
+    min_segment_length : float
+        Segments whose extent is shorter are absorbed likewise.
+    joint_prior : float
+        Weight of the prior "the joint is at the boundary of the two segments on the pERG path"
+        relative to the functional (motion) term, per frame.
+    joint_max_offset : float
+        Largest distance of a refined joint from the pERG path near the boundary.
+    reference : int
+        Frame whose node positions are the segments' rest shapes (the initial model's frame).
+    """
+
+    rigid_tol: float = 0.015
+    node_tol: float = 0.03
+    min_correlation: float = 0.2
+    smooth: float = 1.0
+    window_hops: int = 3
+    min_segment_nodes: int = 3
+    min_segment_length: float = 0.05
+    joint_prior: float = 0.01
+    joint_max_offset: float = 0.03
+    reference: int = 0
+
+
+@dataclass
+class PiecewiseStructure:
+    """Piecewise kinematic structure of one coherent interval (paper step 5).
+
+    A tree of joints, parents before children. Joint 0 is the ``"root"``: a point of the trunk
+    segment (the model node nearest the graph's centre) moving with it. ``"joint"`` entries are
+    articulations where two rigid segments meet; ``"end"`` entries are the model's end nodes
+    (degree 1: head, hands, feet for a human), each attached to the segment containing it.
+    Segment ``s`` hangs from joint ``segment_joint[s]``; the bone of an articulation or end joint
+    runs from its parent joint to it.
+
+    Attributes
+    ----------
+    positions : (F, J, 3) array
+        Per-frame joint positions over the interval (frame order of the input).
+    rest : (J, 3) array
+        Joint positions in the reference frame.
+    parents : (J,) int array
+        Parent joint, -1 for the root.
+    kind : list of str
+        ``"root"``, ``"joint"`` or ``"end"`` per joint.
+    branch : (J,) int array
+        Index into ``ends`` of the branch (the model path from the trunk to that end) the joint is
+        on; -1 for joints on the trunk (between branch points, or the root).
+    node : (J,) int array
+        Model node of each joint (articulation: node on the child side of the segment boundary).
+    joint_segments : (J, 2) int array
+        (parent-side segment, child-side segment); -1 where there is none (root: (-1, s),
+        ends: (s, -1)).
+    ends : (B,) int array
+        Model end nodes, one per branch.
+    branch_nodes : list of int arrays
+        Model nodes of each branch, from the node next to the trunk to the end node.
+    attach : (B,) int array
+        Trunk node each branch hangs from (a branch point; the centre node for a plain chain).
+    segments : list of int arrays
+        Model nodes of each rigid segment.
+    node_segment : (N,) int array
+        Segment of each model node.
+    segment_joint : (S,) int array
+        Proximal joint of each segment.
+    segment_residual : (S,) array
+        RMS residual of each segment's rigid motion.
+    edges : (E, 2) int array
+        Model tree edges used.
+    correlation : (E,) array
+        Eq. 5 velocity correlation of each edge's two nodes.
+    reference : int
+        Reference frame index.
+    """
+
+    positions: np.ndarray
+    rest: np.ndarray
+    parents: np.ndarray
+    kind: list
+    branch: np.ndarray
+    node: np.ndarray
+    joint_segments: np.ndarray
+    ends: np.ndarray
+    branch_nodes: list
+    attach: np.ndarray
+    segments: list
+    node_segment: np.ndarray
+    segment_joint: np.ndarray
+    segment_residual: np.ndarray
+    edges: np.ndarray
+    correlation: np.ndarray
+    reference: int = 0
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def n_articulations(self) -> int:
+        """Number of articulations (joints between two segments)."""
+        return sum(k == "joint" for k in self.kind)
+
+    def branch_joints(self, b: int) -> list[int]:
+        """Joints on branch ``b``, trunk side first, ending with the end joint."""
+        e = [j for j in range(len(self.kind)) if self.kind[j] == "end" and self.branch[j] == b]
+        if not e:
+            return []
+        chain = []
+        j = e[0]
+        while j >= 0 and (self.branch[j] == b):
+            chain.append(j)
+            j = int(self.parents[j])
+        return chain[::-1]
+
+
+# --------------------------------------------------------------------------------------------
+# Eq. 5-6
+
+
+def node_velocities(positions, dt: float = 1.0) -> np.ndarray:
+    """Velocities of corresponded nodes, forward differences.
+
+    Parameters
+    ----------
+    positions : (F, N, 3) array
+    dt : float
+        Frame interval.
+
+    Returns
+    -------
+    (F - 1, N, 3) array
+    """
+    x = np.asarray(positions, float)
+    if x.ndim != 3 or x.shape[2] != 3 or len(x) < 2:
+        raise InputError(f"positions: expected (F>=2, N, 3) node trajectories, got {x.shape}")
+    return np.diff(x, axis=0) / dt
+
+
+def velocity_correlation(velocities, pairs) -> np.ndarray:
+    """Cross-correlation ``r(i, j)`` of node velocities over the interval (Eq. 5-6).
+
+    Parameters
+    ----------
+    velocities : (T, N, 3) array
+    pairs : (P, 2) int array
+
+    Returns
+    -------
+    (P,) array in [-1, 1]; 0 where a node does not move.
+    """
+    v = np.asarray(velocities, float)
+    pairs = np.asarray(pairs, int).reshape(-1, 2)
+    dv = v - v.mean(axis=0, keepdims=True)                      # Eq. 6
+    num = np.einsum("tpk,tpk->p", dv[:, pairs[:, 0]], dv[:, pairs[:, 1]])
+    nrm = np.sqrt((dv ** 2).sum(axis=(0, 2)))
+    den = nrm[pairs[:, 0]] * nrm[pairs[:, 1]]
+    return np.where(den > 1e-15, num / np.maximum(den, 1e-300), 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# rigid motion
+
+
+def rigid_fit(ref, pos):
+    """Best rigid transforms (Kabsch) taking ``ref`` to each frame of ``pos``.
+
+    Parameters
+    ----------
+    ref : (n, 3) array
+    pos : (F, n, 3) array
+
+    Returns
+    -------
+    R : (F, 3, 3) array
+    t : (F, 3) array
+        ``pos[f] ~ ref @ R[f].T + t[f]``.
+    residual : (F, n) array
+        Distance of each node from its rigidly moved reference position.
+    """
+    ref = np.asarray(ref, float)
+    pos = np.asarray(pos, float)
+    c0 = ref.mean(axis=0)
+    c = pos.mean(axis=1)
+    h = np.einsum("ni,fnj->fij", ref - c0, pos - c[:, None, :])
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(np.einsum("fji,fkj->fik", vt, u)))
+    d[d == 0] = 1.0
+    vt = vt.copy()
+    vt[:, 2, :] *= d[:, None]
+    r = np.einsum("fji,fkj->fik", vt, u)          # V D U^T
+    t = c - np.einsum("fij,j->fi", r, c0)
+    fit = np.einsum("fij,nj->fni", r, ref) + t[:, None, :]
+    return r, t, np.linalg.norm(fit - pos, axis=2)
+
+
+def _rms(res):
+    return float(np.sqrt((res ** 2).mean()))
+
+
+def _tree_edges(n, edges, rest):
+    """Edges of a spanning forest of the model graph (shortest rest lengths), as (E,2)."""
+    edges = np.asarray(edges, int).reshape(-1, 2)
+    if len(edges) == 0:
+        return edges
+    w = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1) + 1e-9
+    m = sp.coo_matrix((w, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+    m = m.maximum(m.T)
+    t = minimum_spanning_tree(m).tocoo()
+    out = np.stack([np.minimum(t.row, t.col), np.maximum(t.row, t.col)], axis=1)
+    return out[np.lexsort((out[:, 1], out[:, 0]))]
+
+
+def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), return_info=False):
+    """Cluster corresponded nodes into rigid segments (Eq. 5 correlation + rigidity).
+
+    Parameters
+    ----------
+    positions : (F, N, 3) array
+        Node trajectories over the interval.
+    edges : (E, 2) int array
+        Model edges (neighbours); a spanning tree of them is used.
+    params : ClusterParams
+    return_info : bool
+        Also return a dict with ``edges``, ``correlation`` (Eq. 5 per edge) and ``cost``.
+
+    Returns
+    -------
+    (N,) int array
+        Segment label of each node, 0..S-1.
+    """
+    x = np.asarray(positions, float)
+    if x.ndim != 3 or x.shape[2] != 3 or len(x) < 3:
+        raise InputError(f"positions: expected (F>=3, N, 3) node trajectories, got {x.shape}")
+    f, n, _ = x.shape
+    p = params
+    ref = x[min(max(p.reference, 0), f - 1)]
+    tedges = _tree_edges(n, edges, ref)
+    xs = gaussian_filter1d(x, p.smooth, axis=0, mode="nearest") if p.smooth > 0 else x
+    r = velocity_correlation(node_velocities(xs), tedges) if len(tedges) else np.zeros(0)
+    if len(tedges) == 0:
+        labels = np.arange(n)
+        return (labels, {"edges": tedges, "correlation": r, "cost": r}) if return_info else labels
+    adj = sp.coo_matrix((np.ones(len(tedges)), (tedges[:, 0], tedges[:, 1])), shape=(n, n))
+    adj = (adj + adj.T).tocsr()
+    hop = dijkstra(adj, unweighted=True, limit=p.window_hops + 0.5)
+    near = np.isfinite(hop)
+    cost = np.empty(len(tedges))
+    for e, (i, j) in enumerate(tedges):          # rigidity of the window around each edge
+        win = np.nonzero(near[i] | near[j])[0]
+        cost[e] = _rms(rigid_fit(ref[win], x[:, win])[2])
+    cost = cost / p.rigid_tol + (1.0 - r)
+
+    parent = np.arange(n)
+    members = {i: [i] for i in range(n)}
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    def rigid_ok(part_a, part_b):
+        # both parts must be explained by the union's motion (a big segment must not dilute the
+        # misfit of a small one), and every node too
+        nodes = part_a + part_b
+        res = rigid_fit(ref[nodes], x[:, nodes])[2]
+        k = len(part_a)
+        return (_rms(res[:, :k]) <= p.rigid_tol and _rms(res[:, k:]) <= p.rigid_tol
+                and np.sqrt((res ** 2).mean(0)).max() <= p.node_tol)
+
+    order = np.argsort(cost, kind="stable")
+    merged = True
+    while merged:                      # passes until no merge: a refused merge may pass later
+        merged = False
+        for e in order:
+            i, j = tedges[e]
+            if r[e] < p.min_correlation:
+                continue
+            a, b = find(i), find(j)
+            if a == b:
+                continue
+            cand = members[a] + members[b]
+            if len(cand) <= 2 or rigid_ok(members[a], members[b]):
+                parent[b] = a
+                members[a] = cand
+                del members[b]
+                merged = True
+
+    labels = np.array([find(i) for i in range(n)])
+    labels = _absorb_small(labels, ref, x, tedges, p)
+    _, labels = np.unique(labels, return_inverse=True)
+    if return_info:
+        return labels, {"edges": tedges, "correlation": r, "cost": cost}
+    return labels
+
+
+def _absorb_small(labels, ref, x, tedges, p):
+    """Merge segments that are too small into the neighbour giving the most rigid union."""
+    labels = labels.copy()
+    while True:
+        segs = {s: np.nonzero(labels == s)[0] for s in np.unique(labels)}
+        if len(segs) <= 1:
+            return labels
+        small = []
+        for s, nodes in segs.items():
+            ext = np.linalg.norm(np.ptp(ref[nodes], axis=0)) if len(nodes) > 1 else 0.0
+            if len(nodes) < p.min_segment_nodes or ext < p.min_segment_length:
+                small.append((len(nodes), ext, s))
+        if not small:
+            return labels
+        _, _, s = min(small)
+        ls = labels[tedges]
+        nb = set(ls[ls[:, 0] == s, 1]) | set(ls[ls[:, 1] == s, 0])
+        nb.discard(s)
+        if not nb:
+            return labels
+        best = min(nb, key=lambda q: _rms(rigid_fit(ref[np.r_[segs[s], segs[q]]],
+                                                    x[:, np.r_[segs[s], segs[q]]])[2]))
+        labels[labels == s] = best
+
+
+# --------------------------------------------------------------------------------------------
+# joints
+
+
+def _nearest_on_polyline(pt, poly):
+    """Nearest point to ``pt`` on the segments of ``poly`` (k, 3)."""
+    if len(poly) == 1:
+        return poly[0]
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    t = np.clip(((pt - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-18), 0, 1)
+    q = a + t[:, None] * ab
+    return q[np.argmin(np.linalg.norm(q - pt, axis=1))]
+
+
+def functional_joint(rp, tp, rc, tc, prior, weight: float = 0.01, path=None,
+                     max_offset: float | None = None):
+    """Point moving rigidly with two segments: least-squares functional joint centre (SCoRE).
+
+    Minimises ``sum_f |R_p[f] a + t_p[f] - (R_c[f] b + t_c[f])|^2 + w F (|a - c0|^2 +
+    |b - c0|^2)`` over the rest-frame points ``a`` (parent segment) and ``b`` (child segment);
+    the prior ``c0`` fixes what the motion leaves free (a hinge's axis direction).
+
+    Parameters
+    ----------
+    rp, tp : (F, 3, 3), (F, 3) arrays
+        Parent segment's rigid transforms (rest -> frame).
+    rc, tc : (F, 3, 3), (F, 3) arrays
+        Child segment's transforms.
+    prior : (3,) array
+        Initial guess in rest coordinates (boundary of the segments on the pERG path).
+    weight : float
+        Prior weight per frame.
+    path : (k, 3) array, optional
+        Polyline (rest coordinates) the joint must stay near.
+    max_offset : float, optional
+        Largest distance from ``path``.
+
+    Returns
+    -------
+    centre : (3,) array
+        Joint in rest coordinates.
+    per_frame : (F, 3) array
+        Joint per frame (mean of its positions carried by the two segments).
+    """
+    f = len(rp)
+    m = np.zeros((6, 6))
+    m[:3, :3] = f * np.eye(3)
+    m[3:, 3:] = f * np.eye(3)
+    cross = np.einsum("fji,fjk->ik", rp, rc)          # sum R_p^T R_c
+    m[:3, 3:] = -cross
+    m[3:, :3] = -cross.T
+    y = tc - tp
+    rhs = np.concatenate([np.einsum("fji,fj->i", rp, y), -np.einsum("fji,fj->i", rc, y)])
+    lam = weight * f
+    m += lam * np.eye(6)
+    rhs += lam * np.concatenate([prior, prior])
+    z = np.linalg.solve(m, rhs)
+    c = 0.5 * (z[:3] + z[3:])
+    if path is not None and max_offset is not None:
+        q = _nearest_on_polyline(c, np.asarray(path, float))
+        d = np.linalg.norm(c - q)
+        if d > max_offset:
+            c = q + (c - q) * (max_offset / d)
+    per = 0.5 * (np.einsum("fij,j->fi", rp, c) + tp + np.einsum("fij,j->fi", rc, c) + tc)
+    return c, per
+
+
+def _branches(n, tedges, rest):
+    """Ends, branch node paths, attachment nodes and the centre node of the model tree."""
+    g = nx.Graph()
+    g.add_nodes_from(range(n))
+    g.add_edges_from(map(tuple, tedges))
+    for u, v in g.edges:
+        g.edges[u, v]["w"] = float(np.linalg.norm(rest[u] - rest[v]))
+    comp = max(nx.connected_components(g), key=len)
+    sub = g.subgraph(comp)
+    dist = dict(nx.all_pairs_dijkstra_path_length(sub, weight="w")) if len(comp) <= 3000 else None
+    ends = sorted(v for v in comp if sub.degree(v) == 1)
+    if dist is not None and ends:
+        centre = min(comp, key=lambda v: max(dist[v][e] for e in ends))
+    else:
+        centre = next(iter(comp))
+    trunk_deg = {v for v in comp if sub.degree(v) >= 3} or {centre}
+    branch_nodes, attach = [], []
+    for e in ends:
+        path = [e]
+        prev, cur = None, e
+        while cur not in trunk_deg:
+            nxt = [w for w in sub.neighbors(cur) if w != prev]
+            if not nxt:
+                break
+            prev, cur = cur, nxt[0]
+            path.append(cur)
+        attach.append(path[-1])
+        branch_nodes.append(np.array(path[:-1][::-1], int))
+    return g, sub, centre, np.array(ends, int), branch_nodes, np.array(attach, int)
+
+
+def piecewise_structure(positions, edges, params: ClusterParams = ClusterParams()) -> PiecewiseStructure:
+    """Piecewise kinematic structure of one coherent interval (paper step 5, Eq. 5-6).
+
+    Parameters
+    ----------
+    positions : (F, N, 3) array
+        Corresponded node trajectories (``core.deform.deform_interval``).
+    edges : (E, 2) int array
+        Model edges.
+    params : ClusterParams
+
+    Returns
+    -------
+    PiecewiseStructure
+
+    Raises
+    ------
+    StructureError
+        When the model graph has no edges.
+    """
+    x = np.asarray(positions, float)
+    labels, info = segment_nodes(x, edges, params, return_info=True)
+    tedges, corr = info["edges"], info["correlation"]
+    f, n, _ = x.shape
+    if len(tedges) == 0:
+        raise StructureError("kinematic structure: the model graph has no edges")
+    ref_i = min(max(params.reference, 0), f - 1)
+    rest = x[ref_i]
+    g, sub, centre, ends, branch_nodes, attach = _branches(n, tedges, rest)
+    labels = _push_ambiguous_to_parent(labels, sub, centre, rest, x, params)
+    n_seg = int(labels.max()) + 1
+    segments = [np.nonzero(labels == s)[0] for s in range(n_seg)]
+    fits = [rigid_fit(rest[s], x[:, s]) for s in segments]
+    seg_res = np.array([_rms(fi[2]) for fi in fits])
+    branch_of = np.full(n, -1)
+    for b, nodes in enumerate(branch_nodes):
+        branch_of[nodes] = b
+
+    # segment tree by BFS from the centre node's segment over the model tree
+    root_seg = labels[centre]
+    order = list(nx.bfs_edges(sub, centre))
+    rest_j = [rest[centre]]
+    per_j = [np.einsum("fij,j->fi", fits[root_seg][0], rest[centre]) + fits[root_seg][1]]
+    parents, kind, branch, node, jseg = [-1], ["root"], [-1], [centre], [(-1, root_seg)]
+    seg_joint = np.full(n_seg, -1)
+    seg_joint[root_seg] = 0
+    seen_seg = {root_seg}
+    for u, v in order:                     # u is nearer the centre than v
+        su, sv = labels[u], labels[v]
+        if su == sv or sv in seen_seg:
+            continue
+        seen_seg.add(sv)
+        prior = 0.5 * (rest[u] + rest[v])
+        local = [w for w in nx.single_source_shortest_path_length(sub, v, params.window_hops)
+                 if labels[w] in (su, sv)]
+        path = _path_polyline(sub, local, rest, v)
+        c, per = functional_joint(fits[su][0], fits[su][1], fits[sv][0], fits[sv][1], prior,
+                                  params.joint_prior, path, params.joint_max_offset)
+        seg_joint[sv] = len(parents)
+        parents.append(int(seg_joint[su]))
+        kind.append("joint")
+        branch.append(int(branch_of[v]))
+        node.append(int(v))
+        jseg.append((int(su), int(sv)))
+        rest_j.append(c)
+        per_j.append(per)
+    for b, e in enumerate(ends):
+        s = labels[e]
+        parents.append(int(seg_joint[s]))
+        kind.append("end")
+        branch.append(b)
+        node.append(int(e))
+        jseg.append((int(s), -1))
+        rest_j.append(rest[e])
+        per_j.append(np.einsum("fij,j->fi", fits[s][0], rest[e]) + fits[s][1])
+    # the BFS already lists parents before children; ends come last
+    return PiecewiseStructure(
+        positions=np.stack(per_j, axis=1), rest=np.array(rest_j), parents=np.array(parents, int),
+        kind=kind, branch=np.array(branch, int), node=np.array(node, int),
+        joint_segments=np.array(jseg, int), ends=ends, branch_nodes=branch_nodes, attach=attach,
+        segments=segments, node_segment=labels, segment_joint=seg_joint,
+        segment_residual=seg_res, edges=tedges, correlation=corr, reference=ref_i)
+
+
+def _push_ambiguous_to_parent(labels, sub, centre, rest, x, p):
+    """Move nodes at a segment's proximal end that also follow the parent's motion to the parent.
+
+    Nodes near a joint, or on a hinge's axis, fit both segments; giving them to the parent puts
+    the boundary (the joint's prior) where the child really starts to move differently.
+    """
+    labels = labels.copy()
+    for u, v in nx.bfs_edges(sub, centre):
+        su, sv = labels[u], labels[v]
+        if su == sv:
+            continue
+        for _ in range(p.window_hops):
+            child = np.nonzero(labels == sv)[0]
+            nxt = [w for w in sub.neighbors(v) if labels[w] == sv]
+            if len(child) <= p.min_segment_nodes or len(nxt) != 1:
+                break
+            par = np.nonzero(labels == su)[0]
+            r, t, _ = rigid_fit(rest[par], x[:, par])
+            moved = np.einsum("fij,j->fi", r, rest[v]) + t
+            if np.sqrt(((moved - x[:, v]) ** 2).sum(1).mean()) > p.rigid_tol:
+                break
+            labels[v] = su
+            v = nxt[0]
+    _, labels = np.unique(labels, return_inverse=True)
+    return labels
+
+
+def _path_polyline(sub, nodes, rest, a):
+    """Rest positions along the longest path of the piece of the tree ``nodes`` holding ``a``."""
+    if len(nodes) <= 1:
+        return rest[[a]]
+    h = sub.subgraph(nodes)
+    far = max(nx.single_source_shortest_path_length(h, a).items(), key=lambda kv: kv[1])[0]
+    lens = nx.single_source_shortest_path_length(h, far)
+    other = max(lens.items(), key=lambda kv: kv[1])[0]
+    return rest[nx.shortest_path(h, far, other)]

@@ -1,0 +1,463 @@
+"""Graph deformation: fit the initial model to other frames' pERGs (paper sec. 2.3.1, Eq. 2-4).
+
+The initial model (a pERG whose node count and connectivity are kept) is moved onto a target
+pERG by a Newtonian system of its nodes, integrated by backward Euler:
+
+* **External force** (Eq. 2-3, after Burr 1981): two one-way nearest-neighbour sets, model ->
+  target (drift ``f_a``, one per model node) and target -> model (drift ``f_b``, one per target
+  node, attached to its nearest model node). Both sets differ, which lets the node counts
+  differ. Each drift is spread to every model node with weights ``exp(-d / sigma)`` and
+  normalised (Eq. 2); ``sigma`` shrinks geometrically over the iterations, coarse to fine, as in
+  Burr's method.
+* **Internal force** (Eq. 4): springs from every node to every node within two hops, read with
+  rest lengths ``l_j`` taken from the initial model, ``k (|q_vj - q_v| - l_j)`` along the unit
+  vector, plus the damping term ``-k' dq_v/dt``.
+* **Backward Euler**: the springs are linearised about the current directions (``k (q_vj - q_v)
+  - k l_j u_j`` with ``u_j`` fixed within a step), which makes the system matrix
+  ``(m/h^2 + c/h) I + k L`` constant (``L`` the spring graph's Laplacian): it is factorised once
+  with ``scipy.sparse.linalg.splu`` and each step is one sparse solve. Iterations stop when the
+  largest update falls below ``tol`` (relative to the model's median edge length) once sigma has
+  reached its final value.
+* **Inside the body**: the paper's sec. 3.2 blames edges that leave the mesh for its errors, so
+  after every step nodes and edge midpoints found outside the body (an optional signed distance
+  or containment callable) are projected back inside.
+* **Order** (the paper's "updating initial model based on correlation of pERG"):
+  :func:`deform_interval` deforms next the not-yet-deformed frame most similar to any deformed
+  one, starting from that most similar deformed frame, and returns per-frame positions of the
+  model's nodes, i.e. the node correspondence over the interval.
+
+References
+----------
+Mukasa et al., "Finding Kinematic Structure in Time Series Volume Data", sec. 2.3.1, Eq. 2-4.
+D. J. Burr, "A Dynamic Model for Image Registration", CGIP 15:102-112, 1981.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+from scipy.spatial import cKDTree
+from scipy.sparse.csgraph import dijkstra
+
+from .errors import InputError
+
+__all__ = ["DeformParams", "spring_pairs", "external_force", "project_inside", "deform_graph",
+           "deformation_order", "deform_interval"]
+
+
+@dataclass(frozen=True)
+class DeformParams:
+    """Parameters of the graph deformation (all lengths relative to the model's median edge).
+
+    Attributes
+    ----------
+    hops : int
+        Springs connect every node to every node within this many hops (Eq. 4: two).
+    stiffness : float
+        Spring constant ``k_j`` (same for every spring).
+    external_gain : float
+        Scale of the external force (Eq. 2) relative to the springs (explicit in the step, so
+        keep it below about ``mass + damping``).
+    damping : float
+        Damping constant ``k'`` of Eq. 4.
+    mass : float
+        Node mass of the Newtonian system.
+    dt : float
+        Backward-Euler time step.
+    sigma_start : float
+        Initial sigma of Eq. 3, as a fraction of the model's bounding-box diagonal.
+    sigma_end : float
+        Final sigma, in median edge lengths.
+    sigma_decay : float
+        Factor applied to sigma after every step (coarse to fine).
+    max_iter : int
+        Upper bound on the number of steps.
+    tol : float
+        Stop when the largest node update is below ``tol`` median edge lengths (after sigma has
+        reached ``sigma_end``).
+    project_below : float
+        Projection into the body starts once sigma is below this many ``sigma_end`` (coarse
+        steps may cross the outside; projecting them would trap nodes on the wrong limb).
+    inside_margin : float
+        Nodes are kept this many median edge lengths inside the body (when a signed distance is
+        given).
+    """
+
+    hops: int = 2
+    stiffness: float = 1.0
+    external_gain: float = 0.8
+    damping: float = 1.0
+    mass: float = 0.2
+    dt: float = 1.0
+    sigma_start: float = 0.25
+    sigma_end: float = 1.0
+    sigma_decay: float = 0.85
+    max_iter: int = 150
+    tol: float = 2e-3
+    inside_margin: float = 0.0
+    project_below: float = 3.0
+
+
+def _check_positions(a, name: str, n: int | None = None) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 3 or len(a) == 0:
+        raise InputError(f"{name}: expected a non-empty (N, 3) array, got shape {a.shape}")
+    if n is not None and len(a) != n:
+        raise InputError(f"{name}: expected {n} rows, got {len(a)}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{name}: positions must be finite")
+    return a
+
+
+def spring_pairs(n: int, edges, hops: int = 2) -> np.ndarray:
+    """Node pairs joined by a spring: every pair within ``hops`` hops of the model graph.
+
+    Parameters
+    ----------
+    n : int
+        Number of nodes.
+    edges : (E, 2) int array
+        Model edges.
+    hops : int
+        Largest hop distance of a spring (Eq. 4 uses two).
+
+    Returns
+    -------
+    (P, 2) int array
+        Pairs ``i < j``.
+    """
+    edges = np.asarray(edges, dtype=int).reshape(-1, 2)
+    if len(edges) == 0:
+        return np.zeros((0, 2), int)
+    a = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+    a = ((a + a.T) > 0).astype(float)
+    hop = dijkstra(a, unweighted=True, limit=hops + 0.5)
+    i, j = np.nonzero(np.triu(np.isfinite(hop) & (hop > 0), k=1))
+    return np.stack([i, j], axis=1).astype(int)
+
+
+def _spread(points: np.ndarray, anchors: np.ndarray, drifts: np.ndarray, sigma: float) -> np.ndarray:
+    """Eq. 2 term: drift vectors at ``anchors`` averaged at ``points`` with weights exp(-d/sigma)."""
+    d = np.sqrt(((points[:, None, :] - anchors[None, :, :]) ** 2).sum(-1))
+    w = np.exp(-(d - d.min(axis=1, keepdims=True)) / sigma)  # shift: no underflow at small sigma
+    return (w @ drifts) / w.sum(axis=1, keepdims=True)
+
+
+def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
+                   target_tree: cKDTree | None = None) -> np.ndarray:
+    """External force of Eq. 2-3 at every model node.
+
+    Parameters
+    ----------
+    model : (N, 3) array
+        Current model node positions.
+    target : (M, 3) array
+        Target pERG node positions.
+    sigma : float
+        Width of the exponential weights of Eq. 3.
+    target_tree : cKDTree, optional
+        Prebuilt tree of ``target``.
+
+    Returns
+    -------
+    (N, 3) array
+        ``sum alpha f_a / sum alpha + sum beta f_b / sum beta`` evaluated at the model nodes.
+    """
+    tree = target_tree if target_tree is not None else cKDTree(target)
+    _, nn_t = tree.query(model)                      # model -> target pairs (m_a, m_b)
+    f_a = target[nn_t] - model
+    _, nn_m = cKDTree(model).query(target)           # target -> model pairs (n_a, n_b)
+    f_b = target - model[nn_m]
+    return _spread(model, model, f_a, sigma) + _spread(model, model[nn_m], f_b, sigma)
+
+
+def _as_inside(inside):
+    """Normalise ``inside`` to (kind, fn): 'sd' for signed distance, 'in' for containment."""
+    if inside is None:
+        return None
+    if hasattr(inside, "signed_distance"):
+        return "sd", inside.signed_distance
+    if hasattr(inside, "contains"):
+        return "in", inside.contains
+    if callable(inside):
+        return "auto", inside
+    raise InputError("inside: expected a callable, or an object with signed_distance()/contains()")
+
+
+def _outside(kind, fn, pts, margin):
+    val = np.asarray(fn(pts))
+    if kind == "auto":
+        kind = "in" if val.dtype == bool else "sd"
+    if kind == "in":
+        return kind, ~val.astype(bool), None
+    val = val.astype(float)
+    return kind, val > -margin, val
+
+
+def _project_points(kind, fn, pts, anchors, margin, eps):
+    """Move the outside ones of ``pts`` inside; returns new points."""
+    kind, out, val = _outside(kind, fn, pts, margin)
+    if not out.any():
+        return pts
+    pts = pts.copy()
+    idx = np.nonzero(out)[0]
+    if kind == "sd":
+        for _ in range(3):  # Newton steps along the numerical gradient of the signed distance
+            p = pts[idx]
+            g = np.zeros_like(p)
+            for ax in range(3):
+                e = np.zeros(3)
+                e[ax] = eps
+                g[:, ax] = (np.asarray(fn(p + e), float) - np.asarray(fn(p - e), float)) / (2 * eps)
+            gn = np.linalg.norm(g, axis=1, keepdims=True)
+            ok = gn[:, 0] > 1e-9
+            s = np.asarray(fn(p), float)
+            step = (s + margin)[:, None] * g / np.maximum(gn, 1e-9)
+            p[ok] -= step[ok]
+            pts[idx] = p
+            s = np.asarray(fn(pts[idx]), float)
+            idx = idx[s > -margin]
+            if len(idx) == 0:
+                return pts
+        _, out, _ = _outside("sd", fn, pts[idx], margin)
+        idx = idx[out]
+        if len(idx) == 0:
+            return pts
+    # containment only (or gradient failed): bisect towards the nearest anchor (inside points)
+    _, nn = cKDTree(anchors).query(pts[idx])
+    lo = anchors[nn].copy()          # inside end
+    hi = pts[idx].copy()             # outside end
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        _, o, _ = _outside(kind, fn, mid, margin)
+        lo[~o] = mid[~o]
+        hi[o] = mid[o]
+    pts[idx] = lo
+    return pts
+
+
+def project_inside(pos: np.ndarray, edges: np.ndarray, inside, anchors: np.ndarray,
+                   margin: float = 0.0, eps: float = 0.01, rounds: int = 2) -> np.ndarray:
+    """Project nodes and edge midpoints that lie outside the body back inside.
+
+    Parameters
+    ----------
+    pos : (N, 3) array
+        Node positions.
+    edges : (E, 2) int array
+        Graph edges; an outside midpoint moves both of its end nodes by its correction.
+    inside : callable or object
+        ``signed_distance(points) -> (n,)`` (negative inside) or ``contains(points) -> bool``;
+        a plain callable returning either. Objects with such methods (``Occupancy``) work too.
+    anchors : (M, 3) array
+        Points known to be inside (the target pERG's nodes), used when only containment is known.
+    margin : float
+        Required depth inside the body (signed distance only).
+    eps : float
+        Finite-difference step for the signed distance's gradient.
+    rounds : int
+        Node/midpoint projection rounds.
+
+    Returns
+    -------
+    (N, 3) array
+    """
+    norm = _as_inside(inside)
+    if norm is None:
+        return pos
+    kind, fn = norm
+    pos = _project_points(kind, fn, pos, anchors, margin, eps)
+    edges = np.asarray(edges, int).reshape(-1, 2)
+    for _ in range(rounds):
+        if len(edges) == 0:
+            break
+        mid = 0.5 * (pos[edges[:, 0]] + pos[edges[:, 1]])
+        new = _project_points(kind, fn, mid, anchors, margin, eps)
+        delta = new - mid
+        moved = np.abs(delta).sum(1) > 0
+        if not moved.any():
+            break
+        acc = np.zeros_like(pos)
+        cnt = np.zeros(len(pos))
+        for c in (0, 1):
+            np.add.at(acc, edges[moved, c], delta[moved])
+            np.add.at(cnt, edges[moved, c], 1)
+        hit = cnt > 0
+        pos = pos.copy()
+        pos[hit] += acc[hit] / cnt[hit, None]
+        pos = _project_points(kind, fn, pos, anchors, margin, eps)
+    return pos
+
+
+def deform_graph(model_pos, model_edges, target_pos, inside=None,
+                 params: DeformParams = DeformParams(), start_pos=None,
+                 return_info: bool = False):
+    """Deform a model graph onto a target pERG, keeping its nodes and connectivity (Eq. 2-4).
+
+    Parameters
+    ----------
+    model_pos : (N, 3) array
+        The initial model's node positions: they define the springs' rest lengths.
+    model_edges : (E, 2) int array
+        The model's edges.
+    target_pos : (M, 3) array
+        The target pERG's node positions (``M`` may differ from ``N``).
+    inside : callable or object, optional
+        Body of the target frame: ``signed_distance(points)`` (negative inside) or
+        ``contains(points)``; nodes and edge midpoints are kept inside it.
+    params : DeformParams
+        Force constants, sigma schedule and stopping rule.
+    start_pos : (N, 3) array, optional
+        Starting positions (another frame's deformed model); defaults to ``model_pos``.
+    return_info : bool
+        Also return a dict with ``iterations`` and ``last_update``.
+
+    Returns
+    -------
+    (N, 3) array
+        Deformed node positions (node ``i`` corresponds to model node ``i``).
+
+    References
+    ----------
+    Mukasa et al., sec. 2.3.1, Eq. 2-4; Burr (1981).
+    """
+    rest = _check_positions(model_pos, "model_pos")
+    n = len(rest)
+    target = _check_positions(target_pos, "target_pos")
+    x = rest.copy() if start_pos is None else _check_positions(start_pos, "start_pos", n).copy()
+    edges = np.asarray(model_edges, dtype=int).reshape(-1, 2)
+    if len(edges) and (edges.min() < 0 or edges.max() >= n):
+        raise InputError("model_edges: node index out of range")
+    p = params
+    elen = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1) if len(edges) else np.zeros(0)
+    scale = float(np.median(elen)) if len(elen) and np.median(elen) > 0 else \
+        float(np.linalg.norm(np.ptp(rest, axis=0))) / max(n, 1) or 1.0
+
+    pairs = spring_pairs(n, edges, p.hops)
+    rest_len = np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=1)
+    k = p.stiffness
+    i, j = pairs[:, 0], pairs[:, 1]
+    w = np.full(len(pairs), k)
+    lap = sp.coo_matrix((np.concatenate([-w, -w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
+                        shape=(n, n)).tocsr()
+    lap = lap - sp.diags(np.asarray(lap.sum(axis=1)).ravel())
+    h = p.dt
+    a_coef = p.mass / h ** 2 + p.damping / h
+    solver = splu((a_coef * sp.identity(n) + lap).tocsc())
+
+    diag = float(np.linalg.norm(np.ptp(np.vstack([rest, target]), axis=0)))
+    sigma = max(p.sigma_start * diag, p.sigma_end * scale)
+    sigma_end = p.sigma_end * scale
+    tree = cKDTree(target)
+    v = np.zeros_like(x)
+    norm_inside = inside
+    it = 0
+    upd = np.inf
+    for it in range(1, p.max_iter + 1):
+        f_ext = p.external_gain * external_force(x, target, sigma, tree)
+        d = x[j] - x[i]
+        u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        b = np.zeros_like(x)          # b_i = sum_j k l_ij u_ij  (F_int = -L x - b)
+        np.add.at(b, i, (k * rest_len)[:, None] * u)
+        np.add.at(b, j, -(k * rest_len)[:, None] * u)
+        rhs = (p.mass / h ** 2) * (x + h * v) + (p.damping / h) * x + f_ext - b
+        x_new = solver.solve(rhs)
+        if norm_inside is not None and sigma <= p.project_below * sigma_end * 1.0001:
+            x_new = project_inside(x_new, edges, norm_inside, target, p.inside_margin * scale,
+                                   eps=0.5 * scale)
+        v = (x_new - x) / h
+        upd = float(np.abs(x_new - x).max())
+        x = x_new
+        if sigma <= sigma_end * 1.0001 and upd < p.tol * scale:
+            break
+        sigma = max(sigma * p.sigma_decay, sigma_end)
+    if return_info:
+        return x, {"iterations": it, "last_update": upd}
+    return x
+
+
+def deformation_order(similarity, start: int) -> list[tuple[int, int]]:
+    """Order of deformation over an interval (paper's initial-model update).
+
+    The next target is the not-yet-deformed frame most similar to any deformed frame; it is
+    deformed from that most similar deformed frame.
+
+    Parameters
+    ----------
+    similarity : (F, F) array
+        Pairwise similarities of the interval's frames (higher is more similar).
+    start : int
+        Index of the initial model's frame.
+
+    Returns
+    -------
+    list of (target, source)
+        ``F - 1`` pairs in deformation order.
+    """
+    s = np.asarray(similarity, dtype=float)
+    f = len(s)
+    if s.shape != (f, f):
+        raise InputError(f"similarity: expected a square matrix, got shape {s.shape}")
+    if not 0 <= start < f:
+        raise InputError(f"start: frame index {start} outside 0..{f - 1}")
+    done = np.zeros(f, bool)
+    done[start] = True
+    order = []
+    best = s[start].copy()             # best similarity of each frame to the deformed set
+    src = np.full(f, start)
+    for _ in range(f - 1):
+        cand = np.where(done, -np.inf, best)
+        t = int(np.argmax(cand))
+        order.append((t, int(src[t])))
+        done[t] = True
+        better = s[t] > best
+        best[better] = s[t][better]
+        src[better] = t
+    return order
+
+
+def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start: int,
+                    inside: Sequence | None = None, params: DeformParams = DeformParams(),
+                    progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+    """Deform the initial model to every frame of a coherent interval (sec. 2.3.1).
+
+    Parameters
+    ----------
+    model_pos : (N, 3) array
+        Initial model (the pERG of frame ``start``); its distances are the rest lengths.
+    model_edges : (E, 2) int array
+        Initial model's edges.
+    targets : sequence of (M_f, 3) arrays
+        Every frame's pERG node positions (``targets[start]`` is not used).
+    similarity : (F, F) array
+        Pairwise similarity of the frames (``core.similarity.similarity_matrix``).
+    start : int
+        Index of the initial model's frame in ``targets``.
+    inside : sequence of callables/objects or None, optional
+        Per-frame body (``signed_distance``/``contains``), see :func:`deform_graph`.
+    params : DeformParams
+    progress : callable(done, total), optional
+        Called after each frame.
+
+    Returns
+    -------
+    (F, N, 3) array
+        Node positions per frame: node correspondence over the interval.
+    """
+    rest = _check_positions(model_pos, "model_pos")
+    f = len(targets)
+    order = deformation_order(similarity, start)
+    if len(np.asarray(similarity)) != f:
+        raise InputError("similarity: size does not match the number of target frames")
+    out = np.empty((f, len(rest), 3))
+    out[start] = rest
+    for done, (t, s) in enumerate(order, 1):
+        body = inside[t] if inside is not None else None
+        out[t] = deform_graph(rest, model_edges, targets[t], body, params, start_pos=out[s])
+        if progress is not None:
+            progress(done, f - 1)
+    return out
