@@ -1,0 +1,919 @@
+"""Motion of one fixed skeleton over every frame (paper step 7, section 2.5, and beyond it).
+
+Section 2.5 of Mukasa et al. matches the integrated kinematic structure to the pERGs of every
+frame, topologically incoherent ones included, "shifting each node in the structure while
+maintaining the connectivity of its nodes" (by the deformation of section 2.3.1, Eq. 2-4).
+The paper keeps connectivity but lets distances drift; an animator needs one skeleton with one
+fixed length per bone, so that the result JSON, the armature and an exported BVH agree.
+This module turns per-frame joint observations (the structure's nodes fitted to each frame's
+pERG, with a confidence per joint, 0 where a joint could not be observed) into such a skeleton:
+
+1. **Bone lengths**: the weighted median over confident frames of each bone's observed length
+   (robust to mis-fitted frames).
+2. **Gap filling**: a bone direction not observed in a frame is slerped in time between its
+   nearest observed frames (held at the ends); a missing root is interpolated linearly.
+3. **Per-frame fit**: the root position and unit bone directions minimise
+   ``sum_j w_j |FK_j - t_j|^2 + lambda sum_b L_b^2 |d_b - g_b|^2 + w_in sum_s max(0, sd(q_s))^2``
+   where ``FK`` is the forward kinematics, ``g`` the gap-filled directions (a weak prior that only
+   decides what the observations leave free) and ``q_s`` sample points along every bone that must
+   stay inside the body (``sd`` its signed distance, negative inside; the paper blames its own
+   errors on edges leaving the mesh, sec. 3.2). Levenberg-Marquardt on the tangent spaces of the
+   directions, vectorised over frames, with Cauchy re-weighting of outlying observations.
+4. **Zero-phase smoothing**: root path and bone vectors are split by a Savitzky-Golay filter
+   (symmetric, so no lag) into a smooth part and a residual; the residual is soft-thresholded at
+   ``smoothing`` times the local noise level estimated from third differences (a white-noise
+   estimator that stays near zero on clean motion). Clean data keeps its residual and is left
+   practically untouched; noisy data loses the noise.
+5. **Output**: positions that are exactly the forward kinematics of that skeleton, and per-bone
+   world rotations relative to the rest pose as sign-continuous quaternions ``(w, x, y, z)``.
+
+Joint ``j`` (not the root) ends the segment from ``parents[j]`` to ``j``; ``lengths[j]`` is that
+segment's length and ``directions[:, j]`` its unit direction. The bone *named* after joint ``j``
+(DESIGN.md: "bone of joint j = j -> its first child") starts at ``j``; ``rotations[:, j]`` is the
+rotation of that bone (for leaf tips, of the bone ending there).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+from scipy.ndimage import median_filter
+from scipy.signal import savgol_filter
+from scipy.spatial.transform import Rotation
+
+from .errors import InputError
+
+__all__ = ["MotionFit", "fit_motion", "forward_kinematics", "bone_lengths", "fill_directions",
+           "smooth_zero_phase", "bone_rotations", "topological_order", "target_noise"]
+
+_EPS = 1e-12
+
+
+@dataclass
+class MotionFit:
+    """One skeleton fitted to every frame.
+
+    Attributes
+    ----------
+    lengths : (J,) array
+        Length of the segment ``parents[j] -> j`` (0 for the root); constant over frames.
+    positions : (F, J, 3) array
+        Forward kinematics of ``root``, ``directions`` and ``lengths`` (exactly).
+    rotations : (F, J, 4) array
+        World rotation of the bone starting at each joint relative to the rest pose, unit
+        quaternions ``(w, x, y, z)`` (Blender's order), identity at ``rest_frame``, no sign flips
+        between consecutive frames. Leaf tips carry the rotation of the bone ending there.
+    rest_positions : (J, 3) array
+        The fitted pose at ``rest_frame``.
+    residuals : (F,) array
+        Weighted RMS distance of the fitted joints to the observed targets (NaN where a frame has
+        no observation).
+    root : (F, 3) array
+        Root position per frame.
+    directions : (F, J, 3) array
+        Unit direction of segment ``parents[j] -> j`` (the root's entry is ``(0, 0, 1)``).
+    joint_residuals : (F, J) array
+        Distance of each fitted joint to its target, NaN where the weight is 0.
+    filled : (F, J) bool array
+        Joints whose target had weight 0 (placed from the fit, the prior and their neighbours).
+    rest_frame : int
+        Index (0-based, into the frame axis) of the rest pose.
+    noise : (J,) array
+        Median estimated noise level (standard deviation per coordinate) of each joint's
+        root path / bone vector before smoothing.
+    outside : (F,) array
+        Largest signed distance outside the body of the bone sample points after the fit (0 when
+        every sample is inside; NaN when no ``inside`` test was given).
+    """
+
+    lengths: np.ndarray
+    positions: np.ndarray
+    rotations: np.ndarray
+    rest_positions: np.ndarray
+    residuals: np.ndarray
+    root: np.ndarray
+    directions: np.ndarray
+    joint_residuals: np.ndarray
+    filled: np.ndarray
+    rest_frame: int
+    noise: np.ndarray
+    outside: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+# ---------------------------------------------------------------------------------------------
+# tree helpers
+
+
+def topological_order(parents) -> np.ndarray:
+    """Joint indices with every parent before its children (breadth first from the root).
+
+    Parameters
+    ----------
+    parents : (J,) int sequence
+        Parent index of each joint, -1 for the root (exactly one).
+
+    Returns
+    -------
+    (J,) int array
+
+    Raises
+    ------
+    InputError
+        No root, several roots, a parent out of range or a cycle.
+    """
+    parents = np.asarray(parents, dtype=int)
+    n = len(parents)
+    roots = np.flatnonzero(parents < 0)
+    if len(roots) != 1:
+        raise InputError(f"parents: expected exactly one root (-1), found {len(roots)}")
+    if np.any(parents >= n):
+        raise InputError("parents: parent index out of range")
+    children = [[] for _ in range(n)]
+    for j, p in enumerate(parents):
+        if p >= 0:
+            children[p].append(j)
+    order = [int(roots[0])]
+    k = 0
+    while k < len(order):
+        order.extend(children[order[k]])
+        k += 1
+    if len(order) != n:
+        raise InputError("parents: the joints do not form one tree (a cycle or a detached part)")
+    return np.asarray(order)
+
+
+def _children(parents) -> list:
+    ch = [[] for _ in range(len(parents))]
+    for j, p in enumerate(parents):
+        if p >= 0:
+            ch[int(p)].append(j)
+    return ch
+
+
+def _ancestor_matrix(parents, order) -> np.ndarray:
+    """A[i, k] = 1 when segment k (parents[k] -> k) lies on the path root -> i."""
+    n = len(parents)
+    A = np.zeros((n, n))
+    for j in order:
+        p = parents[j]
+        if p >= 0:
+            A[j] = A[p]
+            A[j, j] = 1.0
+    return A
+
+
+def _normalize(v, axis=-1):
+    n = np.linalg.norm(v, axis=axis, keepdims=True)
+    return v / np.maximum(n, _EPS)
+
+
+def _tangent_basis(d):
+    """Two unit vectors spanning the plane perpendicular to each unit vector: (..., 3, 2)."""
+    a = np.zeros_like(d)
+    use_y = np.abs(d[..., 0]) > 0.9
+    a[..., 0] = ~use_y
+    a[..., 1] = use_y
+    b1 = _normalize(np.cross(d, a))
+    b2 = np.cross(d, b1)
+    return np.stack([b1, b2], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# forward kinematics, lengths, gap filling
+
+
+def forward_kinematics(parents, root, directions, lengths) -> np.ndarray:
+    """Joint positions of a skeleton from its root path, bone directions and lengths.
+
+    Parameters
+    ----------
+    parents : (J,) int sequence
+        Parent index per joint, -1 for the root.
+    root : (F, 3) or (3,) array
+        Root position per frame.
+    directions : (F, J, 3) or (J, 3) array
+        Direction of segment ``parents[j] -> j`` (normalised here; the root's entry is ignored).
+    lengths : (J,) array
+        Segment lengths (the root's entry is ignored).
+
+    Returns
+    -------
+    (F, J, 3) or (J, 3) array
+        ``p[root] = root``, ``p[j] = p[parents[j]] + lengths[j] * unit(directions[j])``.
+    """
+    parents = np.asarray(parents, dtype=int)
+    single = np.ndim(directions) == 2
+    d = np.atleast_3d(np.asarray(directions, dtype=float)) if not single else \
+        np.asarray(directions, dtype=float)[None]
+    r = np.asarray(root, dtype=float).reshape(-1, 3)
+    if r.shape[0] == 1 and d.shape[0] > 1:
+        r = np.repeat(r, d.shape[0], axis=0)
+    L = np.asarray(lengths, dtype=float)
+    order = topological_order(parents)
+    d = _normalize(d)
+    p = np.empty_like(d)
+    for j in order:
+        pj = parents[j]
+        p[:, j] = r if pj < 0 else p[:, pj] + L[j] * d[:, j]
+    return p[0] if single else p
+
+
+def _weighted_median(values, weights):
+    """Weighted median along axis 0 of (F, K) arrays; NaN where a column has no weight."""
+    idx = np.argsort(values, axis=0)
+    v = np.take_along_axis(values, idx, axis=0)
+    w = np.take_along_axis(weights, idx, axis=0)
+    c = np.cumsum(w, axis=0)
+    tot = c[-1]
+    k = np.argmax(c >= 0.5 * tot[None], axis=0)
+    out = v[k, np.arange(v.shape[1])]
+    return np.where(tot > 0, out, np.nan)
+
+
+def target_noise(targets, weights) -> np.ndarray:
+    """Per-joint white-noise deviation (per coordinate) of observed paths, from third differences.
+
+    Only runs of four consecutive observed frames count. Returns (J,) (0 where there is none).
+    """
+    T = np.asarray(targets, dtype=float)
+    ok = np.asarray(weights) > 0
+    if T.shape[0] < 4:
+        return np.zeros(T.shape[1])
+    d3 = np.linalg.norm(np.diff(np.where(ok[..., None], T, 0.0), n=3, axis=0), axis=-1)
+    run = ok[3:] & ok[2:-1] & ok[1:-2] & ok[:-3]
+    d3 = np.where(run, d3, np.nan)
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(d3, axis=0)
+    return np.nan_to_num(med / (1.538 * np.sqrt(20.0)))
+
+
+def bone_lengths(parents, targets, weights, noise=None) -> np.ndarray:
+    """Robust segment lengths: weighted median of the observed lengths over confident frames.
+
+    A segment's weight in a frame is the smaller of its two end joints' weights. Noise on the
+    ends makes observed lengths too long on average (``E|v + n|^2 = |v|^2 + 3 s_a^2 + 3 s_b^2``);
+    with ``noise`` (per-joint deviations, e.g. :func:`target_noise`) the squared median is
+    corrected by that amount (never below half the uncorrected length).
+
+    Parameters
+    ----------
+    parents : (J,) ints
+    targets : (F, J, 3) array
+    weights : (F, J) array, >= 0
+
+    Returns
+    -------
+    (J,) array
+        0 for the root.
+
+    Raises
+    ------
+    InputError
+        A segment is never observed with both ends.
+    """
+    parents = np.asarray(parents, dtype=int)
+    J = len(parents)
+    L = np.zeros(J)
+    nr = np.flatnonzero(parents >= 0)
+    seg = np.linalg.norm(targets[:, nr] - targets[:, parents[nr]], axis=-1)
+    w = np.minimum(weights[:, nr], weights[:, parents[nr]])
+    seg = np.where(np.isfinite(seg), seg, 0.0)
+    med = _weighted_median(seg, w)
+    bad = ~np.isfinite(med)
+    if np.any(bad):
+        raise InputError(f"weights: joint {int(nr[np.flatnonzero(bad)[0]])} is never observed "
+                         "together with its parent")
+    if noise is not None:
+        s2 = np.asarray(noise, dtype=float) ** 2
+        corr = 3.0 * (s2[nr] + s2[parents[nr]])
+        med = np.sqrt(np.maximum(med ** 2 - corr, (0.5 * med) ** 2))
+    L[nr] = med
+    return L
+
+
+def _slerp(a, b, t):
+    """Spherical interpolation between unit vectors a, b (..., 3) at t (...)."""
+    dot = np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)
+    om = np.arccos(dot)
+    so = np.sin(om)
+    t = np.asarray(t, dtype=float)
+    small = so < 1e-6
+    s0 = np.where(small, 1.0 - t, np.sin((1.0 - t) * om) / np.where(small, 1.0, so))
+    s1 = np.where(small, t, np.sin(t * om) / np.where(small, 1.0, so))
+    out = s0[..., None] * a + s1[..., None] * b
+    # antiparallel ends: go through a perpendicular direction
+    anti = small & (dot < 0)
+    if np.any(anti):
+        perp = _tangent_basis(a[anti])[..., 0]
+        ang = np.pi * t[anti] if np.ndim(t) else np.pi * t
+        out[anti] = np.cos(ang)[..., None] * a[anti] + np.sin(ang)[..., None] * perp
+    return _normalize(out)
+
+
+def fill_directions(directions, known) -> np.ndarray:
+    """Fill unobserved unit directions by slerp between the nearest observed frames.
+
+    Parameters
+    ----------
+    directions : (F, K, 3) array
+        Unit vectors (entries where ``known`` is False are ignored).
+    known : (F, K) bool array
+
+    Returns
+    -------
+    (F, K, 3) array
+        Observed entries unchanged; gaps slerped, ends held. Columns never observed are
+        returned as given.
+    """
+    d = np.array(directions, dtype=float)
+    F = d.shape[0]
+    t = np.arange(F)
+    for k in range(d.shape[1]):
+        kn = np.flatnonzero(known[:, k])
+        if len(kn) == 0 or len(kn) == F:
+            continue
+        miss = np.flatnonzero(~known[:, k])
+        pos = np.searchsorted(kn, miss)
+        lo = kn[np.clip(pos - 1, 0, len(kn) - 1)]
+        hi = kn[np.clip(pos, 0, len(kn) - 1)]
+        lo = np.where(pos == 0, hi, lo)
+        hi = np.where(pos == len(kn), lo, hi)
+        span = np.maximum(hi - lo, 1)
+        frac = np.where(hi == lo, 0.0, (t[miss] - lo) / span)
+        d[miss, k] = _slerp(d[lo, k], d[hi, k], frac)
+    return d
+
+
+def _fill_linear(x, known):
+    """(F, 3) path with gaps linearly interpolated (ends held)."""
+    x = np.array(x, dtype=float)
+    kn = np.flatnonzero(known)
+    if len(kn) == 0 or len(kn) == len(x):
+        return x
+    t = np.arange(len(x))
+    for c in range(3):
+        x[:, c] = np.interp(t, kn, x[kn, c])
+    return x
+
+
+# ---------------------------------------------------------------------------------------------
+# zero-phase smoothing
+
+
+def _noise_level(x, window):
+    """Local white-noise standard deviation (per coordinate) of (F, K, 3) signals, (F, K).
+
+    Third differences of white noise of deviation s have deviation sqrt(20) s per coordinate;
+    the norm of a 3-vector of such has median about 1.538 * sqrt(20) s. Smooth motion has small
+    third differences, so the estimate stays low on clean data.
+    """
+    F = x.shape[0]
+    if F < 4:
+        return np.zeros(x.shape[:2])
+    d3 = np.linalg.norm(np.diff(x, n=3, axis=0), axis=-1)  # (F-3, K)
+    d3 = np.concatenate([d3[:1], d3[:1], d3, d3[-1:]], axis=0)
+    win = max(3, min(window, F) | 1)
+    med = median_filter(d3, size=(win, 1), mode="nearest")
+    # fast real motion raises third differences locally: never above the sequence's median
+    med = np.minimum(med, np.median(d3, axis=0, keepdims=True))
+    return med / (1.538 * np.sqrt(20.0))
+
+
+def smooth_zero_phase(x, smoothing=3.0, window=9, polyorder=2, noise_window=31):
+    """Zero-phase denoising of (F, K, 3) signals that leaves clean data (nearly) untouched.
+
+    The Savitzky-Golay filter (symmetric, hence no lag) splits the signal into a smooth part and
+    a residual; the residual is soft-thresholded (by its 3-vector norm) at ``smoothing`` times
+    the local noise level, so residual beyond the noise (real fast motion) is kept.
+
+    Parameters
+    ----------
+    x : (F, K, 3) array
+    smoothing : float
+        Threshold in multiples of the estimated noise deviation; 0 disables smoothing,
+        ``np.inf`` gives the plain Savitzky-Golay filter.
+    window : int
+        Savitzky-Golay window in frames (odd; reduced for short sequences).
+    polyorder : int
+        Savitzky-Golay polynomial order.
+    noise_window : int
+        Frames over which the local noise level is estimated (running median).
+
+    Returns
+    -------
+    smoothed : (F, K, 3) array
+    noise : (F, K) array
+        The estimated noise deviation.
+    """
+    x = np.asarray(x, dtype=float)
+    F = x.shape[0]
+    noise = _noise_level(x, noise_window)
+    if not smoothing or smoothing <= 0:
+        return x.copy(), noise
+    win = min(int(window) | 1, F if F % 2 else F - 1)
+    if win <= polyorder + 1:
+        return x.copy(), noise
+    s = savgol_filter(x, win, polyorder, axis=0, mode="interp")
+    if np.isinf(smoothing):
+        return s, noise
+    e = x - s
+    en = np.linalg.norm(e, axis=-1)
+    tau = smoothing * noise
+    gain = np.clip(1.0 - tau / np.maximum(en, _EPS), 0.0, 1.0)
+    return s + gain[..., None] * e, noise
+
+
+# ---------------------------------------------------------------------------------------------
+# inside test
+
+
+def _as_sdf(fn):
+    """Return f(points (N,3)) -> (N,) float, negative inside, and whether it is boolean."""
+    if fn is None:
+        return None
+    if hasattr(fn, "signed_distance"):
+        return fn.signed_distance
+    if hasattr(fn, "contains") and not callable(fn):
+        return fn.contains
+    if not callable(fn):
+        raise InputError("inside: expected a callable or an object with signed_distance()")
+    return fn
+
+
+_PROBES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+_DIRS26 = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                    if (a, b, c) != (0, 0, 0)], float)
+_DIRS26 /= np.linalg.norm(_DIRS26, axis=1, keepdims=True)
+_RADII = np.array([1.0, 2.0, 4.0, 8.0])
+
+
+def _inside_eval(fn, pts, h):
+    """Signed distance (positive outside) and outward unit normal at points.
+
+    A float result is taken as a signed distance (negative inside) and differentiated by central
+    differences of step h. A boolean result is a containment test: an outside point probes 26
+    directions at radii h, 2h, 4h, 8h; its distance is the smallest radius reaching inside and
+    its outward normal points away from the inside probes at that radius (points inside get
+    ``-h``; points with no inside probe are left alone).
+    """
+    n = len(pts)
+    first = np.asarray(fn(pts[:1])) if n else np.zeros(0)
+    if first.dtype == bool:
+        c = ~np.asarray(fn(pts), dtype=bool)
+        sd = np.full(n, -h)
+        normal = np.zeros((n, 3))
+        out = np.flatnonzero(c)
+        if len(out):
+            offs = (h * _RADII[:, None, None] * _DIRS26[None]).reshape(-1, 3)     # (4*26, 3)
+            probe = pts[out][:, None, :] + offs[None]
+            ins = np.asarray(fn(probe.reshape(-1, 3)), dtype=bool).reshape(len(out), 4, 26)
+            anyr = ins.any(-1)                                                   # (n_out, 4)
+            has = anyr.any(-1)
+            k = np.argmax(anyr, axis=-1)
+            sel = ins[np.arange(len(out)), k]                                    # (n_out, 26)
+            g = -(sel[..., None] * _DIRS26[None]).sum(1)
+            gn = np.linalg.norm(g, axis=-1, keepdims=True)
+            nrm = np.where(gn > _EPS, g / np.maximum(gn, _EPS), 0.0)
+            sd[out] = np.where(has, h * _RADII[k], 0.0)
+            normal[out] = np.where(has[:, None], nrm, 0.0)
+        return sd, normal
+    probe = (pts[:, None, :] + h * _PROBES[None]).reshape(-1, 3)
+    val = np.asarray(fn(np.concatenate([pts, probe], axis=0)), dtype=float)
+    sd = val[:n]
+    pv = val[n:].reshape(n, 6)
+    g = np.stack([pv[:, 0] - pv[:, 1], pv[:, 2] - pv[:, 3], pv[:, 4] - pv[:, 5]], -1) / (2 * h)
+    gn = np.linalg.norm(g, axis=-1, keepdims=True)
+    normal = np.where(gn > _EPS, g / np.maximum(gn, _EPS), 0.0)
+    return sd, normal
+
+
+# ---------------------------------------------------------------------------------------------
+# the per-frame solver
+
+
+class _Problem:
+    """Vectorised Levenberg-Marquardt over all frames at once (see module docstring, step 3)."""
+
+    def __init__(self, parents, lengths, samples, inside, inside_weight, inside_step, margin):
+        self.parents = np.asarray(parents, dtype=int)
+        self.order = topological_order(self.parents)
+        self.L = np.asarray(lengths, dtype=float)
+        J = len(self.parents)
+        self.J = J
+        self.A = _ancestor_matrix(self.parents, self.order)
+        nr = np.flatnonzero(self.parents >= 0)
+        nr = nr[self.L[nr] > 0]
+        s = np.asarray(samples, dtype=float)
+        self.inside = inside
+        if inside is not None and len(s) and len(nr):
+            rows = []
+            for k in nr:
+                for sv in s:
+                    row = self.A[self.parents[k]].copy()
+                    row[k] += sv
+                    rows.append(row)
+            self.C = np.asarray(rows)
+        else:
+            self.C = np.zeros((0, J))
+        self.w_in = float(inside_weight)
+        self.h = float(inside_step)
+        self.margin = float(margin)
+
+    def points(self, r, d, P):
+        return r[:, None, :] + np.einsum("nm,fma->fna", P, self.L[None, :, None] * d,
+                                         optimize=True)
+
+    def inside_terms(self, r, d):
+        """Targets and weights of the bone sample points: projections of outside samples."""
+        F = r.shape[0]
+        Ns = self.C.shape[0]
+        Y = np.zeros((F, Ns, 3))
+        W = np.zeros((F, Ns))
+        pen = np.zeros(F)
+        worst = np.zeros(F)
+        if Ns == 0:
+            return Y, W, pen, worst
+        q = self.points(r, d, self.C)
+        for f in range(F):
+            fn = self.inside[f]
+            if fn is None:
+                Y[f] = q[f]
+                continue
+            sd, nrm = _inside_eval(fn, q[f], self.h)
+            viol = sd + self.margin
+            out = viol > 0
+            Y[f] = q[f] - np.where(out, viol, 0.0)[:, None] * nrm
+            W[f] = np.where(out, self.w_in, 0.0)
+            pen[f] = self.w_in * np.sum(np.where(out, viol, 0.0) ** 2)
+            worst[f] = max(0.0, float(sd.max()))
+        return Y, W, pen, worst
+
+    def cost(self, r, d, T, Wt, G, lam, r0, lam_r):
+        res = self.points(r, d, self.A) - T
+        c = np.sum(Wt * np.sum(res ** 2, -1), 1)
+        c += np.sum(lam * (self.L[None] ** 2) * np.sum((d - G) ** 2, -1), 1)
+        c += lam_r * np.sum((r - r0) ** 2, -1)
+        return c
+
+    def solve(self, r, d, T, Wt, G, lam, r0, lam_r, iterations=12, tol=1e-10):
+        """Minimise the step-3 objective from (r, d); returns (r, d)."""
+        F, J = Wt.shape
+        L = self.L
+        mu = np.full(F, 1e-3)
+        use_inside = self.C.shape[0] > 0
+        Ys, Ws, pen, _ = self.inside_terms(r, d) if use_inside else (None, None, np.zeros(F), None)
+        cur = self.cost(r, d, T, Wt, G, lam, r0, lam_r) + pen
+        P = np.concatenate([self.A, self.C], axis=0)
+        n_u = 3 + 2 * J
+        eye = np.eye(n_u)
+        scale = max(float(np.median(L[L > 0])) if np.any(L > 0) else 1.0, 1e-9)
+        for _ in range(iterations):
+            B = _tangent_basis(d)                             # (F,J,3,2)
+            Gm = L[None, :, None, None] * B                   # (F,J,3,2)
+            if use_inside:
+                Y = np.concatenate([T, Ys], axis=1)
+                W = np.concatenate([Wt, Ws], axis=1)
+            else:
+                Y, W = T, Wt
+            res = self.points(r, d, P) - Y                    # (F,N,3)
+            Wsum = W.sum(1)
+            S = W @ P                                         # (F,J)
+            Q = (P.T[None] * W[:, None, :]) @ P               # (F,J,J)
+            H = np.zeros((F, n_u, n_u))
+            H[:, :3, :3] = (Wsum + lam_r)[:, None, None] * np.eye(3)
+            Hrm = S[:, :, None, None] * Gm                    # (F,J,3,2)
+            H[:, :3, 3:] = Hrm.transpose(0, 2, 1, 3).reshape(F, 3, 2 * J)
+            H[:, 3:, :3] = np.swapaxes(H[:, :3, 3:], 1, 2)
+            X = Gm.transpose(0, 1, 3, 2).reshape(F, 2 * J, 3)
+            GG = X @ np.swapaxes(X, 1, 2)                     # blocks G_k^T G_m
+            Q2 = np.repeat(np.repeat(Q, 2, axis=1), 2, axis=2)
+            Q2 += np.repeat(np.repeat(lam[:, :, None] * np.eye(J)[None], 2, axis=1), 2, axis=2)
+            H[:, 3:, 3:] = Q2 * GG
+            WR = W[..., None] * res                           # (F,N,3)
+            g = np.zeros((F, n_u))
+            g[:, :3] = WR.sum(1) + lam_r[:, None] * (r - r0)
+            PR = np.einsum("nk,fna->fka", P, WR, optimize=True)   # (F,J,3)
+            PR += (lam * L[None])[..., None] * (d - G)
+            g[:, 3:] = np.einsum("fkai,fka->fki", Gm, PR).reshape(F, 2 * J)
+            diag = np.diagonal(H, axis1=1, axis2=2)
+            damp = mu[:, None] * (diag + 1e-9 * scale ** 2 * (1 + Wsum[:, None]))
+            Hd = H + damp[:, :, None] * eye[None]
+            step = -np.linalg.solve(Hd, g[..., None])[..., 0]
+            r_new = r + step[:, :3]
+            dd = np.einsum("fkij,fkj->fki", B, step[:, 3:].reshape(F, J, 2))
+            d_new = _normalize(d + dd)
+            if use_inside:
+                Ys_n, Ws_n, pen_n, _ = self.inside_terms(r_new, d_new)
+            else:
+                pen_n = np.zeros(F)
+            new = self.cost(r_new, d_new, T, Wt, G, lam, r0, lam_r) + pen_n
+            ok = new <= cur
+            r = np.where(ok[:, None], r_new, r)
+            d = np.where(ok[:, None, None], d_new, d)
+            if use_inside:
+                Ys = np.where(ok[:, None, None], Ys_n, Ys)
+                Ws = np.where(ok[:, None], Ws_n, Ws)
+            improvement = np.where(ok, cur - new, 0.0)
+            cur = np.where(ok, new, cur)
+            mu = np.where(ok, np.maximum(mu * 0.3, 1e-7), mu * 10.0)
+            if np.all(improvement <= tol * (1.0 + cur)) and np.all(ok):
+                break
+        return r, d
+
+
+# ---------------------------------------------------------------------------------------------
+# rotations
+
+
+def _swing(a, b):
+    """Shortest-arc rotations taking unit vectors a to b (F, 3) -> Rotation."""
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis, axis=-1)
+    c = np.clip(np.sum(a * b, -1), -1.0, 1.0)
+    ang = np.arctan2(s, c)
+    perp = _tangent_basis(a)[..., 0]
+    axis = np.where((s > 1e-9)[:, None], axis / np.maximum(s, _EPS)[:, None], perp)
+    return Rotation.from_rotvec(axis * ang[:, None])
+
+
+def _continuous(q):
+    """Flip quaternion signs (F, 4) so consecutive ones have a non-negative dot product."""
+    q = q.copy()
+    if len(q) > 1:
+        s = np.sign(np.sum(q[1:] * q[:-1], -1))
+        s[s == 0] = 1
+        q[1:] *= np.cumprod(s)[:, None]
+    return q
+
+
+def bone_rotations(parents, positions, rest_positions, rest_frame=0, twist=None) -> np.ndarray:
+    """World rotations of every bone relative to the rest pose, sign-continuous quaternions.
+
+    Every rotation takes the bone's rest direction (towards its first child) exactly to the
+    current one. The roll about the bone comes from the other children when some lie off the
+    bone's axis (least squares); otherwise the bone turns by the shortest arc from its rest
+    direction carried along by the parent bone (the twist follows the parent; a root with one
+    child is transported from frame to frame). With ``twist`` (unit vectors perpendicular to each bone) the roll is taken from it.
+
+    Parameters
+    ----------
+    parents : (J,) ints
+    positions : (F, J, 3) array
+    rest_positions : (J, 3) array
+    rest_frame : int
+        The frame where the rotations are the identity (used for transport and twist).
+    twist : (F, J, 3) array, optional
+
+    Returns
+    -------
+    (F, J, 4) array
+        Quaternions ``(w, x, y, z)``.
+    """
+    parents = np.asarray(parents, dtype=int)
+    P = np.asarray(positions, dtype=float)
+    R0 = np.asarray(rest_positions, dtype=float)
+    F, J = P.shape[:2]
+    order = topological_order(parents)
+    ch = _children(parents)
+    rots = [None] * J
+    for j in order:
+        kids = [c for c in ch[j] if np.linalg.norm(R0[c] - R0[j]) > _EPS]
+        pj = parents[j]
+        if not kids:
+            rots[j] = rots[pj] if pj >= 0 else Rotation.identity(F)
+            continue
+        src = R0[kids] - R0[j]
+        dst = P[:, kids] - P[:, j:j + 1]
+        first = kids[0]
+        if twist is not None:
+            tw = np.asarray(twist, dtype=float)[:, j]
+            a0 = _normalize(src[0])
+            t0 = _normalize(tw[rest_frame] - np.dot(tw[rest_frame], a0) * a0)
+            a = _normalize(dst[:, 0])
+            t = _normalize(tw - np.sum(tw * a, -1, keepdims=True) * a)
+            ok = np.linalg.norm(np.cross(a0, t0)) > 1e-6
+            if ok:
+                M0 = np.stack([a0, t0, np.cross(a0, t0)], -1)
+                M = np.stack([a, t, np.cross(a, t)], -1)
+                rots[j] = Rotation.from_matrix(M @ M0.T)
+                continue
+        su = src / np.linalg.norm(src, axis=1, keepdims=True)
+        a0 = _normalize(src[0])
+        a = _normalize(dst[:, 0])
+        side = np.linalg.norm(np.cross(su[1:], a0), axis=-1) > 1e-3 if len(kids) > 1 else []
+        if np.any(side):
+            # exact along the first child, roll from the other children (least squares)
+            R1 = _swing(np.repeat(a0[None], F, 0), a)
+            others = np.flatnonzero(side) + 1
+            u = np.stack([R1.apply(src[k]) for k in others], 1)          # (F,K,3)
+            v = dst[:, others]
+            u = u - np.sum(u * a[:, None], -1, keepdims=True) * a[:, None]
+            v = v - np.sum(v * a[:, None], -1, keepdims=True) * a[:, None]
+            sn = np.einsum("fka,fa->f", np.cross(u, v), a)
+            cs = np.einsum("fka,fka->f", u, v)
+            theta = np.arctan2(sn, cs)
+            rots[j] = Rotation.from_rotvec(a * theta[:, None]) * R1
+            continue
+        if pj >= 0:
+            ref = rots[pj]
+            rots[j] = _swing(ref.apply(a0), a) * ref
+        else:
+            # root with one child: parallel transport from the rest frame outwards
+            out = [None] * F
+            out[rest_frame] = _swing(a0[None], a[rest_frame:rest_frame + 1])
+            for f in list(range(rest_frame + 1, F)) + list(range(rest_frame - 1, -1, -1)):
+                prev = out[f - 1] if f > rest_frame else out[f + 1]
+                pa = prev.apply(a0)
+                out[f] = _swing(pa, a[f:f + 1]) * prev
+            rots[j] = Rotation.concatenate(out)
+    q = np.stack([r.as_quat(scalar_first=True) for r in rots], axis=1)   # (F,J,4)
+    for j in range(J):
+        qj = _continuous(q[:, j])
+        if qj[rest_frame, 0] < 0:
+            qj = -qj
+        q[:, j] = qj
+    return q
+
+
+# ---------------------------------------------------------------------------------------------
+# the whole fit
+
+
+def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callable]] = None,
+               rest_frame: Optional[int] = None, smoothing: float = 2.0, window: int = 7,
+               polyorder: int = 2, prior: float = 1e-2, robust: Optional[float] = 3.0,
+               iterations: int = 12, samples=(0.25, 0.5, 0.75, 1.0), inside_weight: float = 4.0,
+               inside_step: Optional[float] = None, margin: float = 0.0,
+               twist=None) -> MotionFit:
+    """Fit one skeleton with fixed bone lengths to every frame (module docstring, steps 1-5).
+
+    Parameters
+    ----------
+    parents : (J,) ints
+        Joint tree, -1 for the (single) root.
+    targets : (F, J, 3) array
+        Observed joint positions per frame (NaN allowed where the weight is 0).
+    weights : (F, J) array, optional
+        Confidence per frame and joint, >= 0; 0 marks a joint not observed in that frame
+        (incoherent or contact frames). Default: all 1.
+    inside : sequence of F callables (or None entries), or one callable, optional
+        Per-frame body test: a signed distance ``f(points (N,3)) -> (N,)`` (negative inside),
+        an object with ``signed_distance`` (e.g. ``core.frames.Occupancy``) or a containment test
+        returning booleans. Bone sample points that fall outside are pulled back in.
+    rest_frame : int, optional
+        Index (0-based) of the rest pose; default the frame with the highest total confidence.
+    smoothing : float
+        Zero-phase smoothing strength: the residual threshold in multiples of the estimated local
+        noise (see :func:`smooth_zero_phase`); 0 disables it.
+    window, polyorder : int
+        Savitzky-Golay window (frames) and order of the smoothing.
+    prior : float
+        Weight of the gap-filled directions relative to the mean confidence; decides only what
+        the observations leave free (e.g. a missing elbow between an observed shoulder and wrist).
+    robust : float or None
+        Cauchy re-weighting scale in multiples of the median residual (None: plain least
+        squares).
+    iterations : int
+        Levenberg-Marquardt iterations per solve.
+    samples : sequence of float
+        Fractions along each bone where the inside test is applied (1.0: the joint it ends at).
+    inside_weight : float
+        Weight of an outside sample relative to a joint of confidence 1.
+    inside_step : float, optional
+        Probe step of the inside test; default 5% of the median bone length.
+    margin : float
+        Samples are pulled to ``margin`` inside the surface.
+    twist : (F, J, 3) array, optional
+        Roll reference per bone for the rotations (``KinematicResult.extras['twist']``).
+
+    Returns
+    -------
+    MotionFit
+
+    Raises
+    ------
+    InputError
+        Shapes that do not match, negative weights, a tree that is not one tree, or a bone
+        never observed with both its ends.
+    """
+    parents = np.asarray(parents, dtype=int)
+    J = len(parents)
+    T = np.asarray(targets, dtype=float)
+    if T.ndim != 3 or T.shape[1:] != (J, 3):
+        raise InputError(f"targets: expected shape (frames, {J}, 3), got {T.shape}")
+    F = T.shape[0]
+    if F == 0:
+        raise InputError("targets: no frames")
+    W = np.ones((F, J)) if weights is None else np.array(weights, dtype=float)
+    if W.shape != (F, J):
+        raise InputError(f"weights: expected shape ({F}, {J}), got {W.shape}")
+    if np.any(W < 0) or not np.all(np.isfinite(W)):
+        raise InputError("weights: must be finite and >= 0")
+    finite = np.all(np.isfinite(T), axis=-1)
+    W = np.where(finite, W, 0.0)
+    T = np.where(finite[..., None], T, 0.0)
+    if inside is not None and (callable(inside) or hasattr(inside, "signed_distance")):
+        inside = [inside] * F
+    if inside is not None:
+        inside = [_as_sdf(fn) for fn in inside]
+        if len(inside) != F:
+            raise InputError(f"inside: expected {F} entries, got {len(inside)}")
+    order = topological_order(parents)
+    root_j = int(order[0])
+    nr = np.flatnonzero(parents >= 0)
+
+    # 1. lengths
+    # lengths from zero-phase smoothed observations: noise biases observed lengths upwards
+    # (E|v + n|^2 = |v|^2 + 3 s_a^2 + 3 s_b^2), smoothing shrinks that bias
+    if smoothing and F > polyorder + 2:
+        Tf = np.stack([_fill_linear(T[:, j], W[:, j] > 0) for j in range(J)], axis=1)
+        Ts, _ = smooth_zero_phase(Tf, smoothing, window, polyorder)
+    else:
+        Ts = T
+    L = bone_lengths(parents, Ts, W)
+    wmean = float(W[W > 0].mean()) if np.any(W > 0) else 1.0
+
+    # 2. gap filling of directions and root
+    seg = np.zeros((F, J, 3))
+    seg[:, nr] = T[:, nr] - T[:, parents[nr]]
+    known = np.zeros((F, J), bool)
+    known[:, nr] = (np.minimum(W[:, nr], W[:, parents[nr]]) > 0) & \
+        (np.linalg.norm(seg[:, nr], axis=-1) > _EPS)
+    dirs0 = np.zeros((F, J, 3))
+    dirs0[..., 2] = 1.0
+    dirs0[known] = _normalize(seg[known])
+    dirs0 = fill_directions(dirs0, known)
+    root_known = W[:, root_j] > 0
+    if not np.any(root_known):
+        # place the root from any observed joint and the filled directions
+        root_known_any = np.any(W > 0, axis=1)
+        if not np.any(root_known_any):
+            raise InputError("weights: no joint is observed in any frame")
+    root0 = _fill_linear(T[:, root_j], root_known) if np.any(root_known) else np.zeros((F, 3))
+
+    # 3. per-frame fit
+    if inside_step is None:
+        pos_l = L[L > 0]
+        inside_step = 0.05 * (float(np.median(pos_l)) if len(pos_l) else 1.0)
+    prob = _Problem(parents, L, samples, inside, inside_weight * wmean, inside_step, margin)
+    lam = np.full((F, J), prior * wmean)
+    lam[:, root_j] = 0.0
+    lam_r = np.where(root_known, 0.0, prior * wmean)
+    # an unobserved root still needs a weak anchor when nothing else pins it
+    lam_r = np.where(np.any(W > 0, axis=1), lam_r, 1.0)
+    Wfit = W.copy()
+    r, d = prob.solve(root0.copy(), dirs0.copy(), T, Wfit, dirs0, lam, root0, lam_r, iterations)
+    if robust:
+        for _ in range(2):
+            p = forward_kinematics(parents, r, d, L)
+            e = np.linalg.norm(p - T, axis=-1)
+            conf = W > 0
+            if not np.any(conf):
+                break
+            c = robust * max(float(np.median(e[conf])), 1e-3 * max(L.max(), _EPS))
+            Wfit = W / (1.0 + (e / c) ** 2)
+            # outliers must not steer the prior either: refill their directions from neighbours
+            trust = np.zeros((F, J), bool)
+            good = Wfit > 0.1 * W
+            trust[:, nr] = known[:, nr] & good[:, nr] & good[:, parents[nr]]
+            prior_d = fill_directions(np.where(trust[..., None], dirs0, d), trust)
+            r, d = prob.solve(r, d, T, Wfit, prior_d, lam, root0, lam_r, iterations)
+
+    # 4. zero-phase smoothing of the fitted joint paths, then a refit to the smoothed paths
+    noise_j = np.zeros(J)
+    if smoothing:
+        p_raw = forward_kinematics(parents, r, d, L)
+        p_s, noise = smooth_zero_phase(p_raw, smoothing, window, polyorder)
+        noise_j = np.median(noise, axis=0)
+        if not np.allclose(p_s, p_raw, rtol=0.0, atol=1e-12):
+            r, d = prob.solve(r, d, p_s, np.full((F, J), wmean), d, lam, r,
+                              np.zeros(F), iterations)
+    else:
+        noise_j = np.median(_noise_level(forward_kinematics(parents, r, d, L), 31), axis=0)
+    d[:, root_j] = (0.0, 0.0, 1.0)
+
+    # 5. outputs
+    pos = forward_kinematics(parents, r, d, L)
+    if rest_frame is None:
+        rest_frame = int(np.argmax(W.sum(1)))
+    rest_frame = int(rest_frame)
+    if not 0 <= rest_frame < F:
+        raise InputError(f"rest_frame: {rest_frame} is not in 0..{F - 1}")
+    rest = pos[rest_frame].copy()
+    rots = bone_rotations(parents, pos, rest, rest_frame, twist)
+    err = np.linalg.norm(pos - T, axis=-1)
+    jres = np.where(W > 0, err, np.nan)
+    wsum = W.sum(1)
+    res = np.where(wsum > 0, np.sqrt(np.sum(W * err ** 2, 1) / np.maximum(wsum, _EPS)), np.nan)
+    if inside is not None:
+        _, _, _, worst = prob.inside_terms(r, d)
+    else:
+        worst = np.full(F, np.nan)
+    return MotionFit(lengths=L, positions=pos, rotations=rots, rest_positions=rest,
+                     residuals=res, root=r, directions=d, joint_residuals=jres,
+                     filled=W <= 0, rest_frame=rest_frame, noise=noise_j, outside=worst)

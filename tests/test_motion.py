@@ -1,0 +1,304 @@
+"""Tests of core.motion: one fixed skeleton fitted to every frame (sec. 2.5)."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from core import motion
+from core.errors import InputError
+
+BVH = "tests/data/cmu_131_01.bvh"
+HEIGHT = 1.75
+
+
+def _parse_bvh(path, start=120, every=4, count=90):
+    """Minimal BVH reader (core/bvh.py is another module's job): world joint positions, Z up."""
+    tok = open(path).read().split()
+    i = 0
+    names, parents, offsets, chans, stack = [], [], [], [], []
+    cur = -1
+    while tok[i] != "MOTION":
+        t = tok[i]
+        if t in ("ROOT", "JOINT", "End"):
+            names.append(tok[i + 1] if t != "End" else names[stack[-1]] + "_end")
+            parents.append(stack[-1] if stack else -1)
+            offsets.append([0.0, 0.0, 0.0])
+            chans.append([])
+            cur = len(names) - 1
+            i += 2
+        elif t == "{":
+            stack.append(cur)
+            i += 1
+        elif t == "}":
+            stack.pop()
+            i += 1
+        elif t == "OFFSET":
+            offsets[stack[-1]] = [float(v) for v in tok[i + 1:i + 4]]
+            i += 4
+        elif t == "CHANNELS":
+            n = int(tok[i + 1])
+            chans[stack[-1]] = tok[i + 2:i + 2 + n]
+            i += 2 + n
+        else:
+            i += 1
+    nf = int(tok[i + 2])
+    data = np.array(tok[i + 6:], float).reshape(nf, -1)[start:start + every * count:every]
+    F, J = len(data), len(names)
+    pos = np.zeros((F, J, 3))
+    rot = [None] * J
+    col = 0
+    off = np.array(offsets)
+    for j in range(J):
+        vals = data[:, col:col + len(chans[j])]
+        col += len(chans[j])
+        tr = np.zeros((F, 3))
+        order, ang = "", []
+        for k, c in enumerate(chans[j]):
+            if c.endswith("position"):
+                tr[:, "XYZ".index(c[0])] = vals[:, k]
+            else:
+                order += c[0]
+                ang.append(vals[:, k])
+        local = Rotation.from_euler(order, np.stack(ang, 1), degrees=True) if order \
+            else Rotation.identity(F)
+        p = parents[j]
+        if p < 0:
+            pos[:, j] = tr + off[j]
+            rot[j] = local
+        else:
+            pos[:, j] = pos[:, p] + rot[p].apply(off[j] + tr)
+            rot[j] = rot[p] * local
+    pos = np.stack([pos[..., 0], -pos[..., 2], pos[..., 1]], -1)   # Y up -> Z up
+    # merge joints that coincide with their parent (zero offsets)
+    keep, newpar, mapping = [], [], {}
+    for j, p in enumerate(parents):
+        if p >= 0 and np.linalg.norm(pos[:, j] - pos[:, p], axis=-1).max() < 1e-6:
+            mapping[j] = mapping[p]
+            continue
+        mapping[j] = len(keep)
+        newpar.append(-1 if p < 0 else mapping[p])
+        keep.append(j)
+    pos = pos[:, keep]
+    pos *= HEIGHT / (pos[0, :, 2].max() - pos[0, :, 2].min())
+    return [names[k] for k in keep], np.array(newpar), pos
+
+
+@pytest.fixture(scope="module")
+def clip():
+    return _parse_bvh(BVH)
+
+
+@pytest.fixture(scope="module")
+def noisy_fit(clip):
+    names, parents, truth = clip
+    rng = np.random.default_rng(1)
+    noisy = truth + rng.normal(0.0, 0.015, truth.shape)
+    return noisy, motion.fit_motion(parents, noisy), motion.fit_motion(parents, noisy,
+                                                                        smoothing=0)
+
+
+def _segment_lengths(parents, pos):
+    nr = np.flatnonzero(parents >= 0)
+    return nr, np.linalg.norm(pos[:, nr] - pos[:, parents[nr]], axis=-1)
+
+
+def test_lengths_constant_and_positions_are_forward_kinematics(clip, noisy_fit):
+    names, parents, truth = clip
+    _, fit, _ = noisy_fit
+    nr, seg = _segment_lengths(parents, fit.positions)
+    assert np.allclose(seg, fit.lengths[nr][None], atol=1e-9)
+    fk = motion.forward_kinematics(parents, fit.root, fit.directions, fit.lengths)
+    assert np.array_equal(fk, fit.positions)
+    # the lengths are the true ones within a few millimetres despite 1.5 cm noise
+    _, true_seg = _segment_lengths(parents, truth)
+    assert np.abs(fit.lengths[nr] - true_seg[0]).max() < 0.012
+    assert fit.lengths[parents < 0] == 0
+
+
+def test_noisy_motion_fitted_closer_to_truth(clip, noisy_fit):
+    names, parents, truth = clip
+    noisy, fit, raw_fit = noisy_fit
+    e_raw = np.linalg.norm(noisy - truth, axis=-1).mean()
+    e_nosmooth = np.linalg.norm(raw_fit.positions - truth, axis=-1).mean()
+    e_fit = np.linalg.norm(fit.positions - truth, axis=-1).mean()
+    assert e_fit < 0.7 * e_raw
+    assert e_fit < 0.85 * e_nosmooth
+    # the noise estimate finds the 1.5 cm per coordinate (fitting removes a little of it)
+    assert 0.008 < np.median(fit.noise) < 0.02
+
+
+def test_smoothing_has_no_lag(clip, noisy_fit):
+    names, parents, truth = clip
+    _, fit, _ = noisy_fit
+    speed = np.linalg.norm(np.diff(truth, axis=0), axis=-1).mean(0)
+    fast = np.argsort(speed)[-6:]
+    for j in fast:
+        vt = np.diff(truth[:, j], axis=0)
+        vf = np.diff(fit.positions[:, j], axis=0)
+        vt = vt - vt.mean(0)
+        vf = vf - vf.mean(0)
+        shifts = range(-4, 5)
+        cc = [np.sum(vt[max(0, s):len(vt) + min(0, s)] * vf[max(0, -s):len(vf) - max(0, s)])
+              for s in shifts]
+        assert list(shifts)[int(np.argmax(cc))] == 0, names[j]
+
+
+def test_clean_motion_left_nearly_untouched(clip):
+    names, parents, truth = clip
+    fit = motion.fit_motion(parents, truth)
+    err = np.linalg.norm(fit.positions - truth, axis=-1)
+    assert err.mean() < 0.003
+    assert np.percentile(err, 99) < 0.01
+    exact = motion.fit_motion(parents, truth, smoothing=0)
+    assert np.abs(exact.positions - truth).max() < 1e-6
+
+
+def test_missing_joints_filled_plausibly(clip):
+    names, parents, truth = clip
+    rng = np.random.default_rng(2)
+    noisy = truth + rng.normal(0.0, 0.005, truth.shape)
+    w = np.ones(truth.shape[:2])
+    elbow = names.index("LeftElbow")
+    wrist = names.index("LeftWrist")
+    knee = names.index("RightKnee")
+    w[30:38, elbow] = 0            # elbow unseen while the wrist is seen
+    w[50:56, [wrist] + [j for j in range(len(names)) if parents[j] == wrist]] = 0
+    w[10:14, knee] = 0
+    w[rng.random(w.shape) < 0.05] = 0
+    noisy[w == 0] = np.nan
+    fit = motion.fit_motion(parents, noisy, w)
+    assert fit.filled.sum() == (w == 0).sum()
+    err = np.linalg.norm(fit.positions - truth, axis=-1)
+    assert np.all(np.isfinite(fit.positions))
+    assert err[w == 0].mean() < 0.03
+    assert err[30:38, elbow].max() < 0.05
+    assert err[10:14, knee].max() < 0.05
+    nr, seg = _segment_lengths(parents, fit.positions)
+    assert np.allclose(seg, fit.lengths[nr][None], atol=1e-9)
+    assert np.isnan(fit.joint_residuals[w == 0]).all()
+
+
+def test_outliers_do_not_move_the_skeleton(clip):
+    names, parents, truth = clip
+    rng = np.random.default_rng(3)
+    bad = truth.copy()
+    frames = rng.choice(len(truth), 8, replace=False)
+    joints = rng.choice(len(names), 8)
+    bad[frames, joints] += rng.normal(0.0, 0.3, (8, 3))
+    fit = motion.fit_motion(parents, bad)
+    _, true_seg = _segment_lengths(parents, truth)
+    nr = np.flatnonzero(parents >= 0)
+    assert np.abs(fit.lengths[nr] - true_seg[0]).max() < 2e-3
+    err = np.linalg.norm(fit.positions - truth, axis=-1)
+    assert err[frames, joints].mean() < 0.06
+    assert np.median(err) < 0.005
+
+
+def test_rotations_unit_continuous_and_reproduce_bones(clip, noisy_fit):
+    names, parents, truth = clip
+    _, fit, _ = noisy_fit
+    q = fit.rotations
+    F, J = q.shape[:2]
+    assert q.shape == (F, J, 4)
+    assert np.allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-9)
+    assert np.all(np.sum(q[1:] * q[:-1], -1) > 0)             # no sign flips
+    assert np.allclose(q[fit.rest_frame], [1, 0, 0, 0], atol=1e-9)
+    rest = fit.rest_positions
+    assert np.allclose(rest, fit.positions[fit.rest_frame])
+    # each rotation turns the bone's rest offset into its current offset
+    for j in range(J):
+        kids = np.flatnonzero(parents == j)
+        if len(kids) == 0:
+            continue
+        R = Rotation.from_quat(q[:, j], scalar_first=True)
+        cur = fit.positions[:, kids] - fit.positions[:, j:j + 1]
+        moved = np.stack([R.apply(rest[c] - rest[j]) for c in kids], 1)
+        assert np.allclose(moved[:, 0], cur[:, 0], atol=1e-6)    # exact along the bone
+        if len(kids) > 1:
+            # the roll follows the other children: better than the bare shortest arc
+            err = np.linalg.norm(moved[:, 1:] - cur[:, 1:], axis=-1).mean()
+            assert err < 0.05
+
+
+def test_rotations_without_flip_for_a_spinning_bone():
+    parents = np.array([-1, 0, 1])
+    t = np.linspace(0, 4 * np.pi, 200)
+    d1 = np.stack([np.cos(t), np.sin(t), 0 * t], -1)
+    d2 = np.stack([np.cos(2 * t), np.sin(2 * t), 0 * t], -1)
+    d = np.stack([np.tile([0, 0, 1.0], (200, 1)), d1, d2], 1)
+    pos = motion.forward_kinematics(parents, np.zeros(3), d, [0, 1.0, 0.5])
+    q = motion.bone_rotations(parents, pos, pos[0], 0)
+    assert np.all(np.sum(q[1:] * q[:-1], -1) > 0)
+    R = Rotation.from_quat(q[:, 1], scalar_first=True)
+    assert np.allclose(R.apply(pos[0, 2] - pos[0, 1]), pos[:, 2] - pos[:, 1], atol=1e-9)
+
+
+def _capsule_sdf(a, b, radius):
+    """Signed distance of the union of capsules a[k]-b[k] (negative inside)."""
+    def sdf(p):
+        ab = b - a
+        t = np.clip(np.einsum("nka,ka->nk", p[:, None] - a[None], ab) / np.sum(ab * ab, 1), 0, 1)
+        c = a[None] + t[..., None] * ab[None]
+        return np.linalg.norm(p[:, None] - c, axis=-1).min(1) - radius
+    return sdf
+
+
+def test_bones_kept_inside_the_body():
+    # shoulder-elbow-wrist with the wrist still and the bent arm turning about the shoulder-wrist
+    # line; the elbow is unseen after frame 10, so only the body tells where it went
+    F = 30
+    phi = np.linspace(0.0, 1.2, F)
+    sh = np.zeros((F, 3))
+    wr = np.tile([0.45, 0.0, 0.0], (F, 1))
+    cx = (0.3 ** 2 - 0.25 ** 2 + 0.45 ** 2) / (2 * 0.45)
+    rad = np.sqrt(0.3 ** 2 - cx ** 2)
+    el = np.stack([np.full(F, cx), rad * np.cos(phi), rad * np.sin(phi)], -1)
+    truth = np.stack([sh, el, wr], 1)
+    parents = np.array([-1, 0, 1])
+    w = np.ones((F, 3))
+    w[10:, 1] = 0
+    targets = truth.copy()
+    targets[10:, 1] = np.nan
+    inside = [_capsule_sdf(truth[f, :2], truth[f, 1:], 0.03) for f in range(F)]
+    free = motion.fit_motion(parents, targets, w, smoothing=0)
+    held = motion.fit_motion(parents, targets, w, inside=inside, smoothing=0)
+    e_free = np.linalg.norm(free.positions[10:, 1] - truth[10:, 1], axis=-1)
+    e_held = np.linalg.norm(held.positions[10:, 1] - truth[10:, 1], axis=-1)
+    assert e_free.max() > 0.08           # the prior alone keeps the old elbow
+    assert e_held.max() < 0.04          # within the 3 cm body radius of the true elbow
+    assert np.nanmax(held.outside) < 0.005
+    assert np.all(np.isnan(free.outside))
+    nr, seg = _segment_lengths(parents, held.positions)
+    assert np.allclose(seg, held.lengths[nr][None], atol=1e-9)
+    # a boolean containment test works too (coarser)
+    contains = [lambda p, f=f: inside[f](p) < 0 for f in range(F)]
+    held_b = motion.fit_motion(parents, targets, w, inside=contains, smoothing=0)
+    e_b = np.linalg.norm(held_b.positions[10:, 1] - truth[10:, 1], axis=-1)
+    assert e_b.max() < 0.05
+
+
+def test_bad_input_is_reported():
+    with pytest.raises(InputError):
+        motion.fit_motion([-1, -1], np.zeros((3, 2, 3)))
+    with pytest.raises(InputError):
+        motion.fit_motion([-1, 0], np.zeros((3, 3, 3)))
+    with pytest.raises(InputError):
+        motion.fit_motion([-1, 0], np.zeros((3, 2, 3)), np.zeros((3, 2)))
+    with pytest.raises(InputError):
+        motion.topological_order([1, 0, -1])
+
+
+def test_forward_kinematics_single_pose_and_fill():
+    parents = [-1, 0, 1, 0]
+    d = np.array([[0, 0, 1], [0, 0, 2], [1, 0, 0], [0, -3, 0]], float)
+    p = motion.forward_kinematics(parents, [1, 1, 1], d, [0, 0.5, 0.2, 0.1])
+    assert np.allclose(p, [[1, 1, 1], [1, 1, 1.5], [1.2, 1, 1.5], [1, 0.9, 1]])
+    a = np.array([1.0, 0, 0])
+    b = np.array([0, 1.0, 0])
+    dirs = np.zeros((5, 1, 3))
+    dirs[0, 0] = a
+    dirs[4, 0] = b
+    known = np.array([[True], [False], [False], [False], [True]])
+    out = motion.fill_directions(dirs, known)
+    angles = np.arctan2(out[:, 0, 1], out[:, 0, 0])
+    assert np.allclose(angles, np.linspace(0, np.pi / 2, 5))
