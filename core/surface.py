@@ -59,3 +59,181 @@ def largest_component(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     if len(parts) <= 1:
         return mesh
     return max(parts, key=lambda m: len(m.faces))
+
+
+def _basic_cleanup(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Merge duplicate vertices, drop degenerate and duplicate faces and unused vertices."""
+    mesh = trimesh.Trimesh(vertices=np.asarray(mesh.vertices, dtype=float),
+                           faces=np.asarray(mesh.faces), process=True)
+    if len(mesh.faces):
+        mesh.update_faces(mesh.nondegenerate_faces())
+        mesh.update_faces(mesh.unique_faces())
+        mesh.remove_unreferenced_vertices()
+    return mesh
+
+
+def _is_closed(mesh: trimesh.Trimesh) -> bool:
+    return bool(len(mesh.faces) >= 4 and mesh.is_watertight and mesh.is_winding_consistent)
+
+
+def _orient_outward(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    trimesh.repair.fix_normals(mesh)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def fill_small_holes(mesh: trimesh.Trimesh, max_edges: int = 64) -> trimesh.Trimesh:
+    """Close every hole with at most ``max_edges`` boundary edges by a fan around its centroid.
+
+    Each boundary edge (u, v), oriented as in its face, gets the face (v, u, centre), so the
+    patch's winding agrees with the surface around it."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    idx = trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)
+    if len(idx) == 0:
+        return mesh
+    edges = np.asarray(mesh.edges)[idx]
+    n = len(mesh.vertices)
+    g = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    loop = comp[edges[:, 0]]
+    loops, inverse, size = np.unique(loop, return_inverse=True, return_counts=True)
+    small = size[inverse] <= max_edges
+    if not small.any():
+        return mesh
+    verts = np.asarray(mesh.vertices, dtype=float)
+    sel_loops = np.flatnonzero(size <= max_edges)
+    centre_index = np.full(len(loops), -1)
+    centre_index[sel_loops] = n + np.arange(len(sel_loops))
+    centres = np.zeros((len(sel_loops), 3))
+    cnt = np.zeros(len(sel_loops))
+    pos = np.searchsorted(sel_loops, inverse[small])
+    np.add.at(centres, pos, verts[edges[small, 0]])
+    np.add.at(cnt, pos, 1)
+    centres /= cnt[:, None]
+    e = edges[small]
+    new_faces = np.stack([e[:, 1], e[:, 0], centre_index[inverse[small]]], 1)
+    return trimesh.Trimesh(vertices=np.vstack([verts, centres]),
+                           faces=np.vstack([np.asarray(mesh.faces), new_faces]), process=True)
+
+
+def voxel_remesh(mesh: trimesh.Trimesh, pitch: float | None = None, closing: int = 1,
+                 source: str = "mesh") -> trimesh.Trimesh:
+    """Closed surface of a possibly open or broken mesh: voxelise its surface, close small gaps
+    (``closing`` binary closings), fill the interior, marching cubes, largest component.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    pitch : float, optional
+        Voxel size (default 1/120 of the largest extent).
+    closing : int
+        Iterations of binary closing before the fill (bridges holes up to about 2*closing voxels).
+    """
+    from scipy import ndimage
+
+    extent = float(np.max(mesh.extents)) if len(mesh.vertices) else 0.0
+    if extent <= 0:
+        raise InputError(f"{source}: the mesh is degenerate (no extent)")
+    pitch = pitch or extent / 120.0
+    # Surface samples denser than the voxels mark the shell.
+    count = int(min(2_000_000, max(10_000, 8 * mesh.area / pitch ** 2)))
+    points, _ = trimesh.sample.sample_surface(mesh, count, seed=0)
+    points = np.vstack([points, mesh.vertices])
+    pad = closing + 2
+    lo = points.min(0) - pad * pitch
+    idx = np.floor((points - lo) / pitch).astype(int)
+    shape = idx.max(0) + pad + 1
+    shell = np.zeros(shape, dtype=bool)
+    shell[tuple(idx.T)] = True
+    if closing:
+        shell = ndimage.binary_closing(shell, structure=np.ones((3, 3, 3)), iterations=closing)
+    solid = ndimage.binary_fill_holes(shell)
+    if solid.sum() <= shell.sum():
+        # Nothing enclosed: the mesh is a sheet or its holes are too large.
+        raise InputError(f"{source}: the mesh does not enclose a volume (holes too large to close)")
+    # A slightly smoothed indicator gives a manifold marching-cubes surface.
+    field = ndimage.gaussian_filter(solid.astype(np.float32), sigma=0.7)
+    out = mesh_from_field(field, lo + 0.5 * pitch, pitch, level=0.5, inside_is_low=False,
+                          source=source)
+    if not _is_closed(out):
+        raise InputError(f"{source}: the mesh could not be repaired into a closed surface")
+    return out
+
+
+def decimate(mesh: trimesh.Trimesh, vertex_budget: int) -> trimesh.Trimesh:
+    """Quadric decimation (trimesh / fast-simplification) to at most ``vertex_budget`` vertices."""
+    if vertex_budget is None or len(mesh.vertices) <= vertex_budget:
+        return mesh
+    out = mesh
+    for _ in range(4):
+        # A closed surface has about twice as many faces as vertices.
+        target = int(2 * vertex_budget * (0.97 if out is mesh else 0.9))
+        out = out.simplify_quadric_decimation(face_count=max(target, 8))
+        out = _basic_cleanup(out)
+        if len(out.vertices) <= vertex_budget:
+            break
+    return out
+
+
+def clean_mesh(mesh: trimesh.Trimesh, repair: bool = True, vertex_budget: int | None = 20000,
+               source: str = "mesh", max_hole: int = 64) -> trimesh.Trimesh:
+    """A frame's mesh as one closed, outward-oriented surface within the vertex budget.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    repair : bool
+        Repair open, multi-component or degenerate meshes (largest component; holes of up to
+        ``max_hole`` boundary edges closed; a voxel remesh when that fails). When False such
+        meshes are rejected.
+    vertex_budget : int or None
+        Decimate (quadric) to at most this many vertices.
+    source : str
+        File named in error messages.
+
+    Raises
+    ------
+    InputError
+        Empty meshes, and meshes that cannot be (or, with ``repair=False``, are not) closed.
+    """
+    if mesh is None or len(getattr(mesh, "faces", [])) == 0 or len(mesh.vertices) == 0:
+        raise InputError(f"{source}: the mesh is empty (no faces)")
+    if not np.all(np.isfinite(np.asarray(mesh.vertices))):
+        raise InputError(f"{source}: the mesh has non-finite vertex coordinates")
+    out = _basic_cleanup(mesh)
+    if len(out.faces) == 0:
+        raise InputError(f"{source}: the mesh has only degenerate faces")
+    parts = out.split(only_watertight=False)
+    if len(parts) > 1:
+        if not repair:
+            raise InputError(f"{source}: the mesh has {len(parts)} separate parts")
+        out = max(parts, key=lambda m: m.area)
+    if not _is_closed(out):
+        if not repair:
+            raise InputError(f"{source}: the mesh is not closed (open or non-manifold edges)")
+        fixed = out.copy()
+        trimesh.repair.fix_winding(fixed)
+        fixed = _basic_cleanup(fill_small_holes(fixed, max_hole))
+        if not _is_closed(fixed):
+            extent = float(np.max(out.extents))
+            budget = vertex_budget or 20000
+            pitch = max(extent / 200.0, float(np.sqrt(out.area / budget)))
+            fixed = voxel_remesh(out, pitch=pitch, closing=2, source=source)
+        out = fixed
+    out = _orient_outward(out)
+    if vertex_budget is not None and len(out.vertices) > vertex_budget:
+        dec = decimate(out, vertex_budget)
+        if not _is_closed(dec) or len(dec.split(only_watertight=False)) > 1:
+            dec = largest_component(dec)
+            if not _is_closed(dec):
+                extent = float(np.max(out.extents))
+                # Voxel size giving roughly the budget (surface vertices ~ area / pitch^2).
+                pitch = max(np.sqrt(out.area / (0.8 * vertex_budget)), extent / 400)
+                dec = decimate(voxel_remesh(out, pitch=pitch, source=source), vertex_budget)
+        out = _orient_outward(dec)
+    if abs(out.volume) <= 0:
+        raise InputError(f"{source}: the mesh encloses no volume")
+    return out

@@ -1,0 +1,471 @@
+"""Pseudo-endoskeleton Reeb graph, pERG (paper section 2.1, Fig. 1).
+
+The nodes of a Reeb graph of the integral geodesic function sit on the surface and its edges
+cut corners, so the paper revises it with the multiresolution Reeb graph: where a node or an edge
+of a coarse graph leaves the volume, that part is replaced by its finer-resolution nodes,
+recursively, until everything lies inside. Here:
+
+* a node's position is a point inside the body on its region's axis: the mean of the centroids of
+  the region's boundary loops (iso-lines of mu); a tip region (one loop) takes the first inside
+  point among its surface centroid, the midpoint of surface and loop centroids, the loop centroid;
+* the graph is a *cut* through the hierarchy of regions (every finest region belongs to exactly one
+  node of the cut); two cut nodes are adjacent when their regions share boundary loops;
+* starting from the base resolution, a cut node is replaced by its children when it or one of its
+  edges leaves the volume (the paper's rule), and also, beyond the paper, when the replacement only
+  subdivides a limb (the children form a chain attached like the parent), so limbs end up at the
+  finest resolution (short, evenly spaced nodes for the skeleton fit) while the torso's branch
+  points stay coarse and stable;
+* nodes still outside at the finest resolution are pushed inside along the distance gradient.
+
+Inside tests use :class:`Occupancy`, a voxel grid of the closed mesh (ray parity along z), with a
+signed distance from scipy.ndimage's Euclidean distance transforms.
+"""
+
+from __future__ import annotations
+
+import networkx as nx
+import numpy as np
+import trimesh
+from scipy import ndimage
+
+from .reeb import MultiResolutionReeb
+
+__all__ = ["Occupancy", "occupancy_from_mesh", "build_perg", "segment_inside"]
+
+
+class Occupancy:
+    """Boolean voxel grid of a body: voxel (i, j, k) has its centre at origin + pitch * (i, j, k).
+
+    Parameters
+    ----------
+    origin : 3-vector
+        Centre of voxel (0, 0, 0).
+    pitch : float
+        Voxel size.
+    grid : (nx, ny, nz) bool array
+        True inside the body.
+
+    Notes
+    -----
+    The grid is stored bit-packed (``grid`` unpacks it); the distance field behind
+    :meth:`signed_distance` is computed on first use and not pickled.
+    """
+
+    def __init__(self, origin, pitch: float, grid: np.ndarray):
+        grid = np.asarray(grid, dtype=bool)
+        self.origin = np.asarray(origin, dtype=float)
+        self.pitch = float(pitch)
+        self.shape = tuple(int(s) for s in grid.shape)
+        self._bits = np.packbits(grid.ravel())
+        self._grid = None
+        self._sdf = None
+
+    def __getstate__(self):
+        return {"origin": self.origin, "pitch": self.pitch, "shape": self.shape,
+                "_bits": self._bits}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._grid = None
+        self._sdf = None
+
+    @property
+    def grid(self) -> np.ndarray:
+        """The (nx, ny, nz) bool occupancy."""
+        if self._grid is None:
+            n = int(np.prod(self.shape))
+            self._grid = np.unpackbits(self._bits, count=n).astype(bool).reshape(self.shape)
+        return self._grid
+
+    def release(self):
+        """Drop the unpacked grid and distance field (they are rebuilt on demand)."""
+        self._grid = None
+        self._sdf = None
+
+    def _index(self, points):
+        return (np.asarray(points, dtype=float).reshape(-1, 3) - self.origin) / self.pitch
+
+    def contains(self, points) -> np.ndarray:
+        """True for points whose nearest voxel centre is inside (False outside the grid)."""
+        idx = np.round(self._index(points)).astype(np.int64)
+        shape = np.array(self.shape)
+        ok = np.all((idx >= 0) & (idx < shape), axis=1)
+        out = np.zeros(len(idx), dtype=bool)
+        i = idx[ok]
+        out[ok] = self.grid[i[:, 0], i[:, 1], i[:, 2]]
+        return out
+
+    def distance_field(self) -> np.ndarray:
+        """Signed distance at the voxel centres (negative inside), from two distance transforms."""
+        if self._sdf is None:
+            g = np.pad(self.grid, 1)
+            inside = ndimage.distance_transform_edt(g)
+            outside = ndimage.distance_transform_edt(~g)
+            sdf = np.where(g, 0.5 - inside, outside - 0.5) * self.pitch
+            self._sdf = sdf[1:-1, 1:-1, 1:-1].astype(np.float32)
+        return self._sdf
+
+    def signed_distance(self, points) -> np.ndarray:
+        """Approximate signed distance (negative inside), trilinear in the voxel distance field;
+        points off the grid get their distance to the grid's box added."""
+        idx = self._index(points)
+        sdf = self.distance_field()
+        shape = np.array(self.shape) - 1
+        clipped = np.clip(idx, 0, shape)
+        d = ndimage.map_coordinates(sdf, clipped.T, order=1, mode="nearest")
+        off = np.linalg.norm(idx - clipped, axis=1) * self.pitch
+        return d + off
+
+    def gradient(self, points) -> np.ndarray:
+        """Unit gradient of the signed distance (outward), by central differences."""
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        h = self.pitch
+        g = np.stack([self.signed_distance(p + h * e) - self.signed_distance(p - h * e)
+                      for e in np.eye(3)], 1)
+        n = np.linalg.norm(g, axis=1, keepdims=True)
+        return g / np.maximum(n, 1e-12)
+
+
+def occupancy_from_mesh(mesh: trimesh.Trimesh, pitch: float, margin: int = 2) -> Occupancy:
+    """Voxelise a closed mesh: a voxel is inside when its centre is (parity of z-ray crossings).
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Closed (watertight) surface.
+    pitch : float
+        Voxel size.
+    margin : int
+        Empty voxels around the bounding box.
+    """
+    v = np.asarray(mesh.vertices, dtype=float)
+    f = np.asarray(mesh.faces)
+    lo = v.min(0) - margin * pitch
+    shape = np.ceil((v.max(0) + margin * pitch - lo) / pitch).astype(int) + 1
+    tri = v[f]  # (F, 3, 3)
+    # Column (i, j) through voxel centres x = lo + i*pitch, y = lo + j*pitch, parallel to z.
+    txy = (tri[:, :, :2] - lo[:2]) / pitch
+    i0 = np.ceil(txy[:, :, 0].min(1)).astype(int)
+    i1 = np.floor(txy[:, :, 0].max(1)).astype(int)
+    j0 = np.ceil(txy[:, :, 1].min(1)).astype(int)
+    j1 = np.floor(txy[:, :, 1].max(1)).astype(int)
+    ni = np.maximum(i1 - i0 + 1, 0)
+    nj = np.maximum(j1 - j0 + 1, 0)
+    cnt = ni * nj
+    owner = np.repeat(np.arange(len(f)), cnt)
+    first = np.cumsum(cnt) - cnt
+    local = np.arange(int(cnt.sum())) - np.repeat(first, cnt)
+    ci = i0[owner] + local // np.maximum(nj[owner], 1)
+    cj = j0[owner] + local % np.maximum(nj[owner], 1)
+    a, b, c = txy[owner, 0], txy[owner, 1], txy[owner, 2]
+    px, py = ci.astype(float), cj.astype(float)
+    # Barycentric coordinates of the column in the projected triangle; half-open edge rule so a
+    # column through a shared edge is counted once.
+    d = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l1 = ((b[:, 1] - c[:, 1]) * (px - c[:, 0]) + (c[:, 0] - b[:, 0]) * (py - c[:, 1])) / d
+        l2 = ((c[:, 1] - a[:, 1]) * (px - c[:, 0]) + (a[:, 0] - c[:, 0]) * (py - c[:, 1])) / d
+    l3 = 1 - l1 - l2
+    hit = (d != 0) & (l1 >= 0) & (l2 >= 0) & (l3 > 0) | (d != 0) & (l1 > 0) & (l2 > 0) & (l3 >= 0)
+    hit &= np.isfinite(l1) & np.isfinite(l2)
+    z = (l1 * tri[owner, 0, 2] + l2 * tri[owner, 1, 2] + l3 * tri[owner, 2, 2])[hit]
+    col = (ci * shape[1] + cj)[hit]
+    order = np.lexsort((z, col))
+    col, z = col[order], z[order]
+    grid = np.zeros(shape, dtype=bool)
+    if len(col):
+        # Pair up the crossings of each column (entry, exit, entry, ...).
+        starts = np.r_[0, np.flatnonzero(np.diff(col)) + 1]
+        rank = np.arange(len(col)) - np.repeat(starts, np.diff(np.r_[starts, len(col)]))
+        ends_col = np.r_[starts[1:], len(col)]
+        even = np.repeat((ends_col - starts) % 2 == 0, ends_col - starts)
+        zin = z[(rank % 2 == 0) & even]
+        zout = z[(rank % 2 == 1) & even]
+        cc = col[(rank % 2 == 0) & even]
+        k0 = np.ceil((zin - lo[2]) / pitch).astype(int)
+        k1 = np.floor((zout - lo[2]) / pitch).astype(int)
+        okp = k1 >= k0
+        k0, k1, cc = k0[okp], k1[okp], cc[okp]
+        acc = np.zeros((shape[0] * shape[1], shape[2] + 1), dtype=np.int32)
+        np.add.at(acc, (cc, np.clip(k0, 0, shape[2])), 1)
+        np.add.at(acc, (cc, np.clip(k1 + 1, 0, shape[2])), -1)
+        grid = (np.cumsum(acc, axis=1)[:, :shape[2]] > 0).reshape(shape)
+    return Occupancy(lo, pitch, grid)
+
+
+def segment_inside(occ: Occupancy, a, b, step: float | None = None, tol: float = 0.0) -> bool:
+    """True when sampled points of the segment a-b all have signed distance below ``tol``."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    step = step or occ.pitch * 0.5
+    n = max(2, int(np.ceil(np.linalg.norm(b - a) / step)) + 1)
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    return bool(np.all(occ.signed_distance(a + t * (b - a)) < tol))
+
+
+class _Hierarchy:
+    """Positions, parents and children of the regions of every level of an MRG."""
+
+    def __init__(self, mrg: MultiResolutionReeb, occ: Occupancy, margin: float):
+        self.mrg = mrg
+        self.occ = occ
+        self.margin = margin
+        self.children = {}
+        for lvl in mrg.levels:
+            self._positions(lvl)
+            if lvl.r > 0:
+                for i, p in enumerate(lvl.parent):
+                    self.children.setdefault((lvl.r - 1, int(p)), []).append((lvl.r, i))
+        # Finest region -> its ancestor at every level.
+        R = mrg.R
+        self.anc = [None] * (R + 1)
+        self.anc[R] = np.arange(mrg.levels[R].n_regions)
+        for r in range(R, 0, -1):
+            self.anc[r - 1] = mrg.levels[r].parent[self.anc[r]]
+        fine = mrg.levels[R]
+        self.fine_edges = [(a, b, m) for (a, b), m in fine.edges.items()]
+
+    def _positions(self, lvl):
+        loops = self.mrg.region_loops(lvl)
+        pos = lvl.centroid.copy()
+        for i, li in enumerate(loops):
+            if len(li) >= 2:
+                pos[i] = lvl.loop_centroid[li].mean(0)
+            elif len(li) == 1:
+                lc = lvl.loop_centroid[li[0]]
+                cands = np.stack([lvl.centroid[i], 0.5 * (lvl.centroid[i] + lc), lc])
+                sd = self.occ.signed_distance(cands)
+                inside = np.flatnonzero(sd < -self.margin)
+                pos[i] = cands[inside[0]] if len(inside) else cands[np.argmin(sd)]
+        lvl.pos = pos
+        lvl.radius = self.mrg.region_radius(lvl, pos)
+        lvl.n_loops_of = np.array([len(li) for li in loops])
+
+    def pos(self, key):
+        return self.mrg.levels[key[0]].pos[key[1]]
+
+
+def _quotient(h: _Hierarchy, cut: dict) -> nx.Graph:
+    """Graph of the cut: finest regions grouped by their cut node, edges counting shared loops.
+
+    ``cut`` maps each finest region index to its cut node key (r, i)."""
+    g = nx.Graph()
+    g.add_nodes_from(sorted(set(cut.values())))
+    for a, b, m in h.fine_edges:
+        ka, kb = cut[a], cut[b]
+        if ka == kb:
+            continue
+        if g.has_edge(ka, kb):
+            g[ka][kb]["loops"] += m
+        else:
+            g.add_edge(ka, kb, loops=m)
+    return g
+
+
+def _descendants_fine(h: _Hierarchy, key):
+    r, i = key
+    return np.flatnonzero(h.anc[r] == i)
+
+
+def _node_outside(h: _Hierarchy, key) -> bool:
+    return bool(h.occ.signed_distance(h.pos(key)[None])[0] >= -h.margin)
+
+
+def _edge_outside(h: _Hierarchy, a, b) -> bool:
+    return not segment_inside(h.occ, h.pos(a), h.pos(b), tol=-0.25 * h.margin)
+
+
+def _is_subdivision(g: nx.Graph, node, children, h: _Hierarchy, cut: dict) -> bool:
+    """Would replacing ``node`` by ``children`` only subdivide a path (no new ends/branches)?"""
+    nbrs = list(g.neighbors(node))
+    if len(nbrs) > 2 or any(g[node][m]["loops"] != 1 for m in nbrs):
+        return False
+    if len(children) == 1:
+        return True
+    trial = dict(cut)
+    for c in children:
+        for f in _descendants_fine(h, c):
+            trial[int(f)] = c
+    sub = nx.Graph()
+    sub.add_nodes_from(children)
+    attach = {m: [] for m in nbrs}
+    cs = set(children)
+    for a, b, mult in h.fine_edges:
+        ka, kb = trial[a], trial[b]
+        if ka == kb:
+            continue
+        if ka in cs and kb in cs:
+            if sub.has_edge(ka, kb):
+                return False
+            sub.add_edge(ka, kb)
+        elif ka in cs or kb in cs:
+            c, m = (ka, kb) if ka in cs else (kb, ka)
+            if m in attach:
+                attach[m].append(c)
+            else:
+                return False
+    if not nx.is_connected(sub) or any(d > 2 for _, d in sub.degree()) or not nx.is_tree(sub):
+        return False
+    ends = [c for c, d in sub.degree() if d <= 1]
+    if any(len(v) != 1 for v in attach.values()):
+        return False
+    points = [v[0] for v in attach.values()]
+    if any(p not in ends for p in points):
+        return False
+    return len(set(points)) == len(points)
+
+
+def _inside_path(occ: Occupancy, a, b, margin: float):
+    """Shortest path between two inside points through voxels deeper than ``margin``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    sdf = occ.distance_field()
+    inside = sdf < -margin
+    ia = np.round((np.asarray(a) - occ.origin) / occ.pitch).astype(int)
+    ib = np.round((np.asarray(b) - occ.origin) / occ.pitch).astype(int)
+    shape = np.array(occ.shape)
+    ia, ib = np.clip(ia, 0, shape - 1), np.clip(ib, 0, shape - 1)
+    inside[tuple(ia)] = inside[tuple(ib)] = True
+    ids = -np.ones(occ.shape, dtype=np.int64)
+    cells = np.argwhere(inside)
+    ids[tuple(cells.T)] = np.arange(len(cells))
+    rows, cols, w = [], [], []
+    for off in np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                         if (i, j, k) > (0, 0, 0)]):
+        nb = cells + off
+        ok = np.all((nb >= 0) & (nb < shape), axis=1)
+        nid = np.full(len(cells), -1)
+        nid[ok] = ids[tuple(nb[ok].T)]
+        ok = nid >= 0
+        rows.append(np.flatnonzero(ok))
+        cols.append(nid[ok])
+        # Prefer deep voxels: weight by step length over depth.
+        depth = -sdf[tuple(cells[ok].T)] - sdf[tuple(cells[nid[ok]].T)]
+        w.append(np.linalg.norm(off) / np.maximum(depth, 1e-3 * occ.pitch) * occ.pitch)
+    m = len(cells)
+    graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(m, m)).tocsr()
+    sa, sb = ids[tuple(ia)], ids[tuple(ib)]
+    _, pred = dijkstra(graph, directed=False, indices=sa, return_predecessors=True)
+    if pred[sb] < 0 and sa != sb:
+        return None
+    path = [sb]
+    while path[-1] != sa:
+        path.append(pred[path[-1]])
+    pts = occ.origin + cells[path[::-1]] * occ.pitch
+    pts[0], pts[-1] = a, b
+    # Keep only the waypoints needed for straight inside segments.
+    keep = [0]
+    while keep[-1] < len(pts) - 1:
+        j = len(pts) - 1
+        while j > keep[-1] + 1 and not segment_inside(occ, pts[keep[-1]], pts[j], tol=-0.25 * margin):
+            j -= 1
+        keep.append(j)
+    return pts[keep]
+
+
+def _route_inside(perg: nx.Graph, occ: Occupancy, margin: float, n_fine: int, R: int):
+    """Replace edges that still leave the volume by paths of waypoint nodes through the inside.
+
+    Waypoints are keyed (R, n_fine + k), have ``via=True``, no area and the interpolated mu."""
+    extra = 0
+    for a, b, d in sorted(perg.edges(data=True)):
+        pa, pb = perg.nodes[a]["pos"], perg.nodes[b]["pos"]
+        if segment_inside(occ, pa, pb, tol=-0.25 * margin):
+            continue
+        pts = _inside_path(occ, pa, pb, margin)
+        if pts is None or len(pts) <= 2:
+            continue
+        perg.remove_edge(a, b)
+        prev = a
+        mua, mub = np.mean(perg.nodes[a]["mu"]), np.mean(perg.nodes[b]["mu"])
+        for k, p in enumerate(pts[1:-1], 1):
+            key = (R, n_fine + extra)
+            extra += 1
+            t = k / (len(pts) - 1)
+            m = float((1 - t) * mua + t * mub)
+            perg.add_node(key, pos=np.asarray(p, dtype=float), area=0.0, mu=(m, m), level=R,
+                          radius=float(-occ.signed_distance(p[None])[0]), parent=None, via=True)
+            perg.add_edge(prev, key, loops=1)
+            prev = key
+        perg.add_edge(prev, b, loops=int(d["loops"]))
+
+
+def build_perg(mrg: MultiResolutionReeb, occ: Occupancy, base_level: int = 3,
+               refine_limbs: bool = True, margin: float | None = None):
+    """The pERG: a cut through the multiresolution Reeb graph whose nodes and edges stay inside.
+
+    Parameters
+    ----------
+    mrg : MultiResolutionReeb
+    occ : Occupancy
+        Inside tests.
+    base_level : int
+        Resolution the cut starts from.
+    refine_limbs : bool
+        Also refine nodes whose children only subdivide a chain (limbs at the finest resolution).
+    margin : float, optional
+        Required depth inside the body for node positions (default a quarter voxel).
+
+    Returns
+    -------
+    perg : nx.Graph
+        Nodes keyed (r, i) with ``pos``, ``area``, ``mu``, ``level``, ``radius``, ``parent``;
+        edges with ``loops`` (number of boundary loops shared; > 1 is a cycle).
+    labels : (N,) array of object keys? no: (N,) int index into ``nodes`` of each vertex.
+    nodes : list of keys, the order of ``labels``.
+    """
+    if margin is None:
+        margin = 0.25 * occ.pitch
+    h = _Hierarchy(mrg, occ, margin)
+    R = mrg.R
+    r0 = min(base_level, R)
+    cut = {int(f): (r0, int(h.anc[r0][f])) for f in range(mrg.levels[R].n_regions)}
+    g = _quotient(h, cut)
+    pending = sorted(g.nodes)
+    rounds = 0
+    while pending and rounds < 4 * (R + 1):
+        rounds += 1
+        replaced = False
+        for node in pending:
+            if node not in g or node[0] >= R:
+                continue
+            children = h.children.get(node, [])
+            if not children:
+                continue
+            must = _node_outside(h, node) or any(_edge_outside(h, node, m) for m in g.neighbors(node))
+            if must or (refine_limbs and _is_subdivision(g, node, children, h, cut)):
+                for c in children:
+                    for f in _descendants_fine(h, c):
+                        cut[int(f)] = c
+                replaced = True
+        g = _quotient(h, cut)
+        pending = sorted(n for n in g.nodes if n[0] < R) if replaced else []
+    # Nodes still outside at the finest level: push them inside along the distance gradient.
+    for node in g.nodes:
+        lvl = mrg.levels[node[0]]
+        p = lvl.pos[node[1]].copy()
+        for _ in range(8):
+            sd = occ.signed_distance(p[None])[0]
+            if sd < -margin:
+                break
+            p = p - occ.gradient(p[None])[0] * (sd + 2 * margin)
+        lvl.pos[node[1]] = p
+    perg = nx.Graph()
+    for node in sorted(g.nodes):
+        r, i = node
+        lvl = mrg.levels[r]
+        perg.add_node(node, pos=lvl.pos[i].copy(), area=float(lvl.area[i]),
+                      mu=(float(lvl.mu[i, 0]), float(lvl.mu[i, 1])), level=int(r),
+                      radius=float(lvl.radius[i]),
+                      parent=(r - 1, int(lvl.parent[i])) if r > 0 else None)
+    for a, b, d in sorted(g.edges(data=True)):
+        perg.add_edge(a, b, loops=int(d["loops"]))
+    _route_inside(perg, occ, margin, mrg.levels[R].n_regions, R)
+    nodes = sorted(perg.nodes)
+    index = {k: n for n, k in enumerate(nodes)}
+    fine_to_node = np.array([index[cut[f]] for f in range(mrg.levels[R].n_regions)])
+    vr = mrg.levels[R].vertex_region
+    labels = np.where(vr >= 0, fine_to_node[np.maximum(vr, 0)], -1)
+    return perg, labels, nodes

@@ -1,0 +1,189 @@
+"""Topologically coherent intervals (paper section 2.2, step 4).
+
+The topology of a frame's pERG is its end points (degree 1), its branch points with their degrees
+(degree >= 3) and its number of independent cycles (edges - nodes + components, an edge shared by
+k boundary loops counting k times). A frame is *coherent* when its graph has no loop and matches
+the expected class. The paper's human class is (i) five end points and (ii) two branch points of
+degrees (4, 3) or three of degree 3 (the two counted as one class). Beyond the paper, ``auto``
+mode takes the most frequent loop-free end count of the sequence as the class (a horse: 6), and
+``ends=N`` overrides the end count in either mode. Coherent intervals are the maximal runs of
+coherent frames of at least ``min_length`` frames; when there is none, a
+:class:`~core.errors.StructureError` (exit status 3) says how many frames had which topology.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import networkx as nx
+
+from .errors import StructureError
+
+__all__ = ["Topology", "Interval", "topology_of", "is_human", "classify", "coherent_intervals",
+           "segment", "expected_ends"]
+
+
+@dataclass
+class Topology:
+    """End points, branch points and cycles of a graph.
+
+    Attributes
+    ----------
+    ends : list
+        Node keys of degree 1.
+    branches : dict
+        Node key -> degree, for degree >= 3.
+    cycles : int
+        Number of independent cycles.
+    signature : str
+        ``"e5 b3.3.3 c0"``: end count, branch degrees (descending), cycles.
+    """
+
+    ends: list = field(default_factory=list)
+    branches: dict = field(default_factory=dict)
+    cycles: int = 0
+    signature: str = ""
+
+    @property
+    def branch_degrees(self) -> tuple:
+        """Branch degrees, descending."""
+        return tuple(sorted(self.branches.values(), reverse=True))
+
+
+def _loops(d) -> int:
+    return int(d.get("loops", 1))
+
+
+def topology_of(graph: nx.Graph) -> Topology:
+    """Ends, branch points (degree counting an edge's ``loops``) and cycles of a pERG."""
+    deg = {n: sum(_loops(d) for _, _, d in graph.edges(n, data=True)) for n in graph.nodes}
+    ends = sorted(n for n, k in deg.items() if k == 1)
+    branches = {n: k for n, k in sorted(deg.items()) if k >= 3}
+    m = sum(_loops(d) for _, _, d in graph.edges(data=True))
+    cycles = m - graph.number_of_nodes() + nx.number_connected_components(graph) \
+        if graph.number_of_nodes() else 0
+    br = ".".join(str(k) for k in sorted(branches.values(), reverse=True)) or "-"
+    return Topology(ends=ends, branches=branches, cycles=int(cycles),
+                    signature=f"e{len(ends)} b{br} c{int(cycles)}")
+
+
+def is_human(top: Topology, ends: int | None = None) -> bool:
+    """The paper's human class: no loop, 5 ends (or ``ends``), branches (4, 3) or (3, 3, 3).
+
+    With another end count the branch rule generalises to 'no branch point of degree > 4 and
+    sum(degree - 2) = ends - 2' (what a loop-free graph with that many ends has), which excludes
+    the single degree-5 star exactly as the paper's rule does for 5 ends."""
+    n = 5 if ends is None else int(ends)
+    if top.cycles != 0 or len(top.ends) != n:
+        return False
+    deg = top.branch_degrees
+    if n == 5:
+        return deg in ((4, 3), (3, 3, 3))
+    return all(d <= 4 for d in deg)
+
+
+def _top(item) -> Topology:
+    return item if isinstance(item, Topology) else item.topology
+
+
+def expected_ends(structures, mode: str = "human", ends: int | None = None) -> int:
+    """The end count of the expected class: ``ends`` if given, 5 for human, or in ``auto`` mode
+    the most frequent end count among loop-free frames (ties: the larger count)."""
+    if ends is not None:
+        return int(ends)
+    if mode == "human":
+        return 5
+    if mode != "auto":
+        raise ValueError(f"unknown topology mode {mode!r}")
+    counts = Counter(len(t.ends) for t in map(_top, structures) if t.cycles == 0)
+    if not counts:
+        return 0
+    return max(counts.items(), key=lambda kv: (kv[1], kv[0]))[0]
+
+
+def classify(structures, mode: str = "human", ends: int | None = None) -> list:
+    """Coherent flag of every frame.
+
+    Parameters
+    ----------
+    structures : sequence of FrameStructure or Topology
+    mode : {"human", "auto"}
+        Human: the paper's class. Auto: loop-free frames with the most frequent end count.
+    ends : int, optional
+        Expected end count (overrides the mode's).
+    """
+    tops = [_top(s) for s in structures]
+    if mode == "human":
+        return [is_human(t, ends) for t in tops]
+    n = expected_ends(tops, mode, ends)
+    return [t.cycles == 0 and len(t.ends) == n and n > 0 for t in tops]
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A run of frames ``start..end`` (inclusive frame numbers) and whether it is coherent."""
+
+    start: int
+    end: int
+    coherent: bool = True
+    length: int = 0  # number of frames in the run
+
+
+def segment(frames, coherent, min_length: int = 1) -> list:
+    """All maximal runs, coherent or not, in frame order; coherent runs shorter than
+    ``min_length`` frames count as incoherent (and merge with their incoherent neighbours)."""
+    frames = list(frames)
+    flags = [bool(c) for c in coherent]
+    if len(frames) != len(flags):
+        raise ValueError("frames and coherent flags differ in length")
+    runs = []
+    i = 0
+    while i < len(frames):
+        j = i
+        while j + 1 < len(frames) and flags[j + 1] == flags[i]:
+            j += 1
+        runs.append([i, j, flags[i]])
+        i = j + 1
+    for run in runs:
+        if run[2] and run[1] - run[0] + 1 < min_length:
+            run[2] = False
+    merged = []
+    for run in runs:
+        if merged and merged[-1][2] == run[2]:
+            merged[-1][1] = run[1]
+        else:
+            merged.append(run)
+    return [Interval(frames[a], frames[b], c, b - a + 1) for a, b, c in merged]
+
+
+def coherent_intervals(frames, coherent, min_length: int = 1, topologies=None) -> list:
+    """Maximal runs of at least ``min_length`` coherent frames.
+
+    Parameters
+    ----------
+    frames : sequence of int
+        Frame numbers in order.
+    coherent : sequence of bool
+    min_length : int
+    topologies : sequence of Topology or FrameStructure, optional
+        Named in the error (how many frames had which topology).
+
+    Raises
+    ------
+    StructureError
+        When there is no coherent interval.
+    """
+    out = [iv for iv in segment(frames, coherent, min_length) if iv.coherent]
+    if not out:
+        frames = list(frames)
+        if topologies is not None:
+            counts = Counter(_top(t).signature for t in topologies)
+            detail = ", ".join(f"{n} frame{'s' if n != 1 else ''} {sig}"
+                               for sig, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+        else:
+            detail = f"{sum(map(bool, coherent))} coherent frames in runs shorter than {min_length}"
+        raise StructureError(
+            f"no topologically coherent interval of at least {min_length} frames in "
+            f"{len(frames)} frames ({detail})")
+    return out
