@@ -1,0 +1,134 @@
+"""Operator: Extract Kinematic Structure (the whole pipeline, then the armature and binding).
+
+In the interface the operator is modal: a timer steps ``core.pipeline.iter_pipeline`` so the
+window redraws, the progress bar and status text follow each stage and frame, and Esc cancels.
+``execute()`` (background mode, scripts) drains the same generator. The scene is changed only
+once the pipeline has finished, so an error or a cancel leaves it as it was.
+"""
+
+import bpy
+
+from ..core.errors import ReebRigError
+
+
+def pipeline_options(context):
+    """PipelineOptions from the scene's ReebRig settings (the sidebar)."""
+    from ..core.pipeline import PipelineOptions
+    from ..core.errors import InputError
+    s = context.scene.reebrig
+    source = s.source
+    if s.collection is not None and s.kind == "meshes":
+        from .sequence import capture_from_scene
+        frames = (s.frame_start, s.frame_end) if s.use_frame_range else None
+        source = capture_from_scene(context, s.collection, frames=frames)
+    elif not source:
+        raise InputError("Source: choose a mesh-sequence folder, an .abc file or a "
+                         "multi-view folder (ReebRig tab > Capture)")
+    return PipelineOptions(
+        source=source, kind=s.kind,
+        frames=(s.frame_start, s.frame_end) if s.use_frame_range else None,
+        topology=s.topology, ends=s.ends or None, up=s.up, scale=s.scale,
+        fps=context.scene.render.fps / context.scene.render.fps_base,
+        jobs=s.jobs or None, cache=bpy.path.abspath(s.cache) if s.cache else None,
+        rest_frame=s.rest_frame if s.rest_frame >= 0 else None)
+
+
+def apply_output(context, output):
+    """Create the armature (and bound mesh) of a finished run; undo it all on failure."""
+    from .writers import scene_from_output
+    before = set(bpy.data.objects)
+    s = context.scene.reebrig
+    try:
+        objects = scene_from_output(output, fps=context.scene.render.fps /
+                                    context.scene.render.fps_base, context=context,
+                                    bind=s.bind_mesh)
+    except BaseException:
+        for obj in set(bpy.data.objects) - before:
+            bpy.data.objects.remove(obj)
+        raise
+    s.armature = objects["armature"]
+    return objects
+
+
+class REEBRIG_OT_extract(bpy.types.Operator):
+    """Find the kinematic structure of the capture and create an animated, bound armature"""
+
+    bl_idname = "reebrig.extract"
+    bl_label = "Extract Kinematic Structure"
+    bl_options = {"REGISTER", "UNDO"}
+
+    _timer = None
+    _generator = None
+
+    @classmethod
+    def poll(cls, context):
+        return getattr(context.scene, "reebrig", None) is not None
+
+    def execute(self, context):
+        from ..core.pipeline import run_pipeline
+        try:
+            output = run_pipeline(pipeline_options(context))
+            objects = apply_output(context, output)
+        except ReebRigError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"{objects['armature'].name}: {output.result.n_joints} joints on "
+                    f"{output.result.n_frames} frames")
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        if context.window is None or bpy.app.background:
+            return self.execute(context)
+        from ..core.pipeline import iter_pipeline
+        try:
+            self._generator = iter_pipeline(pipeline_options(context))
+        except ReebRigError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        wm = context.window_manager
+        wm.progress_begin(0, 1000)
+        self._timer = wm.event_timer_add(0.01, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._finish(context)
+            self.report({"WARNING"}, "Extract cancelled: the scene is unchanged")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        try:
+            progress = next(self._generator)
+        except StopIteration as stop:
+            self._finish(context)
+            try:
+                apply_output(context, stop.value)
+            except ReebRigError as exc:
+                self.report({"ERROR"}, str(exc))
+                return {"CANCELLED"}
+            return {"FINISHED"}
+        except ReebRigError as exc:
+            self._finish(context)
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        context.window_manager.progress_update(int(1000 * progress.fraction))
+        context.workspace.status_text_set(
+            f"ReebRig {100 * progress.fraction:.0f}% - {progress.stage}: {progress.message} "
+            "(Esc to cancel)")
+        return {"RUNNING_MODAL"}
+
+    def _finish(self, context):
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        if self._generator is not None:
+            self._generator.close()
+            self._generator = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+
+
+CLASSES = (REEBRIG_OT_extract,)

@@ -1,0 +1,233 @@
+"""Scene adapters shared by the operators and ``batch.py``: meshes, binding, FBX, .blend.
+
+Everything here turns core data into Blender data (or Blender data into files); no operator
+logic. ``batch.py --blend/--fbx`` and the sidebar's Extract/Bind/Export call these same
+functions.
+"""
+
+from __future__ import annotations
+
+import json
+
+import bpy
+import numpy as np
+
+from ..core import skinning
+from ..core.bvh_export import preset_names
+from ..core.errors import InputError
+from ..core.result import result_from_dict
+from .armature import ROOT_BONE, build_armature
+
+RESULT_TEXT_KEY = "reebrig_result_text"
+
+
+def mesh_from_arrays(name: str, vertices, faces):
+    """A Blender mesh from (V, 3) vertices and (T, 3) triangles, filled in bulk."""
+    vertices = np.asarray(vertices, dtype=np.float32)
+    faces = np.asarray(faces, dtype=np.int32)
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(len(vertices))
+    mesh.vertices.foreach_set("co", vertices.ravel())
+    mesh.loops.add(faces.size)
+    mesh.loops.foreach_set("vertex_index", faces.ravel())
+    mesh.polygons.add(len(faces))
+    mesh.polygons.foreach_set("loop_start", np.arange(0, faces.size, 3, dtype=np.int32))
+    mesh.update(calc_edges=True)
+    mesh.validate()
+    return mesh
+
+
+def mesh_arrays(obj, depsgraph=None):
+    """World-space (V, 3) vertices and (T, 3) triangles of an object's evaluated mesh."""
+    if depsgraph is not None:
+        obj_eval = obj.evaluated_get(depsgraph)
+        mesh = obj_eval.to_mesh()
+        owner = obj_eval
+    else:
+        mesh, owner = obj.data, None
+    try:
+        mesh.calc_loop_triangles()
+        verts = np.empty(3 * len(mesh.vertices), dtype=np.float64)
+        mesh.vertices.foreach_get("co", verts)
+        tris = np.empty(3 * len(mesh.loop_triangles), dtype=np.int64)
+        mesh.loop_triangles.foreach_get("vertices", tris)
+        world = np.array((owner or obj).matrix_world)
+        verts = verts.reshape(-1, 3) @ world[:3, :3].T + world[:3, 3]
+        return verts, tris.reshape(-1, 3)
+    finally:
+        if owner is not None:
+            owner.to_mesh_clear()
+
+
+def store_result(obj, result) -> None:
+    """Keep the result JSON with the armature (a Text datablock) for export and overlays."""
+    text = bpy.data.texts.new(f"{obj.name}.reebrig.json")
+    text.from_string(json.dumps(result.to_dict(), separators=(",", ":")))
+    obj[RESULT_TEXT_KEY] = text.name
+
+
+def stored_result(obj):
+    """The KinematicResult kept with an armature by :func:`store_result`."""
+    name = obj.get(RESULT_TEXT_KEY) if obj is not None else None
+    if not name or name not in bpy.data.texts:
+        raise InputError(f"{getattr(obj, 'name', 'selection')}: not a ReebRig armature "
+                         "(run Extract first)")
+    return result_from_dict(json.loads(bpy.data.texts[name].as_string()),
+                            source=f"{obj.name} (stored result)")
+
+
+def bone_segments(arm_obj):
+    """World heads, tails (B, 3) and names of the deforming bones (the root excluded)."""
+    world = np.array(arm_obj.matrix_world)
+    names, heads, tails = [], [], []
+    for bone in arm_obj.data.bones:
+        if bone.name == ROOT_BONE or not bone.use_deform:
+            continue
+        names.append(bone.name)
+        heads.append(world[:3, :3] @ np.array(bone.head_local) + world[:3, 3])
+        tails.append(world[:3, :3] @ np.array(bone.tail_local) + world[:3, 3])
+    return names, np.array(heads), np.array(tails)
+
+
+def assign_weights(mesh_obj, bone_names, weights) -> None:
+    """Vertex groups from a (V, B) weight matrix (grouped by quantised weight: few calls)."""
+    weights = np.asarray(weights, dtype=float)
+    quant = np.round(weights * 1000).astype(np.int32)
+    for b, name in enumerate(bone_names):
+        group = mesh_obj.vertex_groups.get(name) or mesh_obj.vertex_groups.new(name=name)
+        column = quant[:, b]
+        for level in np.unique(column[column > 0]):
+            group.add(np.flatnonzero(column == level).tolist(), float(level) / 1000.0,
+                      "REPLACE")
+
+
+def bind_mesh(context, mesh_obj, arm_obj, method: str = "REEBRIG", weights=None,
+              labels=None) -> str:
+    """Parent ``mesh_obj`` to ``arm_obj`` with an Armature modifier and vertex groups.
+
+    ``method`` is ``"REEBRIG"`` (core/skinning.py, or the given ``weights``, (V, B) over the
+    deforming bones) or ``"AUTO"`` (Blender's bone heat; falls back to ours where it fails).
+    Returns the method actually used.
+    """
+    names, heads, tails = bone_segments(arm_obj)
+    used = method
+    if method == "AUTO":
+        for other in context.view_layer.objects.selected:
+            other.select_set(False)
+        mesh_obj.select_set(True)
+        arm_obj.select_set(True)
+        context.view_layer.objects.active = arm_obj
+        try:
+            bpy.ops.object.parent_set(type="ARMATURE_AUTO")
+        except RuntimeError:
+            pass
+        weighted = _weighted_vertices(mesh_obj, names)
+        if weighted.size and weighted.all():
+            return "AUTO"
+        used = "REEBRIG (bone heat failed)"
+        for mod in [m for m in mesh_obj.modifiers if m.type == "ARMATURE"]:
+            mesh_obj.modifiers.remove(mod)
+        for group in list(mesh_obj.vertex_groups):
+            if group.name in names:
+                mesh_obj.vertex_groups.remove(group)
+    if weights is None:
+        world = np.array(mesh_obj.matrix_world)
+        verts = np.empty(3 * len(mesh_obj.data.vertices))
+        mesh_obj.data.vertices.foreach_get("co", verts)
+        verts = verts.reshape(-1, 3) @ world[:3, :3].T + world[:3, 3]
+        faces = np.array([p.vertices[:3] for p in mesh_obj.data.polygons if len(p.vertices) >= 3],
+                         dtype=np.int64).reshape(-1, 3)
+        weights = skinning.skin_weights(verts, faces, heads, tails, labels=labels)
+    weights = np.asarray(weights)
+    if weights.shape != (len(mesh_obj.data.vertices), len(names)):
+        raise InputError(f"{mesh_obj.name}: weights have shape {weights.shape}, expected "
+                         f"({len(mesh_obj.data.vertices)}, {len(names)})")
+    assign_weights(mesh_obj, names, weights)
+    world = mesh_obj.matrix_world.copy()
+    mesh_obj.parent = arm_obj
+    mesh_obj.matrix_parent_inverse = arm_obj.matrix_world.inverted()
+    mesh_obj.matrix_world = world
+    mod = mesh_obj.modifiers.new("Armature", "ARMATURE")
+    mod.object = arm_obj
+    mod.use_vertex_groups = True
+    return used
+
+
+def _weighted_vertices(mesh_obj, names) -> np.ndarray:
+    index = {g.index for g in mesh_obj.vertex_groups if g.name in names}
+    return np.array([any(g.group in index and g.weight > 0 for g in v.groups)
+                     for v in mesh_obj.data.vertices], dtype=bool)
+
+
+def set_scene_fps(scene, fps: float) -> None:
+    """Scene frame rate as ``fps`` (integer rate plus base for fractional rates)."""
+    rate = max(1, int(round(fps)))
+    scene.render.fps = rate
+    scene.render.fps_base = rate / float(fps)
+
+
+def scene_from_output(output, fps: float = 30.0, context=None, name: str = "ReebRig",
+                      bind: bool = True) -> dict:
+    """Armature (and the bound rest mesh) of a PipelineOutput in the current scene."""
+    context = context or bpy.context
+    result = output.result
+    scene = context.scene
+    set_scene_fps(scene, fps)
+    scene.frame_start, scene.frame_end = int(min(result.frames)), int(max(result.frames))
+    arm = build_armature(context, result, name=name)
+    store_result(arm, result)
+    objects = {"armature": arm}
+    mesh = getattr(output, "rest_mesh", None)
+    if bind and mesh is not None:
+        mesh_obj = bpy.data.objects.new(f"{name}Mesh",
+                                        mesh_from_arrays(f"{name}Mesh", mesh.vertices, mesh.faces))
+        (context.collection or scene.collection).objects.link(mesh_obj)
+        weights = getattr(output, "skin_weights", None)
+        names = bone_segments(arm)[0]
+        if weights is not None and np.shape(weights) != (len(mesh.vertices), len(names)):
+            weights = None
+        bind_mesh(context, mesh_obj, arm, weights=weights)
+        objects["mesh"] = mesh_obj
+    return objects
+
+
+def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | None = None,
+              scale: float = 1.0, context=None) -> None:
+    """FBX through Blender's exporter with retargeting settings (no leaf bones, baked keys).
+
+    Bones are renamed for the preset only for the export (vertex groups and keys follow the
+    rename) and renamed back afterwards.
+    """
+    context = context or bpy.context
+    arm = objects["armature"]
+    if fps is not None:
+        set_scene_fps(context.scene, fps)
+    old = [b.name for b in arm.data.bones]
+    new = preset_names(old, naming)
+    view_layer = context.view_layer
+    for other in view_layer.objects.selected:
+        other.select_set(False)
+    for obj in objects.values():
+        obj.select_set(True)
+    view_layer.objects.active = arm
+    try:
+        for bone, name in zip(list(arm.data.bones), new):
+            bone.name = name
+        status = bpy.ops.export_scene.fbx(
+            filepath=str(path), use_selection=True, object_types={"ARMATURE", "MESH"},
+            add_leaf_bones=False, bake_anim=True, bake_anim_use_all_bones=True,
+            bake_anim_use_nla_strips=False, bake_anim_use_all_actions=False,
+            bake_anim_force_startend_keying=True, bake_anim_step=1.0,
+            bake_anim_simplify_factor=0.0, global_scale=float(scale),
+            apply_scale_options="FBX_SCALE_NONE", primary_bone_axis="Y",
+            secondary_bone_axis="X", armature_nodetype="NULL", use_armature_deform_only=False)
+        if "FINISHED" not in status:
+            raise InputError(f"{path}: Blender's FBX exporter did not finish")
+    finally:
+        for bone, name in zip(list(arm.data.bones), old):
+            bone.name = name
+
+
+def write_blend(path: str) -> None:
+    """Save a copy of the current file (the caller renames it into place)."""
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True, compress=True)
