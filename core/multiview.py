@@ -1,0 +1,299 @@
+"""Multi-view captures: calibrated silhouettes in, one visual-hull surface per frame out
+(paper steps 1-2: "acquire time series visual hull [2] from multi-viewpoint video", then
+marching cubes).
+
+A capture directory follows DESIGN.md ("Multi-view capture directory")::
+
+    cameras.json              OpenCV cameras (core.cameras), optional "volume"
+    cam00/0001.png ...        one folder per camera, named as in cameras.json
+    cam01/0001.png ...        frame number = last run of digits of the image name
+
+:class:`MultiViewCapture` has the capture protocol of ``core.capture`` (``frames``,
+``name(i)``, ``fingerprint(i)``, ``load(i)`` with ``i`` the index into ``frames``). It checks the
+directory when opened (cameras, folders, that every camera has every frame) and reads images
+lazily, one frame at a time, when ``load`` carves that frame. It holds only paths, cameras and
+parameters, so it pickles cheaply into a (spawn) process pool.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .cameras import read_cameras_json
+from .errors import InputError
+from .silhouette import load_image, silhouette_from_array
+from .visual_hull import carve, cone_volume, hull_mesh
+
+#: Image files a camera folder may hold (anything Pillow reads without plug-ins).
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".tga")
+
+_DIGITS = re.compile(r"(\d+)(?!.*\d)")
+
+
+def frame_number(name: str) -> int | None:
+    """The last run of digits in a file name's stem (``cam00_0012.png`` -> 12), or None."""
+    m = _DIGITS.search(Path(name).stem)
+    return int(m.group(1)) if m else None
+
+
+def _list_frames(folder: Path) -> dict[int, Path]:
+    """Frame number -> image path of a camera folder; an InputError for a duplicated number."""
+    found: dict[int, Path] = {}
+    for entry in sorted(os.scandir(folder), key=lambda e: e.name):
+        if not entry.is_file() or not entry.name.lower().endswith(IMAGE_EXTENSIONS):
+            continue
+        n = frame_number(entry.name)
+        if n is None:
+            continue  # e.g. a background plate kept beside the frames
+        if n in found:
+            raise InputError(f"{folder}: frame {n} twice ({found[n].name} and {entry.name})")
+        found[n] = Path(entry.path)
+    return found
+
+
+def _frame_filter(frames):
+    """A predicate for the ``frames`` option: None, (first, last) inclusive, "FIRST:LAST",
+    a range, or an explicit collection of frame numbers."""
+    if frames is None:
+        return None
+    if isinstance(frames, str):
+        try:
+            first, last = (int(x) if x else None for x in frames.split(":"))
+        except ValueError:
+            raise InputError(f"--frames: expected FIRST:LAST, got {frames!r}") from None
+        frames = (first, last)
+    if isinstance(frames, (tuple, list)) and len(frames) == 2 and not isinstance(frames, range):
+        first, last = frames
+        return lambda n: (first is None or n >= first) and (last is None or n <= last)
+    wanted = {int(n) for n in frames}
+    return lambda n: n in wanted
+
+
+class MultiViewCapture:
+    """A multi-view silhouette capture read lazily frame by frame.
+
+    Parameters
+    ----------
+    path : str or Path
+        The capture directory (or its ``cameras.json``).
+    threshold : float
+        Grey-level threshold for images without alpha (alpha > 127 otherwise).
+    backgrounds : str, Path or mapping, optional
+        Per-camera background images for background difference: a directory holding one image
+        per camera named after it (``cam00.png``), or a mapping camera name -> image path.
+    background_threshold : float
+        Colour difference (0-255) above which a pixel differs from its background.
+    resolution : int
+        Effective voxels along the capture volume's longest side.
+    coarse : int
+        Cells along that side at the first level of the coarse-to-fine carving.
+    volume : (2, 3) array-like, optional
+        Capture volume (min, max); default ``cameras.json``'s ``volume``, else the intersection
+        of the cameras' view cones.
+    frames : optional
+        ``(first, last)`` inclusive, ``"FIRST:LAST"``, or a collection of frame numbers.
+    up : "Z" or "Y"
+        The cameras' world up axis; Y-up worlds are turned to ReebRig's Z-up.
+    scale : float
+        Multiplies the output coordinates (to metres).
+    tight : bool
+        Carve only the bounding box of each frame's silhouette cones (same result, less work).
+    cameras : sequence of Camera, optional
+        Use these cameras instead of ``cameras.json`` (e.g. a Blender scene's).
+    folders : mapping, optional
+        Camera name -> image folder, instead of ``path / name``.
+    """
+
+    def __init__(self, path, threshold: float = 127, backgrounds=None,
+                 background_threshold: float = 30, resolution: int = 128, coarse: int = 16,
+                 volume=None, frames=None, up: str = "Z", scale: float = 1.0,
+                 tight: bool = True, cameras=None, folders=None):
+        path = Path(path)
+        if path.name == "cameras.json" and path.is_file():
+            path = path.parent
+        if not path.is_dir() and cameras is None:
+            raise InputError(f"{path}: no such directory (a multi-view capture is a directory "
+                             "with cameras.json and one image folder per camera)")
+        self.path = path
+        if cameras is None:
+            rig = read_cameras_json(path / "cameras.json")
+            cameras, json_volume = list(rig), rig.volume
+        else:
+            cameras, json_volume = list(cameras), getattr(cameras, "volume", None)
+            if len(cameras) < 2:
+                raise InputError(f"{path}: {len(cameras)} camera(s); a visual hull needs at "
+                                 "least 2")
+        self.cameras = cameras
+        self.threshold = float(threshold)
+        self.background_threshold = float(background_threshold)
+        self.resolution = int(resolution)
+        self.coarse = int(coarse)
+        self.tight = bool(tight)
+        up = str(up).upper()
+        if up not in ("Z", "Y"):
+            raise InputError(f"--up: expected Z or Y, got {up!r}")
+        self.up, self.scale = up, float(scale)
+        if not self.scale > 0:
+            raise InputError(f"--scale: must be positive, got {scale!r}")
+
+        folders = dict(folders or {})
+        self.folders = {c.name: Path(folders.get(c.name, path / c.name)) for c in cameras}
+        listing = {}
+        for cam in cameras:
+            folder = self.folders[cam.name]
+            if not folder.is_dir():
+                raise InputError(f"{folder}: camera folder missing (camera {cam.name!r} of "
+                                 f"{path / 'cameras.json'})")
+            listing[cam.name] = _list_frames(folder)
+        every = sorted(set().union(*(set(v) for v in listing.values())))
+        if not every:
+            raise InputError(f"{path}: no images with frame numbers in the camera folders")
+        keep = _frame_filter(frames)
+        selected = [n for n in every if keep is None or keep(n)]
+        if not selected:
+            raise InputError(f"--frames: no frame of {path} in {frames!r} "
+                             f"(it has {every[0]}..{every[-1]})")
+        for cam in cameras:
+            have = listing[cam.name]
+            for n in selected:
+                if n not in have:
+                    other = next(c.name for c in cameras if n in listing[c.name])
+                    raise InputError(f"{self.folders[cam.name]}: frame {n} missing "
+                                     f"(camera {cam.name!r}; {other!r} has it)")
+        self.frames = selected
+        self._images = {cam.name: [listing[cam.name][n] for n in selected] for cam in cameras}
+
+        self.backgrounds = self._background_paths(backgrounds)
+        self._background_cache = {}
+
+        if volume is None:
+            volume = json_volume
+        if volume is None:
+            volume = cone_volume(cameras)
+        self.volume = np.asarray(volume, dtype=float).reshape(2, 3)
+        self._cameras_digest = hashlib.sha1(json.dumps(
+            [c.to_dict() for c in cameras], sort_keys=True).encode()).hexdigest()
+
+    # -- construction helpers -------------------------------------------------------------
+    def _background_paths(self, backgrounds):
+        if backgrounds is None:
+            return None
+        if isinstance(backgrounds, (str, os.PathLike)):
+            folder = Path(backgrounds)
+            if not folder.is_dir():
+                raise InputError(f"{folder}: background folder missing")
+            found = {}
+            for entry in sorted(os.scandir(folder), key=lambda e: e.name):
+                stem, ext = os.path.splitext(entry.name)
+                if entry.is_file() and ext.lower() in IMAGE_EXTENSIONS:
+                    found.setdefault(stem, Path(entry.path))
+            out = {}
+            for cam in self.cameras:
+                if cam.name not in found:
+                    raise InputError(f"{folder}: no background image for camera {cam.name!r} "
+                                     f"(expected {cam.name}.png or similar)")
+                out[cam.name] = found[cam.name]
+            return out
+        out = {}
+        for cam in self.cameras:
+            if cam.name not in backgrounds:
+                raise InputError(f"backgrounds: no background image for camera {cam.name!r}")
+            p = Path(backgrounds[cam.name])
+            if not p.is_file():
+                raise InputError(f"{p}: no such file (background of camera {cam.name!r})")
+            out[cam.name] = p
+        return out
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_background_cache"] = {}
+        return state
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __repr__(self) -> str:
+        return (f"MultiViewCapture({str(self.path)!r}, {len(self.cameras)} cameras, "
+                f"{len(self.frames)} frames, resolution={self.resolution})")
+
+    # -- the capture protocol -------------------------------------------------------------
+    def name(self, i: int) -> str:
+        """How frame index ``i`` is named in messages: the directory and the frame number."""
+        return f"{self.path} frame {self.frames[i]}"
+
+    def image_paths(self, i: int) -> list[Path]:
+        """The images of frame index ``i``, in camera order."""
+        return [self._images[c.name][i] for c in self.cameras]
+
+    def fingerprint(self, i: int) -> str:
+        """Cache key part of frame ``i``: its images (path, size, mtime), the cameras, the
+        volume and every parameter that changes the surface."""
+        h = hashlib.sha1()
+        h.update(self._cameras_digest.encode())
+        h.update(repr((self.threshold, self.background_threshold, self.resolution,
+                       self.coarse, self.volume.round(9).tolist(), self.up, self.scale,
+                       "hull-v1")).encode())
+        paths = self.image_paths(i)
+        if self.backgrounds:
+            paths = paths + [self.backgrounds[c.name] for c in self.cameras]
+        for p in paths:
+            try:
+                st = p.stat()
+                h.update(f"{p}|{st.st_size}|{st.st_mtime_ns}".encode())
+            except OSError:
+                h.update(f"{p}|missing".encode())
+        return h.hexdigest()
+
+    def masks(self, i: int) -> list[np.ndarray]:
+        """The silhouettes of frame index ``i`` (camera order), validated: the image exists,
+        is readable, has its camera's size and some foreground."""
+        out = []
+        for cam, p in zip(self.cameras, self.image_paths(i)):
+            arr, has_alpha = load_image(p)
+            if arr.shape[:2] != (cam.height, cam.width):
+                raise InputError(f"{p}: image is {arr.shape[1]}x{arr.shape[0]}, camera "
+                                 f"{cam.name!r} is {cam.width}x{cam.height}")
+            m = silhouette_from_array(arr, has_alpha, self.threshold, self._background(cam),
+                                      self.background_threshold, source=str(p))
+            if not m.any():
+                raise InputError(f"{p}: empty silhouette (no foreground pixel; camera "
+                                 f"{cam.name!r}, frame {self.frames[i]})")
+            out.append(m)
+        return out
+
+    def _background(self, cam):
+        if not self.backgrounds:
+            return None
+        if cam.name not in self._background_cache:
+            self._background_cache[cam.name] = load_image(self.backgrounds[cam.name])[0]
+        return self._background_cache[cam.name]
+
+    def carve(self, i: int, masks=None):
+        """The visual hull of frame index ``i`` as a ``core.visual_hull.VoxelHull`` in the
+        cameras' world coordinates."""
+        masks = self.masks(i) if masks is None else masks
+        region = None
+        if self.tight:
+            try:
+                region = cone_volume(self.cameras, masks, margin=0.0)
+            except InputError:
+                region = None  # let carving report the empty hull
+        return carve(self.cameras, masks, self.volume, resolution=self.resolution,
+                     coarse=self.coarse, region=region)
+
+    def load(self, i: int):
+        """The visual-hull surface of frame index ``i``: a watertight ``trimesh.Trimesh``,
+        Z-up, scaled by ``scale``."""
+        mesh = hull_mesh(self.carve(i), source=self.name(i))
+        if self.up == "Y":
+            v = mesh.vertices
+            mesh.vertices = np.column_stack([v[:, 0], -v[:, 2], v[:, 1]])
+        if self.scale != 1.0:
+            mesh.vertices = mesh.vertices * self.scale
+        return mesh
