@@ -66,7 +66,8 @@ def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frame
         return collection
 
     from ..core.capture import open_capture
-    capture = open_capture(str(source), up=up, scale=scale, frames=frames)
+    capture = open_capture(str(source), up=up, scale=scale, frames=frames, repair=False,
+                           vertex_budget=None)
     numbers = list(capture.frames)
     if not numbers:
         raise InputError(f"{path}: no frames")

@@ -1,0 +1,141 @@
+"""Import -> bind -> export in Blender, and operators leave other objects untouched."""
+
+import numpy as np
+import pytest
+import trimesh
+
+pytestmark = pytest.mark.blender
+bpy = pytest.importorskip("bpy")
+
+import batch  # noqa: E402
+from core import bvh_export  # noqa: E402
+from test_blender_armature import HEIGHT, walking_result  # noqa: E402
+
+
+def _mod(name):
+    from importlib import import_module
+    return import_module(f"{batch.package().__name__}.{name}")
+
+
+@pytest.fixture
+def ctx():
+    pkg = batch.package()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    pkg.register()
+    cube = bpy.data.objects.new("Bystander", bpy.data.meshes.new("BystanderMesh"))
+    bpy.context.scene.collection.objects.link(cube)
+    cube.location = (5.0, -3.0, 0.25)
+    cube.data.vertices.add(1)
+    yield bpy.context
+    assert "Bystander" in bpy.data.objects
+    by = bpy.data.objects["Bystander"]
+    assert tuple(by.location) == pytest.approx((5.0, -3.0, 0.25))
+    assert by.parent is None and len(by.modifiers) == 0 and len(by.vertex_groups) == 0
+    assert by.animation_data is None
+    pkg.unregister()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def _body_mesh(result):
+    """Capsules around every bone of the rest pose, fused into one mesh."""
+    pose = bvh_export.solve_pose(result)
+    parts = []
+    for b in range(pose.n_bones):
+        h, t = pose.rest_head[b], pose.rest_tail[b]
+        length = np.linalg.norm(t - h)
+        cap = trimesh.creation.capsule(height=length, radius=0.03, count=[8, 8])
+        cap.apply_translation([0, 0, length / 2])
+        align = trimesh.geometry.align_vectors([0, 0, 1], (t - h) / length)
+        cap.apply_transform(align)
+        cap.apply_translation(h)
+        parts.append(cap)
+    return trimesh.util.concatenate(parts)
+
+
+def test_import_sequence_plays_back(ctx, tmp_path):
+    for i, frame in enumerate((3, 4, 5, 6)):
+        mesh = trimesh.creation.icosphere(subdivisions=1 + (i % 2), radius=0.5)
+        mesh.apply_translation([0.2 * i, 0, 1.0])
+        mesh.export(tmp_path / f"body_{frame:03d}.obj")
+    status = bpy.ops.reebrig.import_sequence(directory=str(tmp_path))
+    assert status == {"FINISHED"}
+    col = ctx.scene.reebrig.collection
+    assert col is not None and len(col.objects) == 4
+    assert (ctx.scene.frame_start, ctx.scene.frame_end) == (3, 6)
+    for frame in (3, 4, 5, 6):
+        ctx.scene.frame_set(frame)
+        visible = [o for o in col.objects if not o.hide_viewport]
+        assert [o["reebrig_frame"] for o in visible] == [frame]
+        assert visible[0].matrix_world.translation.length == pytest.approx(0.0)
+        verts = np.array([v.co for v in visible[0].data.vertices])
+        assert verts[:, 0].mean() == pytest.approx(0.2 * (frame - 3), abs=1e-3)
+    # A missing folder is reported, naming it, and changes nothing.
+    n = len(bpy.data.objects)
+    with pytest.raises(RuntimeError, match="nowhere"):
+        bpy.ops.reebrig.import_sequence(directory=str(tmp_path / "nowhere"))
+    assert len(bpy.data.objects) == n
+
+
+def test_bind_deforms_the_mesh_with_the_armature(ctx):
+    writers = _mod("operators.writers")
+    armature = _mod("operators.armature")
+    result = walking_result(n_frames=20, seed=4)
+    arm = armature.build_armature(ctx, result, name="Rig")
+    writers.store_result(arm, result)
+    body = _body_mesh(result)
+    mesh_obj = bpy.data.objects.new("Body", writers.mesh_from_arrays("Body", body.vertices,
+                                                                     body.faces))
+    ctx.scene.collection.objects.link(mesh_obj)
+    for o in ctx.view_layer.objects.selected:
+        o.select_set(False)
+    mesh_obj.select_set(True)
+    arm.select_set(True)
+    ctx.view_layer.objects.active = arm
+    assert bpy.ops.reebrig.bind(method="REEBRIG") == {"FINISHED"}
+    assert mesh_obj.parent == arm
+    assert any(m.type == "ARMATURE" and m.object == arm for m in mesh_obj.modifiers)
+    names, _, _ = writers.bone_segments(arm)
+    assert sorted(g.name for g in mesh_obj.vertex_groups) == sorted(names)
+    pose = bvh_export.solve_pose(result)
+    # Vertices near the middle of a bone follow that bone rigidly.
+    from core import skinning
+    d = skinning.segment_distances(body.vertices, pose.rest_head, pose.rest_tail)
+    owner = d.argmin(axis=1)
+    for f in (5, 13):
+        ctx.scene.frame_set(result.frames[f])
+        got, _ = writers.mesh_arrays(mesh_obj, ctx.evaluated_depsgraph_get())
+        expected = pose.head[f, owner] + np.einsum(
+            "vij,vj->vi", pose.rotation[f, owner], body.vertices - pose.rest_head[owner])
+        err = np.linalg.norm(got - expected, axis=1)
+        assert np.median(err) < 0.005 * HEIGHT
+        assert np.mean(err) < 0.02 * HEIGHT
+
+
+def test_fbx_export_with_preset_reimports(ctx, tmp_path):
+    writers = _mod("operators.writers")
+    armature = _mod("operators.armature")
+    result = walking_result(n_frames=12, seed=6)
+    arm = armature.build_armature(ctx, result, name="Rig")
+    writers.store_result(arm, result)
+    ctx.view_layer.objects.active = arm
+    path = tmp_path / "rig.fbx"
+    assert bpy.ops.reebrig.export_fbx(filepath=str(path), naming="unreal") == {"FINISHED"}
+    assert path.stat().st_size > 1000
+    assert "thigh.L" in arm.data.bones  # names restored after the export
+    before = set(bpy.data.objects)
+    bpy.ops.import_scene.fbx(filepath=str(path))
+    imported = [o for o in set(bpy.data.objects) - before if o.type == "ARMATURE"]
+    assert len(imported) == 1
+    bones = imported[0].data.bones
+    assert "thigh_l" in bones and "pelvis" in bones and "thigh.L" not in bones
+    assert not any(b.name.endswith("_end") and b.name not in ("head_end",) and
+                   b.name.startswith(("thigh", "calf")) for b in bones)  # no leaf bones added
+    # BVH through the operator too.
+    ctx.view_layer.objects.active = arm
+    bvh = tmp_path / "rig.bvh"
+    assert bpy.ops.reebrig.export_bvh(filepath=str(bvh), naming="mixamo") == {"FINISHED"}
+    assert "ROOT mixamorig:Hips" in bvh.read_text()
+    # The structure overlay marks the intervals.
+    ctx.scene.reebrig.armature = arm
+    assert bpy.ops.reebrig.show_structure() == {"FINISHED"}
+    assert [m.name for m in ctx.scene.timeline_markers] == ["ReebRig coherent 10-21"]
