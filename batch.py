@@ -134,7 +134,7 @@ class Reporter:
 
     def __init__(self, mode: str, stream=None):
         self.mode = mode
-        self.stream = stream or sys.stderr
+        self.stream = stream if stream is not None else sys.stderr
         self._last = None
 
     def __call__(self, progress) -> None:
@@ -180,23 +180,24 @@ class Outputs:
         self.pending.clear()
 
 
-def demo_source(pkg, output_dir: Path, out=sys.stdout):
-    """Generate the built-in demo capture (core.synthetic) into ``output_dir``."""
+def demo_source(pkg, output_dir: Path, out=None, jobs=None):
+    """Generate the built-in demo capture (``core.synthetic.demo_capture``) into ``output_dir``.
+
+    Returns the mesh folder and the ground-truth file.
+    """
     from importlib import import_module
-    try:
-        synthetic = import_module(f"{pkg.__name__}.core.synthetic")
-    except ImportError as exc:
-        raise pkg.core.errors.ReebRigError(f"--demo: core.synthetic is not available ({exc})")
-    maker = getattr(synthetic, "demo_capture", None) or getattr(synthetic, "write_demo", None)
-    if maker is None:
-        raise pkg.core.errors.ReebRigError("--demo: core.synthetic has no demo_capture()")
+    synthetic = import_module(f"{pkg.__name__}.core.synthetic")
     output_dir.mkdir(parents=True, exist_ok=True)
-    made = maker(output_dir)
-    return made
+    summary = synthetic.demo_capture(output_dir / "capture", jobs=jobs or 1)
+    print(f"demo capture: {summary}", file=out, flush=True)
+    capture_dir = Path(summary.out_dir)
+    return capture_dir / "meshes", capture_dir / "ground_truth.json"
 
 
-def run(args, out=sys.stdout, err=sys.stderr) -> int:
+def run(args, out=None, err=None) -> int:
     """Run the parsed batch arguments; returns the exit status."""
+    out = out or sys.stdout
+    err = err or sys.stderr
     pkg = package()
     from importlib import import_module
     errors = import_module(f"{pkg.__name__}.core.errors")
@@ -207,19 +208,16 @@ def run(args, out=sys.stdout, err=sys.stderr) -> int:
         ground_truth = None
         source, kind = args.meshes or args.multiview, "multiview" if args.multiview else "meshes"
         if args.demo:
-            out_dir = Path(args.output_dir or ROOT / "demo_output")
-            made = demo_source(pkg, out_dir, out)
-            source = str(getattr(made, "path", made) if not isinstance(made, (str, os.PathLike))
-                         else made)
-            kind = getattr(made, "kind", "meshes")
-            gt = Path(source) / "ground_truth.json"
+            out_dir = Path(args.output_dir or ROOT / "demo_output").resolve()
+            mesh_dir, gt = demo_source(pkg, out_dir, out, jobs=args.jobs)
+            source, kind = str(mesh_dir), "meshes"
             ground_truth = gt if gt.exists() else None
-            if args.json is None:
-                args.json = str(out_dir / "result.json")
-            if args.bvh is None:
-                args.bvh = str(out_dir / "result.bvh")
-            print(f"demo capture: {source}", file=out)
+            for option, name in (("json", "result.json"), ("bvh", "result.bvh")):
+                if getattr(args, option) is None:
+                    setattr(args, option, str(out_dir / name))
         pipeline = import_module(f"{pkg.__name__}.core.pipeline")
+        if kind == "meshes" and str(source).lower().endswith(".abc"):
+            source = alembic_capture(pkg, source, frames)
         options = pipeline.PipelineOptions(
             source=source, kind=kind, frames=frames, topology=args.topology, ends=args.ends,
             up=args.up, scale=args.scale, fps=args.fps, jobs=args.jobs, cache=args.cache,
@@ -234,8 +232,7 @@ def run(args, out=sys.stdout, err=sys.stderr) -> int:
         if ground_truth is not None:
             evaluate = import_module(f"{pkg.__name__}.core.evaluate")
             score = evaluate.score_sequence(result, evaluate.read_ground_truth(ground_truth))
-            print(f"R_detection {score.r_detection:.3f}  E_dist {score.e_dist:.4f}"
-                  if hasattr(score, "r_detection") else str(score), file=out)
+            print(score.report(), file=out)
         return 0
     except UsageError as exc:
         outputs.discard()
@@ -257,6 +254,20 @@ def run(args, out=sys.stdout, err=sys.stderr) -> int:
         return 1
 
 
+def alembic_capture(pkg, path: str, frames):
+    """An Alembic file read through Blender's importer into an in-memory capture."""
+    from importlib import import_module
+    try:
+        import bpy
+    except ImportError:
+        raise UsageError(f"--meshes: {path}: reading Alembic needs Blender (the bpy module)") \
+            from None
+    sequence = import_module(f"{pkg.__name__}.operators.sequence")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    collection = sequence.import_sequence(bpy.context, path)
+    return sequence.capture_from_scene(bpy.context, collection, frames=frames)
+
+
 def write_outputs(pkg, output, args, outputs: Outputs) -> None:
     """Write every requested output to temporary files (committed by the caller)."""
     from importlib import import_module
@@ -267,7 +278,9 @@ def write_outputs(pkg, output, args, outputs: Outputs) -> None:
         import_module(f"{pkg.__name__}.core.bvh_export").write_bvh(
             result, outputs.temp(args.bvh), fps=args.fps, naming=args.naming)
     if args.blend or args.fbx:
+        import bpy
         writers = import_module(f"{pkg.__name__}.operators.writers")
+        bpy.ops.wm.read_factory_settings(use_empty=True)
         scene_objects = writers.scene_from_output(output, fps=args.fps)
         if args.fbx:
             writers.write_fbx(outputs.temp(args.fbx), scene_objects, naming=args.naming,
@@ -276,7 +289,9 @@ def write_outputs(pkg, output, args, outputs: Outputs) -> None:
             writers.write_blend(outputs.temp(args.blend))
 
 
-def main(argv: list[str] | None = None, out=sys.stdout, err=sys.stderr) -> int:
+def main(argv: list[str] | None = None, out=None, err=None) -> int:
+    out = out or sys.stdout
+    err = err or sys.stderr
     argv = script_argv(sys.argv if argv is None else argv)
     try:
         args = build_parser().parse_args(argv)

@@ -1,0 +1,124 @@
+"""batch.py: argv of both invocation forms, exit statuses, one-line errors, no partial files."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import batch
+
+ROOT = Path(batch.__file__).resolve().parent
+
+
+def _run(*args, argv0=("batch.py",), timeout=120):
+    code = ("import sys, runpy; sys.argv = %r; runpy.run_path('batch.py', run_name='__main__')"
+            % (list(argv0) + list(args)))
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_script_argv_both_forms():
+    assert batch.script_argv(["batch.py", "--meshes", "d", "--fps", "24"]) == [
+        "--meshes", "d", "--fps", "24"]
+    blender = ["blender", "-b", "--python-exit-code", "1", "--python", "batch.py", "--",
+               "--meshes", "d", "--json", "o.json"]
+    assert batch.script_argv(blender) == ["--meshes", "d", "--json", "o.json"]
+    args = batch.build_parser().parse_args(batch.script_argv(blender))
+    assert args.meshes == "d" and args.json == "o.json" and args.fps == 30.0
+    assert args.progress == "text" and args.topology == "human"
+
+
+@pytest.mark.parametrize("argv0", [("batch.py",),
+                                   ("blender", "-b", "--python-exit-code", "1", "--python",
+                                    "batch.py", "--")])
+def test_usage_errors_exit_2_with_one_line(argv0, tmp_path):
+    out = _run("--meshes", str(tmp_path / "missing"), argv0=argv0)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--meshes" in lines[0] and "missing" in lines[0]
+    out = _run("--json", "x.json", argv0=argv0)  # no source
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
+    out = _run("--meshes", str(tmp_path), "--frames", "9:3", argv0=argv0)
+    assert out.returncode == 2 and "--frames" in out.stderr
+    out = _run("--meshes", str(tmp_path), "--json", str(tmp_path / "no" / "r.json"),
+               argv0=argv0)
+    assert out.returncode == 2 and "--json" in out.stderr
+
+
+@pytest.fixture
+def fake_pipeline(monkeypatch):
+    """The package's pipeline replaced by one returning a real result (no shape stages)."""
+    pytest.importorskip("bpy")
+    from importlib import import_module
+    from test_blender_armature import walking_result
+    pkg = batch.package()
+    pipeline = import_module(pkg.__name__ + ".core.pipeline")
+    result_mod = import_module(pkg.__name__ + ".core.result")
+    base = walking_result(n_frames=15, seed=8)
+    result = result_mod.KinematicResult(base.frames, base.joint_names, base.parents,
+                                        base.positions, base.intervals)
+    state = {"raise": None, "progress": []}
+
+    def run_pipeline(options, on_progress=None):
+        if on_progress:
+            on_progress(pipeline.Progress("shape", 1, 2, "shape structure of frame 1", 0.3))
+            on_progress(pipeline.Progress("motion", 1, 1, "fitted", 0.9))
+        if state["raise"]:
+            raise state["raise"]
+        return pipeline.PipelineOutput(result=result)
+
+    monkeypatch.setattr(pipeline, "run_pipeline", run_pipeline)
+    return pkg, result, state
+
+
+def test_success_writes_all_outputs(fake_pipeline, tmp_path, capsys):
+    pkg, result, _ = fake_pipeline
+    outs = {k: tmp_path / f"out.{k}" for k in ("json", "bvh", "fbx", "blend")}
+    argv = ["batch.py", "--meshes", str(tmp_path), "--progress", "json", "--fps", "24"]
+    for k, p in outs.items():
+        argv += [f"--{k}", str(p)]
+    assert batch.main(argv) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert [json.loads(line)["stage"] for line in err] == ["shape", "motion"]
+    for p in outs.values():
+        assert p.exists() and p.stat().st_size > 0
+    data = json.loads(outs["json"].read_text())
+    assert data["format"] == "reebrig-kinematics"
+    assert np.allclose(data["positions"], result.positions, atol=1e-5)
+    assert "Frame Time: 0.04166667" in outs["bvh"].read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in outs.values())
+
+
+def test_structure_error_exits_3_without_files(fake_pipeline, tmp_path, capsys):
+    pkg, _, state = fake_pipeline
+    from importlib import import_module
+    errors = import_module(pkg.__name__ + ".core.errors")
+    state["raise"] = errors.StructureError("capture: no coherent interval (40 frames with 4 "
+                                           "ends, 20 with 5)")
+    out = tmp_path / "r.json"
+    assert batch.main(["batch.py", "--meshes", str(tmp_path), "--json", str(out)]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("batch.py: capture: no coherent interval")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_failure_while_writing_leaves_no_partial_file(fake_pipeline, tmp_path, monkeypatch,
+                                                      capsys):
+    pkg, _, _ = fake_pipeline
+    from importlib import import_module
+    bvh_export = import_module(pkg.__name__ + ".core.bvh_export")
+
+    def broken(result, path, **kw):
+        Path(path).write_text("HIERARCHY\nROOT half")
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(bvh_export, "write_bvh", broken)
+    argv = ["batch.py", "--meshes", str(tmp_path), "--json", str(tmp_path / "r.json"),
+            "--bvh", str(tmp_path / "r.bvh")]
+    assert batch.main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "batch.py: internal error: RuntimeError: disk full"
+    assert list(tmp_path.iterdir()) == []
