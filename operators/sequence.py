@@ -1,9 +1,12 @@
 """Mesh sequences in the scene: import a folder (or Alembic file) and read it back for the core.
 
 A folder is opened with ``core.capture.open_capture`` (frame numbers from file names, any
-topology per frame) and becomes one collection with one object per frame whose visibility is
-keyed (constant interpolation) so the sequence plays back. An ``.abc`` goes through Blender's
-Alembic importer, which streams frames with a Mesh Sequence Cache modifier.
+topology per frame). A short sequence becomes one collection with one object per frame whose
+visibility is keyed (constant interpolation). A long one (more than ``STREAM_FRAMES`` frames of
+``.ply``/``.obj``/``.stl``) is streamed instead: one object whose Geometry Nodes modifier picks
+the frame's file (Index Switch on the scene frame) and reads it with Blender's Import PLY/OBJ/STL
+node, so only the shown frame is in memory and the .blend stays small. An ``.abc`` goes through
+Blender's Alembic importer, which streams frames with a Mesh Sequence Cache modifier.
 ``capture_from_scene`` turns an imported sequence back into a capture for the pipeline.
 """
 
@@ -18,6 +21,9 @@ from bpy_extras import anim_utils
 from ..core.errors import InputError
 from .writers import mesh_arrays, mesh_from_arrays
 
+STREAM_FRAMES = 150
+STREAM_NODES = {".ply": "GeometryNodeImportPLY", ".obj": "GeometryNodeImportOBJ",
+                ".stl": "GeometryNodeImportSTL"}
 SOURCE_KEY = "reebrig_source"
 FRAME_KEY = "reebrig_frame"
 _CONSTANT = 0
@@ -44,9 +50,62 @@ def _key_visibility(obj, frame: int, first: int, last: int) -> None:
         curve.update()
 
 
+def streaming_object(name: str, numbers, files, up: str = "Z", scale: float = 1.0):
+    """One mesh object that reads frame ``numbers[k]`` from ``files[k]`` when it is shown.
+
+    Geometry Nodes: Scene Time -> frame index (clamped; gaps show the previous file) -> Index
+    Switch over the file paths -> Import PLY/OBJ/STL -> Transform (up axis, scale).
+    """
+    import math
+    suffixes = {Path(f).suffix.lower() for f in files}
+    if len(suffixes) != 1 or not suffixes <= set(STREAM_NODES):
+        raise InputError(f"{name}: streaming needs one of {', '.join(STREAM_NODES)} files")
+    first, last = int(numbers[0]), int(numbers[-1])
+    by_frame, current = [], 0
+    for frame in range(first, last + 1):
+        while current + 1 < len(numbers) and numbers[current + 1] <= frame:
+            current += 1
+        by_frame.append(str(Path(files[current]).resolve()))
+    tree = bpy.data.node_groups.new(f"{name} stream", "GeometryNodeTree")
+    tree.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    nodes, links = tree.nodes, tree.links
+    out = nodes.new("NodeGroupOutput")
+    time = nodes.new("GeometryNodeInputSceneTime")
+    offset = nodes.new("ShaderNodeMath")
+    offset.operation = "SUBTRACT"
+    offset.inputs[1].default_value = first
+    clamp = nodes.new("ShaderNodeClamp")
+    clamp.inputs["Min"].default_value = 0
+    clamp.inputs["Max"].default_value = len(by_frame) - 1
+    switch = nodes.new("GeometryNodeIndexSwitch")
+    switch.data_type = "STRING"
+    while len(switch.index_switch_items) < len(by_frame):
+        switch.index_switch_items.new()
+    for k, file in enumerate(by_frame):
+        switch.inputs[k + 1].default_value = file
+    reader = nodes.new(STREAM_NODES[suffixes.pop()])
+    transform = nodes.new("GeometryNodeTransform")
+    transform.inputs["Rotation"].default_value = (math.pi / 2 if up == "Y" else 0.0, 0.0, 0.0)
+    transform.inputs["Scale"].default_value = (scale, scale, scale)
+    links.new(time.outputs["Frame"], offset.inputs[0])
+    links.new(offset.outputs[0], clamp.inputs["Value"])
+    links.new(clamp.outputs[0], switch.inputs["Index"])
+    links.new(switch.outputs[0], reader.inputs["Path"])
+    links.new(reader.outputs[0], transform.inputs["Geometry"])
+    links.new(transform.outputs["Geometry"], out.inputs[0])
+    obj = bpy.data.objects.new(name, bpy.data.meshes.new(name))
+    modifier = obj.modifiers.new("ReebRig Stream", "NODES")
+    modifier.node_group = tree
+    return obj
+
+
 def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frames=None,
-                    report=None):
-    """Import a mesh-sequence folder or an Alembic file; returns the new collection."""
+                    report=None, stream: bool | None = None):
+    """Import a mesh-sequence folder or an Alembic file; returns the new collection.
+
+    ``stream`` None streams long sequences of PLY/OBJ/STL (see the module docstring); True
+    forces streaming, False one object per frame.
+    """
     source = Path(path)
     if not source.exists():
         raise InputError(f"{path}: not found")
@@ -72,6 +131,20 @@ def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frame
     if not numbers:
         raise InputError(f"{path}: no frames")
     collection = bpy.data.collections.new(source.name or "Capture")
+    files = [capture.name(i) for i in range(len(numbers))]
+    streamable = ({Path(f).suffix.lower() for f in files} <= set(STREAM_NODES)
+                  and len({Path(f).suffix.lower() for f in files}) == 1)
+    if stream is None:
+        stream = streamable and len(numbers) > STREAM_FRAMES
+    if stream:
+        obj = streaming_object(source.name or "Capture", numbers, files, up=up, scale=scale)
+        collection.objects.link(obj)
+        scene.collection.children.link(collection)
+        collection[SOURCE_KEY] = str(source)
+        collection["reebrig_up"] = up
+        collection["reebrig_scale"] = float(scale)
+        scene.frame_start, scene.frame_end = numbers[0], numbers[-1]
+        return collection
     created = []
     try:
         for i, frame in enumerate(numbers):

@@ -76,6 +76,27 @@ def test_import_sequence_plays_back(ctx, tmp_path):
     assert len(bpy.data.objects) == n
 
 
+def test_long_sequences_stream_through_geometry_nodes(ctx, tmp_path):
+    sequence = _mod("operators.sequence")
+    for i, frame in enumerate((1, 2, 4)):  # frame 3 is missing: it shows frame 2
+        mesh = trimesh.creation.icosphere(subdivisions=1 + (i % 2), radius=0.5)
+        mesh.apply_translation([0.2 * i, 0.1, 1.0])
+        mesh.export(tmp_path / f"f{frame}.ply")
+    col = sequence.import_sequence(ctx, str(tmp_path), up="Y", scale=2.0, stream=True)
+    assert len(col.objects) == 1
+    obj = col.objects[0]
+    writers = _mod("operators.writers")
+    expect = {1: (0.0, 42), 2: (0.4, 162), 3: (0.4, 162), 4: (0.8, 42)}
+    for frame, (x, n) in expect.items():
+        ctx.scene.frame_set(frame)
+        verts, _ = writers.mesh_arrays(obj, ctx.evaluated_depsgraph_get())
+        assert len(verts) == n
+        # Y-up converted to Z-up: (x, y, z) -> (x, -z, y), then scaled.
+        assert verts.mean(axis=0) == pytest.approx((x, -2.0, 0.2), abs=1e-3)
+    capture = sequence.capture_from_scene(ctx, col)
+    assert list(capture.frames) == [1, 2, 4]
+
+
 def test_bind_deforms_the_mesh_with_the_armature(ctx):
     writers = _mod("operators.writers")
     armature = _mod("operators.armature")
