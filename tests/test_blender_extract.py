@@ -1,0 +1,143 @@
+"""Extract Kinematic Structure: execute() drains the pipeline; errors leave the scene unchanged.
+
+The end-to-end run on a synthetic capture is at the bottom; it runs once the whole pipeline
+(core.integrate) exists.
+"""
+
+import importlib.util
+from importlib import import_module
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.blender
+bpy = pytest.importorskip("bpy")
+
+import batch  # noqa: E402
+from test_blender_armature import HEIGHT, walking_result  # noqa: E402
+from test_blender_workflow import _body_mesh  # noqa: E402
+
+
+@pytest.fixture
+def ctx():
+    pkg = batch.package()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    pkg.register()
+    yield bpy.context
+    pkg.unregister()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def _snapshot():
+    return (sorted(o.name for o in bpy.data.objects), sorted(a.name for a in bpy.data.armatures),
+            sorted(m.name for m in bpy.data.meshes), sorted(t.name for t in bpy.data.texts))
+
+
+@pytest.fixture
+def fake(monkeypatch, tmp_path):
+    pkg = batch.package()
+    pipeline = import_module(pkg.__name__ + ".core.pipeline")
+    result_mod = import_module(pkg.__name__ + ".core.result")
+    errors = import_module(pkg.__name__ + ".core.errors")
+    base = walking_result(n_frames=16, seed=9)
+    result = result_mod.KinematicResult(base.frames, base.joint_names, base.parents,
+                                        base.positions, base.intervals,
+                                        extras={"coherent": [True] * 12 + [False] * 4})
+    state = {"raise": None, "seen": []}
+
+    def iter_pipeline(options):
+        state["seen"].append(options)
+        for k in range(3):
+            yield pipeline.Progress("shape", k + 1, 3, f"frame {k}", 0.2 * (k + 1))
+        if state["raise"]:
+            raise state["raise"]
+        import trimesh
+        body = _body_mesh(base)
+        return pipeline.PipelineOutput(result=result, rest_mesh=trimesh.Trimesh(
+            body.vertices, body.faces, process=False))
+
+    def run_pipeline(options, on_progress=None):
+        gen = iter_pipeline(options)
+        while True:
+            try:
+                p = next(gen)
+            except StopIteration as stop:
+                return stop.value
+            if on_progress:
+                on_progress(p)
+
+    monkeypatch.setattr(pipeline, "iter_pipeline", iter_pipeline)
+    monkeypatch.setattr(pipeline, "run_pipeline", run_pipeline)
+    (tmp_path / "cap").mkdir()
+    return result, state, errors, str(tmp_path / "cap")
+
+
+def test_extract_creates_bound_animated_armature(ctx, fake):
+    result, state, _, source = fake
+    s = ctx.scene.reebrig
+    s.source, s.topology, s.ends, s.use_frame_range = source, "auto", 6, True
+    s.frame_start, s.frame_end = 10, 25
+    assert bpy.ops.reebrig.extract() == {"FINISHED"}
+    opts = state["seen"][-1]
+    assert opts.source == source and opts.topology == "auto" and opts.ends == 6
+    assert opts.frames == (10, 25) and opts.rest_frame is None
+    arm = s.armature
+    assert arm is not None and arm.type == "ARMATURE"
+    assert arm["reebrig_incoherent_frames"] == 4
+    meshes = [c for c in arm.children if c.type == "MESH"]
+    assert len(meshes) == 1 and meshes[0].modifiers[0].object == arm
+    armature = import_module(batch.package().__name__ + ".operators.armature")
+    got = armature.joint_positions(ctx, arm, result)
+    assert np.abs(got - result.positions).max() < 0.005 * HEIGHT
+    assert (ctx.scene.frame_start, ctx.scene.frame_end) == (10, 25)
+
+
+@pytest.mark.parametrize("kind", ["structure", "input"])
+def test_extract_error_leaves_scene_unchanged(ctx, fake, kind):
+    _, state, errors, source = fake
+    ctx.scene.reebrig.source = source
+    state["raise"] = (errors.StructureError("cap: no coherent interval (3 frames with 4 ends)")
+                      if kind == "structure" else errors.InputError("cap/f2.ply: corrupt mesh"))
+    before = _snapshot()
+    with pytest.raises(RuntimeError, match="no coherent interval|corrupt mesh"):
+        bpy.ops.reebrig.extract()
+    assert _snapshot() == before
+    assert ctx.scene.reebrig.armature is None
+
+
+def test_extract_without_source_names_the_option(ctx):
+    before = _snapshot()
+    with pytest.raises(RuntimeError, match="Source"):
+        bpy.ops.reebrig.extract()
+    assert _snapshot() == before
+
+
+def _pipeline_complete():
+    root = batch.ROOT / "core"
+    return all((root / f"{m}.py").exists() for m in ("integrate", "frames", "topology",
+                                                      "capture", "synthetic", "motion"))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _pipeline_complete(), reason="core.integrate not written yet")
+def test_extract_on_a_synthetic_walk(ctx, tmp_path):
+    pkg = batch.package()
+    synthetic = import_module(pkg.__name__ + ".core.synthetic")
+    evaluate = import_module(pkg.__name__ + ".core.evaluate")
+    summary = synthetic.write_capture(tmp_path / "walk", synthetic.walk(frames=24))
+    s = ctx.scene.reebrig
+    s.source = str(tmp_path / "walk" / "meshes")
+    assert bpy.ops.reebrig.extract() == {"FINISHED"}
+    arm = s.armature
+    writers = import_module(pkg.__name__ + ".operators.writers")
+    result = writers.stored_result(arm)
+    armature = import_module(pkg.__name__ + ".operators.armature")
+    got = armature.joint_positions(ctx, arm, result)
+    assert np.abs(got - result.positions).max() < 0.005 * summary.height
+    truth = evaluate.read_ground_truth(tmp_path / "walk" / "ground_truth.json")
+    score = evaluate.score_sequence(result, truth)
+    assert score.mean("all")["e_dist"] < 0.1
+    bvh = tmp_path / "walk.bvh"
+    ctx.view_layer.objects.active = arm
+    assert bpy.ops.reebrig.export_bvh(filepath=str(bvh)) == {"FINISHED"}
+    assert bvh.stat().st_size > 0
