@@ -96,7 +96,7 @@ def _start_vertex(mesh: trimesh.Trimesh, areas: np.ndarray) -> int:
     return int(np.argmax(((verts - centre) ** 2).sum(1)))
 
 
-def integral_geodesic(mesh: trimesh.Trimesh, n_base: int = 64, normalised: bool = True,
+def integral_geodesic(mesh: trimesh.Trimesh, n_base: int = 48, normalised: bool = True,
                       return_bases: bool = False):
     """Area-weighted integral geodesic function (Eq. 1) from base vertices, Hilaga et al.'s way.
 

@@ -71,16 +71,14 @@ def topology_of(graph: nx.Graph) -> Topology:
 def is_human(top: Topology, ends: int | None = None) -> bool:
     """The paper's human class: no loop, 5 ends (or ``ends``), branches (4, 3) or (3, 3, 3).
 
-    With another end count the branch rule generalises to 'no branch point of degree > 4 and
-    sum(degree - 2) = ends - 2' (what a loop-free graph with that many ends has), which excludes
-    the single degree-5 star exactly as the paper's rule does for 5 ends."""
+    With another end count (``ends``) only the end count and the absence of loops are checked."""
     n = 5 if ends is None else int(ends)
     if top.cycles != 0 or len(top.ends) != n:
         return False
     deg = top.branch_degrees
     if n == 5:
         return deg in ((4, 3), (3, 3, 3))
-    return all(d <= 4 for d in deg)
+    return True
 
 
 def _top(item) -> Topology:

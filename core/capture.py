@@ -1,0 +1,251 @@
+"""Mesh-sequence captures, read lazily frame by frame (paper steps 1-2: the input surfaces).
+
+A capture is a directory of trimesh-loadable files (``.obj .ply .stl .off .glb``), one per frame;
+the frame number is the last run of digits in the file name (DESIGN.md, "Mesh sequence"). Every
+capture object has the protocol the per-frame stages use, shared with
+``core.multiview.MultiViewCapture``:
+
+* ``frames`` - frame numbers in order; ``name(i)`` - the file shown in messages;
+* ``fingerprint(i)`` - a digest of the file's content and the reading options (cache key);
+* ``load(i)`` - the frame as one closed ``trimesh.Trimesh``, Z-up metres, cleaned by
+  :func:`core.surface.clean_mesh` (repaired or rejected, decimated to the vertex budget).
+
+Objects hold only paths, options or arrays, so they pickle cheaply into a spawn process pool.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from .errors import InputError
+from .surface import clean_mesh
+
+__all__ = ["MESH_SUFFIXES", "frame_number", "parse_frames", "MeshDirectoryCapture",
+           "MeshArraysCapture", "open_capture", "convert_up"]
+
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+_DIGITS = re.compile(r"(\d+)")
+
+
+def frame_number(name: str) -> int | None:
+    """The last run of digits in a file name (without its suffix), or None."""
+    runs = _DIGITS.findall(Path(name).stem)
+    return int(runs[-1]) if runs else None
+
+
+def parse_frames(frames):
+    """Frame selection: None (all), ``"A:B"`` or a 2-tuple (inclusive range), or an iterable."""
+    if frames is None:
+        return None
+    if isinstance(frames, str):
+        m = re.fullmatch(r"\s*(-?\d*)\s*:\s*(-?\d*)\s*", frames)
+        if not m:
+            raise InputError(f"--frames: expected FIRST:LAST, got {frames!r}")
+        lo = int(m.group(1)) if m.group(1) else None
+        hi = int(m.group(2)) if m.group(2) else None
+        return (lo, hi)
+    if isinstance(frames, tuple) and len(frames) == 2:
+        return (None if frames[0] is None else int(frames[0]),
+                None if frames[1] is None else int(frames[1]))
+    return set(int(f) for f in frames)
+
+
+def _select(frames, selection):
+    if selection is None:
+        return list(frames)
+    if isinstance(selection, tuple):
+        lo, hi = selection
+        return [f for f in frames if (lo is None or f >= lo) and (hi is None or f <= hi)]
+    return [f for f in frames if f in selection]
+
+
+def convert_up(vertices: np.ndarray, up: str = "Z", scale: float = 1.0) -> np.ndarray:
+    """Vertices in ReebRig's Z-up metres: Y-up (x, y, z) becomes (x, -z, y); then scaled."""
+    v = np.asarray(vertices, dtype=float)
+    up = str(up).upper()
+    if up == "Y":
+        v = np.stack([v[:, 0], -v[:, 2], v[:, 1]], axis=1)
+    elif up != "Z":
+        raise InputError(f"--up: expected Z or Y, got {up!r}")
+    return v * float(scale)
+
+
+class _CaptureBase:
+    """Shared loading options: axis conversion, scale, repair and vertex budget."""
+
+    def __init__(self, up="Z", scale=1.0, repair=True, vertex_budget=20000):
+        up = str(up).upper()
+        if up not in ("Z", "Y"):
+            raise InputError(f"--up: expected Z or Y, got {up!r}")
+        scale = float(scale)
+        if not np.isfinite(scale) or scale <= 0:
+            raise InputError(f"--scale: expected a positive number, got {scale!r}")
+        self.up, self.scale = up, scale
+        self.repair = bool(repair)
+        self.vertex_budget = vertex_budget
+
+    def __len__(self):
+        return len(self.frames)
+
+    def _options(self) -> str:
+        return f"up={self.up};scale={self.scale!r};repair={self.repair};budget={self.vertex_budget}"
+
+    def _finish(self, vertices, faces, name):
+        v = convert_up(vertices, self.up, self.scale)
+        mesh = trimesh.Trimesh(vertices=v, faces=np.asarray(faces, dtype=np.int64), process=False)
+        return clean_mesh(mesh, repair=self.repair, vertex_budget=self.vertex_budget, source=name)
+
+
+class MeshDirectoryCapture(_CaptureBase):
+    """A directory of mesh files, one per frame.
+
+    Parameters
+    ----------
+    path : str or Path
+        Directory of mesh files (or a single mesh file: a one-frame capture).
+    up : {"Z", "Y"}
+        Up axis of the files.
+    scale : float
+        Multiplier to metres.
+    frames : see :func:`parse_frames`
+    repair : bool
+        Repair broken frames (default) instead of rejecting them.
+    vertex_budget : int or None
+        Decimate frames above this many vertices.
+    """
+
+    def __init__(self, path, up="Z", scale=1.0, frames=None, repair=True, vertex_budget=20000):
+        super().__init__(up, scale, repair, vertex_budget)
+        path = Path(path)
+        if not path.exists():
+            raise InputError(f"{path}: no such file or directory")
+        if path.is_file():
+            files = [path]
+        else:
+            files = sorted(p for p in path.iterdir()
+                           if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+        if not files:
+            raise InputError(f"{path}: no mesh files ({', '.join(MESH_SUFFIXES)})")
+        by_frame = {}
+        for n, f in enumerate(files):
+            k = frame_number(f.name)
+            if k is None:
+                if len(files) > 1:
+                    raise InputError(f"{f}: no frame number in the file name")
+                k = 0
+            if k in by_frame:
+                raise InputError(f"{f}: frame {k} also given by {by_frame[k].name}")
+            by_frame[k] = f
+        order = sorted(by_frame)
+        chosen = _select(order, parse_frames(frames))
+        if not chosen:
+            raise InputError(f"--frames: no frames of {path} in {frames!r}")
+        self.path = str(path)
+        self.frames = chosen
+        self.files = [str(by_frame[k]) for k in chosen]
+
+    def name(self, i: int) -> str:
+        """The file of frame index ``i``."""
+        return self.files[i]
+
+    def fingerprint(self, i: int) -> str:
+        """SHA-1 of the file's bytes and the reading options."""
+        h = hashlib.sha1()
+        try:
+            with open(self.files[i], "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+        except OSError as e:
+            raise InputError(f"{self.files[i]}: cannot read ({e.strerror or e})") from None
+        h.update(self._options().encode())
+        return h.hexdigest()
+
+    def load(self, i: int) -> trimesh.Trimesh:
+        """Frame index ``i`` as a cleaned closed mesh in Z-up metres."""
+        f = self.files[i]
+        if not os.path.exists(f):
+            raise InputError(f"{f}: file not found")
+        if os.path.getsize(f) == 0:
+            raise InputError(f"{f}: the file is empty")
+        try:
+            mesh = trimesh.load(f, force="mesh", process=False)
+        except Exception as e:  # trimesh raises many types for corrupt files
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise InputError(f"{f}: cannot read the mesh ({msg})") from None
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise InputError(f"{f}: the file holds no triangles")
+        return self._finish(mesh.vertices, mesh.faces, f)
+
+
+class MeshArraysCapture(_CaptureBase):
+    """An in-memory mesh sequence (the Blender side's evaluated meshes).
+
+    Parameters
+    ----------
+    frames : sequence of int
+    vertices_list, faces_list : sequences of (V, 3) float and (F, 3) int arrays
+    names : sequence of str, optional
+        Shown in messages (default ``frame <n>``).
+    up, scale, repair, vertex_budget : as for :class:`MeshDirectoryCapture`.
+    """
+
+    def __init__(self, frames, vertices_list, faces_list, names=None, up="Z", scale=1.0,
+                 repair=True, vertex_budget=20000):
+        super().__init__(up, scale, repair, vertex_budget)
+        frames = [int(f) for f in frames]
+        if not (len(frames) == len(vertices_list) == len(faces_list)):
+            raise InputError("mesh arrays: frames, vertices and faces differ in length")
+        if len(set(frames)) != len(frames):
+            raise InputError("mesh arrays: duplicate frame numbers")
+        order = np.argsort(frames, kind="stable")
+        self.frames = [frames[i] for i in order]
+        self.vertices = [np.ascontiguousarray(vertices_list[i], dtype=np.float64) for i in order]
+        self.faces = [np.ascontiguousarray(faces_list[i], dtype=np.int64) for i in order]
+        names = list(names) if names is not None else [f"frame {f}" for f in frames]
+        self.names = [names[i] for i in order]
+
+    def name(self, i: int) -> str:
+        return self.names[i]
+
+    def fingerprint(self, i: int) -> str:
+        h = hashlib.sha1()
+        h.update(self.vertices[i].tobytes())
+        h.update(self.faces[i].tobytes())
+        h.update(self._options().encode())
+        return h.hexdigest()
+
+    def load(self, i: int) -> trimesh.Trimesh:
+        v, f = self.vertices[i], self.faces[i]
+        if v.ndim != 2 or v.shape[1:] != (3,) or f.ndim != 2 or f.shape[1:] != (3,):
+            raise InputError(f"{self.names[i]}: expected (V, 3) vertices and (F, 3) triangles")
+        if len(f) == 0:
+            raise InputError(f"{self.names[i]}: the mesh is empty (no faces)")
+        if f.min() < 0 or f.max() >= len(v):
+            raise InputError(f"{self.names[i]}: face indices out of range")
+        return self._finish(v, f, self.names[i])
+
+
+def open_capture(path, up="Z", scale=1.0, frames=None, repair=True, vertex_budget=20000):
+    """Open a mesh-sequence capture (a directory of mesh files, or one mesh file).
+
+    Parameters
+    ----------
+    path : str or Path
+    up : {"Z", "Y"}
+    scale : float
+    frames : None, "FIRST:LAST", (first, last) or an iterable of frame numbers
+    repair : bool
+    vertex_budget : int or None
+
+    Returns
+    -------
+    MeshDirectoryCapture
+    """
+    return MeshDirectoryCapture(path, up=up, scale=scale, frames=frames, repair=repair,
+                                vertex_budget=vertex_budget)

@@ -1,0 +1,329 @@
+"""Per-frame shape structure (paper section 2.1, steps 2-3; inputs of section 2.2).
+
+``analyse_mesh`` turns one closed surface into a :class:`FrameStructure`: the integral geodesic
+function (Eq. 1, :mod:`core.geodesic`), the multiresolution Reeb graph (:mod:`core.reeb`), the
+occupancy grid and the pseudo-endoskeleton Reeb graph (:mod:`core.perg`) and its topology
+(:mod:`core.topology`). ``analyse_sequence`` does it for every frame of a capture: frames are
+independent, so they run in a process pool (spawn start method, as Blender needs; a
+single-process fallback), results come back in frame order, only the structures are kept (never
+the meshes), and each can be cached on disk under a key of the frame's content and the
+parameters.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing
+import os
+import pickle
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import asdict, dataclass, field
+
+import networkx as nx
+import numpy as np
+import trimesh
+
+from .errors import InputError, ReebRigError
+from .geodesic import integral_geodesic
+from .perg import Occupancy, build_perg, occupancy_from_mesh
+from .reeb import MultiResolutionSummary, build_mrg
+from .surface import decimate
+from .topology import Topology, topology_of
+
+__all__ = ["ShapeParams", "FrameStructure", "analyse_mesh", "analyse_sequence", "cache_key",
+           "SHAPE_VERSION"]
+
+#: Bumped whenever the per-frame results change; part of the cache key.
+SHAPE_VERSION = "shape-1"
+
+
+@dataclass(frozen=True)
+class ShapeParams:
+    """Every parameter of the per-frame stages (part of the cache key).
+
+    Attributes
+    ----------
+    vertex_budget : int
+        Frames above this many vertices are decimated first.
+    n_base : int
+        Base vertices of the integral geodesic (Hilaga et al.).
+    resolution : int
+        Finest Reeb-graph resolution R (2**R intervals of mu).
+    base_level : int
+        Resolution the pERG cut starts from.
+    prune_area, prune_mu : float
+        Tip branches under this area share, or spanning less than this range of mu, are pruned.
+    voxels : int
+        Occupancy grid cells along the body's largest extent.
+    refine_limbs : bool
+        Take limbs to the finest resolution in the pERG.
+    """
+
+    vertex_budget: int = 20000
+    n_base: int = 48
+    resolution: int = 5
+    base_level: int = 3
+    prune_area: float = 0.002
+    prune_mu: float = 0.08
+    voxels: int = 128
+    refine_limbs: bool = True
+
+    def key(self) -> str:
+        """Stable text of the parameters and the code version."""
+        items = ";".join(f"{k}={v!r}" for k, v in sorted(asdict(self).items()))
+        return f"{SHAPE_VERSION};{items}"
+
+
+@dataclass
+class FrameStructure:
+    """The shape structure of one frame.
+
+    Attributes
+    ----------
+    frame : int
+    source : str
+        File (or name) of the frame.
+    perg : nx.Graph
+        Pseudo-endoskeleton Reeb graph; node attributes ``pos``, ``area``, ``mu``, ``level``,
+        ``radius``, ``parent`` (and ``via`` on waypoints routed inside); edge attribute ``loops``.
+    mrg : MultiResolutionSummary
+        Every level's Reeb graph with node attributes.
+    topology : Topology
+    occupancy : Occupancy
+    area : float
+        Surface area.
+    bounds : (2, 3) array
+        Bounding box of the surface.
+    n_vertices : int
+        Vertices of the analysed surface.
+    timings : dict
+        Seconds per stage.
+    """
+
+    frame: int
+    source: str
+    perg: nx.Graph
+    mrg: MultiResolutionSummary
+    topology: Topology
+    occupancy: Occupancy
+    area: float
+    bounds: np.ndarray
+    n_vertices: int = 0
+    timings: dict = field(default_factory=dict)
+
+
+def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame: int = 0,
+                 source: str = "mesh", keep_regions: bool = False):
+    """Shape structure of one closed surface.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        A closed surface (as ``capture.load`` returns), Z-up metres.
+    params : ShapeParams
+    frame : int
+    source : str
+        Named in messages.
+    keep_regions : bool
+        Also return the pERG node of every vertex of ``mesh``.
+
+    Returns
+    -------
+    FrameStructure, or (FrameStructure, labels) with ``keep_regions``, where ``labels[v]`` is an
+    index into ``list(structure.perg.nodes)`` (-1 for none).
+    """
+    params = params or ShapeParams()
+    t = {}
+    t0 = time.perf_counter()
+    if len(mesh.vertices) < 4 or len(mesh.faces) < 4:
+        raise InputError(f"{source}: the mesh is empty or degenerate")
+    work = mesh
+    if params.vertex_budget and len(mesh.vertices) > params.vertex_budget:
+        work = decimate(mesh, params.vertex_budget)
+    t["decimate"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mu = integral_geodesic(work, n_base=params.n_base)
+    t["geodesic"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mrg = build_mrg(work, mu, resolution=params.resolution, prune_area=params.prune_area,
+                    prune_mu=params.prune_mu)
+    t["reeb"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pitch = float(np.max(work.extents)) / params.voxels
+    occ = occupancy_from_mesh(work, pitch)
+    t["occupancy"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    perg, labels, nodes = build_perg(mrg, occ, base_level=params.base_level,
+                                     refine_limbs=params.refine_limbs)
+    top = topology_of(perg)
+    summary = mrg.summary()
+    t["perg"] = time.perf_counter() - t0
+    occ.release()
+    fs = FrameStructure(frame=int(frame), source=str(source), perg=perg, mrg=summary,
+                        topology=top, occupancy=occ, area=float(work.area),
+                        bounds=np.asarray(work.bounds, dtype=float), n_vertices=len(work.vertices),
+                        timings=t)
+    if not keep_regions:
+        return fs
+    order = list(perg.nodes)
+    remap = np.array([order.index(k) for k in nodes] + [-1])
+    labels = remap[np.where(labels >= 0, labels, len(nodes))]
+    if work is not mesh:
+        from scipy.spatial import cKDTree
+
+        _, near = cKDTree(np.asarray(work.vertices)).query(np.asarray(mesh.vertices))
+        labels = labels[near]
+    return fs, labels
+
+
+def cache_key(capture, i: int, params: ShapeParams) -> str:
+    """Cache file stem of frame index ``i``: digest of its content fingerprint and the params."""
+    h = hashlib.sha256()
+    h.update(str(capture.fingerprint(i)).encode())
+    h.update(params.key().encode())
+    return h.hexdigest()[:40]
+
+
+def _cache_read(cache, key):
+    if cache is None:
+        return None
+    path = os.path.join(cache, key + ".pkl")
+    try:
+        with open(path, "rb") as fh:
+            return pickle.load(fh)
+    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError, ValueError):
+        return None
+
+
+def _cache_write(cache, key, fs):
+    if cache is None:
+        return
+    os.makedirs(cache, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=cache, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            pickle.dump(fs, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, os.path.join(cache, key + ".pkl"))
+    except OSError:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+_WORKER = {}
+
+
+def _init_worker(capture, params):
+    # One core per worker: keep numerical libraries from oversubscribing the machine.
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    _WORKER["capture"] = capture
+    _WORKER["params"] = params
+
+
+def _analyse_index(i, capture=None, params=None):
+    capture = capture if capture is not None else _WORKER["capture"]
+    params = params if params is not None else _WORKER["params"]
+    t0 = time.perf_counter()
+    mesh = capture.load(i)
+    load = time.perf_counter() - t0
+    fs = analyse_mesh(mesh, params, frame=capture.frames[i], source=capture.name(i))
+    fs.timings = {"load": load, **fs.timings}
+    return fs
+
+
+def _resolve_jobs(jobs, n):
+    if jobs is None or jobs <= 0:
+        jobs = os.cpu_count() or 1
+    return max(1, min(int(jobs), n))
+
+
+def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | None = None,
+                     cache: str | None = None):
+    """Shape structures of every frame of a capture, in frame order.
+
+    Parameters
+    ----------
+    capture : capture object (``frames``, ``name``, ``fingerprint``, ``load``)
+    params : ShapeParams
+    jobs : int, optional
+        Worker processes (default: all cores; 1 runs in this process).
+    cache : str, optional
+        Directory of cached per-frame structures.
+
+    Yields
+    ------
+    ("frame", done, total, FrameStructure)
+    """
+    params = params or ShapeParams()
+    n = len(capture.frames)
+    if n == 0:
+        return
+    keys = [None] * n
+    if cache is not None:
+        try:
+            os.makedirs(cache, exist_ok=True)
+        except OSError as e:
+            raise InputError(f"--cache: cannot create {cache} ({e.strerror or e})") from None
+        keys = [cache_key(capture, i, params) for i in range(n)]
+    cached = [_cache_read(cache, k) if k else None for k in keys]
+    todo = [i for i in range(n) if cached[i] is None]
+    jobs = _resolve_jobs(jobs, max(1, len(todo)))
+    results = {}
+    done = 0
+
+    def finish(i, fs):
+        if cached[i] is None:
+            _cache_write(cache, keys[i], fs)
+        return fs
+
+    executor = None
+    if jobs > 1 and len(todo) > 1:
+        try:
+            ctx = multiprocessing.get_context("spawn")
+            executor = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
+                                           initializer=_init_worker, initargs=(capture, params))
+        except (OSError, ValueError, ImportError, NotImplementedError):
+            executor = None
+    futures = {}
+    window = 2 * jobs
+    pending = list(todo)
+    try:
+        for i in range(n):
+            if cached[i] is not None:
+                done += 1
+                yield ("frame", done, n, cached[i])
+                continue
+            if executor is not None:
+                while pending and len(futures) < window:
+                    j = pending.pop(0)
+                    try:
+                        futures[j] = executor.submit(_analyse_index, j)
+                    except (BrokenProcessPool, RuntimeError):
+                        executor = None
+                        pending.insert(0, j)
+                        break
+            fs = None
+            if i in futures:
+                try:
+                    fs = futures.pop(i).result()
+                except (BrokenProcessPool, pickle.PicklingError, EOFError, OSError):
+                    # The pool could not run (e.g. no usable interpreter): finish here.
+                    if executor is not None:
+                        executor.shutdown(wait=False, cancel_futures=True)
+                    executor = None
+                    futures.clear()
+                    fs = None
+            if fs is None:
+                if i in pending:
+                    pending.remove(i)
+                fs = _analyse_index(i, capture, params)
+            done += 1
+            yield ("frame", done, n, finish(i, fs))
+    except ReebRigError:
+        raise
+    finally:
+        if executor is not None:
+            executor.shutdown(wait=False, cancel_futures=True)
