@@ -103,3 +103,43 @@ def test_installed_zip_registers_the_addon(linux_zip, tmp_path):
         assert op in info["operators"]
     assert info["panel"]
     assert str(tmp_path / "user") in info["file"]
+
+
+EXTRACT_SCRIPT = r"""
+import json, sys
+import bpy
+zip_path, work = sys.argv[1], sys.argv[2]
+bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",
+                                         enable_on_install=True)
+import importlib
+synthetic = importlib.import_module("bl_ext.user_default.reebrig.core.synthetic")
+summary = synthetic.write_capture(work + "/walk", synthetic.walk(frames=20))
+bpy.context.scene.reebrig.source = work + "/walk/meshes"
+status = bpy.ops.reebrig.extract()
+arm = bpy.context.scene.reebrig.armature
+out = {"status": sorted(status), "armature": arm.name if arm else None,
+       "bones": len(arm.data.bones) if arm else 0,
+       "module": type(bpy.context.scene.reebrig).__module__}
+print("RESULT " + json.dumps(out))
+"""
+
+
+def _pipeline_complete():
+    core = ROOT / "core"
+    return all((core / f"{m}.py").exists() for m in ("integrate", "frames", "topology",
+                                                      "capture", "synthetic", "motion"))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _pipeline_complete(), reason="core.integrate not written yet")
+def test_installed_extension_runs_extract(linux_zip, tmp_path):
+    pytest.importorskip("bpy")
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
+    out = subprocess.run([sys.executable, "-c", EXTRACT_SCRIPT, str(linux_zip), str(tmp_path)],
+                         env=env, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert out.returncode == 0 and lines, out.stdout[-2000:] + out.stderr[-2000:]
+    info = json.loads(lines[-1][len("RESULT "):])
+    assert info["status"] == ["FINISHED"]
+    assert info["armature"] and info["bones"] >= 10
+    assert info["module"].startswith("bl_ext.user_default.reebrig")
