@@ -1,0 +1,709 @@
+"""Articulated synthetic captures with ground truth (the paper's CG experiment, sec. 3).
+
+The paper evaluates its structures on sequences of a CG human whose joints are known, with
+R_detection and E_dist (Eq. 7-9) normalised by the body height H. This module poses the
+canonical body of :mod:`core.body` by a motion (a BVH clip through :mod:`core.bvh`, or a
+built-in procedural walk, large arm swing, or self-contact motion in which the hands touch the
+hips and then the head: the frames where the Reeb graph's topology breaks, sec. 2.2), and
+writes for every frame a watertight mesh (signed-distance union of tapered limbs, marching
+cubes), the ground truth in the ``ground_truth.json`` contract of DESIGN.md (the 22 scored
+joints, the contact flag, the extremities), and optionally silhouettes from N calibrated
+cameras in the multi-view contract.
+
+Layout written by :func:`write_capture`::
+
+    out_dir/meshes/frame_0001.ply ...
+    out_dir/ground_truth.json
+    out_dir/multiview/cameras.json, out_dir/multiview/cam00/0001.png ...   (cameras > 0)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .body import (ANKLE_HEIGHT, FK_PARENTS, J, JOINTS, SCORED, SCORED_PARENTS, EXTREMITIES,
+                   Body, rest_pose, sole_heights)
+from .errors import InputError
+
+FORMAT = "reebrig-ground-truth"
+VERSION = 1
+
+
+@dataclass
+class Motion:
+    """Positions of the canonical joints (:data:`core.body.JOINTS`) over frames.
+
+    Attributes
+    ----------
+    name : str
+        ``walk``, ``arm_swing``, ``self_contact`` or ``bvh``.
+    positions : (F, len(JOINTS), 3) float array
+        Z-up metres, soles on z = 0 in the standing frames.
+    fps : float
+    height : float
+        Standing height H the body was made for.
+    source : str
+        Where the motion came from (``procedural:walk``, a BVH path).
+    parameters : dict
+        The motion's own parameters (recorded in ``ground_truth.json``).
+    frames : list of int
+        Frame numbers (1, 2, ...).
+    """
+
+    name: str
+    positions: np.ndarray
+    fps: float
+    height: float
+    source: str
+    parameters: dict = field(default_factory=dict)
+    frames: list = field(default_factory=list)
+
+    def __post_init__(self):
+        self.positions = np.asarray(self.positions, dtype=float)
+        if not self.frames:
+            self.frames = list(range(1, len(self.positions) + 1))
+
+    def __len__(self):
+        return len(self.positions)
+
+
+# --------------------------------------------------------------------------------------------
+# Kinematics helpers
+# --------------------------------------------------------------------------------------------
+
+def _rot(axis: str, degrees) -> np.ndarray:
+    from .bvh import axis_rotations
+    return axis_rotations("xyz".index(axis), np.asarray(degrees, dtype=float))
+
+
+def _fk_order():
+    depth = {}
+
+    def d(name):
+        if name not in depth:
+            p = FK_PARENTS[J[name]]
+            depth[name] = 0 if p is None else d(p) + 1
+        return depth[name]
+    return sorted(JOINTS, key=d)
+
+
+_ORDER = _fk_order()
+
+
+def pose_fk(rest: np.ndarray, local: dict, root) -> np.ndarray:
+    """Forward kinematics of the canonical skeleton.
+
+    Parameters
+    ----------
+    rest : (len(JOINTS), 3) array
+        Rest positions.
+    local : dict name -> (F, 3, 3)
+        Local rotation of the bones that start at each joint (identity when absent), in the
+        parent's frame: ``world_j = world_parent @ local_j``; a child sits at
+        ``pos_j + world_j @ (rest_child - rest_j)``.
+    root : (F, 3) array
+        Position of ``hips``.
+
+    Returns
+    -------
+    (F, len(JOINTS), 3) array
+    """
+    root = np.atleast_2d(np.asarray(root, dtype=float))
+    F = len(root)
+    pos = np.zeros((F, len(JOINTS), 3))
+    world = {}
+    eye = np.broadcast_to(np.eye(3), (F, 3, 3))
+    for name in _ORDER:
+        j = J[name]
+        p = FK_PARENTS[j]
+        if p is None:
+            pos[:, j] = root
+            world[name] = local.get(name, eye)
+            continue
+        pos[:, j] = pos[:, J[p]] + np.einsum("fij,j->fi", world[p], rest[j] - rest[J[p]])
+        world[name] = np.einsum("fij,fjk->fik", world[p], local.get(name, eye))
+    return pos
+
+
+def _ground(positions: np.ndarray, height: float) -> np.ndarray:
+    """Shift each frame vertically so its lowest sole point is on z = 0."""
+    out = positions.copy()
+    out[..., 2] -= sole_heights(positions, height)[..., None]
+    return out
+
+
+def _centre(positions: np.ndarray) -> np.ndarray:
+    """Put the mean root XY of the clip at the origin."""
+    out = positions.copy()
+    out[..., :2] -= positions[:, J["hips"], :2].mean(axis=0)
+    return out
+
+
+def _check_count(frames, fps, height):
+    if int(frames) != frames or frames < 1:
+        raise InputError(f"frames: must be a positive integer, got {frames}")
+    if not fps > 0:
+        raise InputError(f"fps: must be positive, got {fps}")
+    if not height > 0:
+        raise InputError(f"height: must be positive, got {height}")
+
+
+# --------------------------------------------------------------------------------------------
+# Procedural motions
+# --------------------------------------------------------------------------------------------
+
+def walk(frames: int = 60, fps: float = 30.0, height: float = 1.75, speed: float | None = None,
+         cycle: float = 1.1) -> Motion:
+    """A procedural walk along -Y (the direction the body faces).
+
+    Parameters
+    ----------
+    frames, fps, height
+        Length, rate and body height H.
+    speed : float, optional
+        Metres per second (default 0.69 H per second, 1.2 m/s for 1.75 m); 0 walks in place.
+    cycle : float
+        Seconds per gait cycle (two steps).
+    """
+    _check_count(frames, fps, height)
+    speed = 0.69 * height if speed is None else float(speed)
+    t = np.arange(frames) / fps
+    phase = 2 * np.pi * t / cycle
+    rest = rest_pose(height, abduction=7.0)
+    local = {}
+    for side, off in (("L", 0.0), ("R", np.pi)):
+        ph = phase + off
+        hip = 24.0 * np.sin(ph) + 4.0
+        swing = np.clip(np.cos(ph + 0.05 * np.pi), 0, None)  # > 0 while the leg swings
+        knee = 5.0 + 58.0 * swing ** 2 + 10.0 * np.clip(np.cos(ph - 0.65 * np.pi), 0, None) ** 4
+        # stance: the foot stays flat (the ankle cancels the shin's pitch); swing: toes up
+        dorsi = (knee - hip) * (1.0 - swing) + 10.0 * swing
+        local[f"thigh.{side}"] = _rot("x", -hip)
+        local[f"shin.{side}"] = _rot("x", knee)
+        local[f"foot.{side}"] = _rot("x", -dorsi)
+        local[f"upper_arm.{side}"] = _rot("x", 18.0 * np.sin(ph))
+        local[f"forearm.{side}"] = _rot("x", -(18.0 - 10.0 * np.sin(ph)))
+    local["hips"] = _rot("z", 5.0 * np.sin(phase))
+    local["spine"] = _rot("z", -3.0 * np.sin(phase))
+    local["chest"] = _rot("z", -3.0 * np.sin(phase))
+    root = np.tile(rest[J["hips"]], (frames, 1))
+    root[:, 1] -= speed * t
+    root[:, 0] += 0.012 * height * np.sin(phase)
+    pos = _centre(_ground(pose_fk(rest, local, root), height))
+    return Motion("walk", pos, fps, height, "procedural:walk",
+                  dict(frames=frames, fps=fps, height=height, speed=speed, cycle=cycle))
+
+
+def arm_swing(frames: int = 90, fps: float = 30.0, height: float = 1.75,
+              amplitude: float = 90.0) -> Motion:
+    """Large arm swings: first forward/back in opposition, then both arms up to the side.
+
+    The first half swings the arms in the sagittal plane (forward up to ``amplitude``
+    degrees, back to half of it); the second half raises both arms sideways to ``amplitude``
+    degrees from the body and lowers them. The legs stand.
+    """
+    _check_count(frames, fps, height)
+    rest0 = 8.0
+    rest = rest_pose(height, abduction=rest0)
+    u = np.arange(frames) / max(frames - 1, 1)
+    first = u < 0.5
+    s = np.sin(2 * np.pi * np.clip(u / 0.5, 0, 1))
+    flex_l = np.where(first, np.where(s > 0, amplitude * s, 0.5 * amplitude * s), 0.0)
+    flex_r = np.where(first, np.where(-s > 0, -amplitude * s, -0.5 * amplitude * s), 0.0)
+    abd = np.where(first, 0.0,
+                   (amplitude - rest0) * np.sin(np.pi * np.clip((u - 0.5) / 0.5, 0, 1)) ** 2)
+    local = {}
+    for side, flex, sign in (("L", flex_l, -1.0), ("R", flex_r, 1.0)):
+        local[f"upper_arm.{side}"] = np.einsum("fij,fjk->fik", _rot("y", sign * abd),
+                                               _rot("x", -flex))
+        local[f"forearm.{side}"] = _rot("x", np.full(frames, -10.0))
+    local["spine"] = _rot("z", 6.0 * (flex_l - flex_r) / (1.5 * amplitude))
+    root = np.tile(rest[J["hips"]], (frames, 1))
+    pos = _centre(_ground(pose_fk(rest, local, root), height))
+    return Motion("arm_swing", pos, fps, height, "procedural:arm_swing",
+                  dict(frames=frames, fps=fps, height=height, amplitude=amplitude))
+
+
+def two_bone_ik(shoulder, target, l1: float, l2: float, pole):
+    """Analytic two-bone IK: elbow and reached wrist (F, 3) for a target and a pole direction.
+
+    The wrist lands on ``target`` when it is within reach (``|l1 - l2| < d < l1 + l2``),
+    otherwise on the nearest reachable point of the line to it; the elbow bends towards
+    ``pole``.
+    """
+    shoulder, target, pole = (np.atleast_2d(np.asarray(x, dtype=float))
+                              for x in (shoulder, target, pole))
+    d_vec = target - shoulder
+    d = np.linalg.norm(d_vec, axis=1)
+    u = d_vec / np.maximum(d, 1e-12)[:, None]
+    d = np.clip(d, abs(l1 - l2) * 1.0001 + 1e-9, (l1 + l2) * 0.9999)
+    n = pole - np.sum(pole * u, axis=1, keepdims=True) * u
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    cos_a = np.clip((l1 ** 2 + d ** 2 - l2 ** 2) / (2 * l1 * d), -1.0, 1.0)
+    elbow = shoulder + l1 * (cos_a[:, None] * u + np.sqrt(1 - cos_a ** 2)[:, None] * n)
+    wrist = shoulder + d[:, None] * u
+    return elbow, wrist
+
+
+def _keyframes(u, times, values):
+    """Smooth-step interpolation of key values (K, ...) at key times (K,) for u (F,)."""
+    times = np.asarray(times, dtype=float)
+    values = np.asarray(values, dtype=float)
+    k = np.clip(np.searchsorted(times, u, side="right") - 1, 0, len(times) - 2)
+    span = np.maximum(times[k + 1] - times[k], 1e-12)
+    s = np.clip((u - times[k]) / span, 0.0, 1.0)
+    s = s * s * (3 - 2 * s)
+    shape = (-1,) + (1,) * (values.ndim - 1)
+    return values[k] * (1 - s).reshape(shape) + values[k + 1] * s.reshape(shape)
+
+
+def self_contact(frames: int = 90, fps: float = 30.0, height: float = 1.75) -> Motion:
+    """Hands go to the hips, stay, go up to touch the head, stay, and come back down.
+
+    The wrists follow smoothly interpolated targets and the arms are solved by analytic
+    two-bone IK (:func:`two_bone_ik`); the bone lengths stay those of the rest pose. The
+    frames where the hands touch the body are contact frames of the ground truth.
+    """
+    _check_count(frames, fps, height)
+    H = height
+    rest = rest_pose(H, abduction=8.0)
+    u = np.arange(frames) / max(frames - 1, 1)
+    times = [0.0, 0.06, 0.18, 0.32, 0.42, 0.52, 0.66, 0.76, 0.90, 1.0]
+    pos = np.repeat(rest[None], frames, axis=0)
+    for side, sx in (("L", 1.0), ("R", -1.0)):
+        S = rest[J[f"upper_arm.{side}"]]
+        W0 = rest[J[f"hand.{side}"]]
+        h0 = (rest[J[f"hand.{side}_end"]] - W0) / np.linalg.norm(rest[J[f"hand.{side}_end"]] - W0)
+        m = np.array([sx, 1.0, 1.0])
+        w_hip = np.array([0.100, 0.0, 0.63]) * H * m
+        h_hip = np.array([0.05, 0.0, -1.0]) * m
+        w_out = np.array([0.33, -0.12, 0.78]) * H * m
+        h_out = np.array([0.5, -0.3, 0.8]) * m
+        w_head = np.array([0.066, 0.0, 0.90]) * H * m
+        h_head = np.array([-0.08, 0.0, 1.0]) * m
+        p_rest = np.array([0.3, 1.0, 0.0]) * m
+        p_hip = np.array([1.0, 0.5, 0.0]) * m
+        p_out = np.array([0.3, 0.3, -1.0]) * m
+        p_head = np.array([1.0, -0.15, 0.3]) * m
+        keys_w = [W0, W0, w_hip, w_hip, w_out, w_head, w_head, w_out, W0, W0]
+        keys_h = [h0, h0, h_hip, h_hip, h_out, h_head, h_head, h_out, h0, h0]
+        keys_p = [p_rest, p_rest, p_hip, p_hip, p_out, p_head, p_head, p_out, p_rest, p_rest]
+        target = _keyframes(u, times, keys_w)
+        hand = _keyframes(u, times, keys_h)
+        hand /= np.linalg.norm(hand, axis=1, keepdims=True)
+        pole = _keyframes(u, times, keys_p)
+        l1 = np.linalg.norm(rest[J[f"forearm.{side}"]] - S)
+        l2 = np.linalg.norm(rest[J[f"hand.{side}"]] - rest[J[f"forearm.{side}"]])
+        l3 = np.linalg.norm(rest[J[f"hand.{side}_end"]] - W0)
+        elbow, wrist = two_bone_ik(np.tile(S, (frames, 1)), target, l1, l2, pole)
+        pos[:, J[f"forearm.{side}"]] = elbow
+        pos[:, J[f"hand.{side}"]] = wrist
+        pos[:, J[f"hand.{side}_end"]] = wrist + l3 * hand
+    pos = _centre(pos)
+    return Motion("self_contact", pos, fps, height, "procedural:self_contact",
+                  dict(frames=frames, fps=fps, height=height))
+
+
+PROCEDURAL = {"walk": walk, "arm_swing": arm_swing, "self_contact": self_contact}
+
+
+# --------------------------------------------------------------------------------------------
+# BVH motions
+# --------------------------------------------------------------------------------------------
+
+def bvh_scale(bvh, limb_map, height: float) -> float:
+    """Scale from BVH units to metres that makes the skeleton's standing height ``height``.
+
+    The standing pose is the BVH rest pose with each leg straightened vertically below its
+    hip joint (thigh and shin lengths kept, the foot's rest offsets from the ankle kept); its
+    height is the head top minus the lowest sole point of the body model (heel, ball and toe
+    spheres, whose radii scale with ``height``). The scale is the fixed point of
+    ``s <- s * height / standing_height(s)``.
+    """
+    from .body import standing_height
+    from .bvh import rest_positions, y_up_to_z_up
+    rest = limb_map.positions(y_up_to_z_up(rest_positions(bvh)))
+    for s in ("L", "R"):
+        hip, knee, ankle = (J[f"{n}.{s}"] for n in ("thigh", "shin", "foot"))
+        l1 = np.linalg.norm(rest[knee] - rest[hip])
+        l2 = np.linalg.norm(rest[ankle] - rest[knee])
+        new_ankle = rest[hip] - (0.0, 0.0, l1 + l2)
+        for k in (J[f"toe.{s}"], J[f"toe.{s}_end"]):
+            rest[k] += new_ankle - rest[ankle]
+        rest[knee] = rest[hip] - (0.0, 0.0, l1)
+        rest[ankle] = new_ankle
+    units = rest[J["head_end"], 2] - min(rest[J["foot.L"], 2], rest[J["foot.R"], 2])
+    if not units > 0:
+        raise InputError(f"{bvh.source}: the rest pose has no height (head below the feet)")
+    scale = (1.0 - ANKLE_HEIGHT) * height / units
+    for _ in range(20):
+        h = standing_height(rest * scale, height)
+        scale *= height / h
+        if abs(h - height) < 1e-9 * height:
+            break
+    return float(scale)
+
+
+def bvh_motion(path, height: float = 1.75, stride: int = 4, start: int | None = None,
+               count: int | None = None) -> Motion:
+    """A BVH clip mapped onto the canonical skeleton (Z-up metres, floor at z = 0).
+
+    Parameters
+    ----------
+    path : str or Path
+        BVH file (any channel order; see :mod:`core.bvh`).
+    height : float
+        Standing height H of the subject in its rest pose after scaling.
+    stride : int
+        Take every ``stride``-th BVH frame (default 4: 30 fps from 120 fps).
+    start : int, optional
+        First BVH frame, 0-based (default 0).
+    count : int, optional
+        Number of output frames (default: to the end of the clip).
+
+    The floor is the 2nd percentile over the whole clip of each frame's lowest sole point
+    (heel, ball and toe spheres of the body model), so a few outlier frames do not lift or
+    sink it; the clip's mean root XY (over the selected frames) is put at the origin.
+    """
+    from .bvh import forward_kinematics, map_limbs, read_bvh, y_up_to_z_up
+    if not height > 0:
+        raise InputError(f"height: must be positive, got {height}")
+    if int(stride) != stride or stride < 1:
+        raise InputError(f"stride: must be a positive integer, got {stride}")
+    bvh = read_bvh(path)
+    lm = map_limbs(bvh)
+    start = 0 if start is None else int(start)
+    if not 0 <= start < bvh.frame_count:
+        raise InputError(f"{path}: start frame {start} is outside the clip's "
+                         f"{bvh.frame_count} frames")
+    sel = np.arange(start, bvh.frame_count, int(stride))
+    if count is not None:
+        if count < 1:
+            raise InputError(f"count: must be positive, got {count}")
+        sel = sel[:int(count)]
+    scale = bvh_scale(bvh, lm, height)
+    fk, _ = forward_kinematics(bvh)
+    allpos = lm.positions(y_up_to_z_up(fk)) * scale
+    floor = float(np.percentile(sole_heights(allpos, height), 2.0))
+    pos = allpos[sel]
+    pos[..., 2] -= floor
+    pos = _centre(pos)
+    fps = bvh.fps / stride
+    if abs(fps - round(fps)) < 1e-3 * fps:  # 1/.0083333 s -> 30, not 30.00012
+        fps = float(round(fps))
+    return Motion("bvh", pos, fps, height, str(path),
+                  dict(height=height, stride=int(stride), start=start, frames=len(sel),
+                       source_fps=round(bvh.fps, 6), scale=scale,
+                       mapping={k: bvh.names[v] for k, v in lm.index.items()}))
+
+
+# --------------------------------------------------------------------------------------------
+# Capture generation
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class CaptureSummary:
+    """What :func:`write_capture` wrote."""
+
+    out_dir: Path
+    frames: list
+    vertices: list
+    contact_frames: list
+    voxel: float
+    height: float
+    cameras: int
+    seconds: float
+    watertight: bool
+
+    def __str__(self):
+        v = np.asarray(self.vertices)
+        return (f"{self.out_dir}: {len(self.frames)} frames (H {self.height:.3f} m, voxel "
+                f"{self.voxel * 1000:.1f} mm), {int(v.min())}-{int(v.max())} vertices per mesh"
+                f"{', all watertight' if self.watertight else ', NOT all watertight'}, "
+                f"{len(self.contact_frames)} contact frames, {self.cameras} cameras, "
+                f"{self.seconds:.1f} s")
+
+
+def _frame_job(job):
+    """Worker: mesh (and silhouettes) of one frame; returns its counts and contact flag."""
+    body = Body(job["height"], job["voxel"], job["blend"])
+    pose = job["pose"]
+    mesh = body.mesh(pose, source=f"frame {job['frame']}")
+    mesh.export(job["mesh_path"])
+    if job["cameras"]:
+        from .silhouette import render_silhouette, write_silhouette_png
+        for cam in job["cameras"]:
+            mask = render_silhouette(cam, mesh.vertices, mesh.faces)
+            write_silhouette_png(Path(job["mv_dir"]) / cam.name / f"{job['frame']:04d}.png", mask)
+    return dict(frame=job["frame"], vertices=len(mesh.vertices), faces=len(mesh.faces),
+                watertight=bool(mesh.is_watertight), contact=body.contact(pose))
+
+
+def _pool(jobs):
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
+
+
+def _clear(out: Path):
+    for p in (out / "meshes").glob("frame_*.ply"):
+        p.unlink()
+    mv = out / "multiview"
+    if mv.is_dir():
+        for d in mv.glob("cam*"):
+            if d.is_dir():
+                for p in d.glob("*.png"):
+                    p.unlink()
+
+
+def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: int = 0,
+                  image_size: int = 320, jobs: int = 1, progress=None) -> CaptureSummary:
+    """Write a synthetic capture of a motion: meshes, ground truth, optional silhouettes.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Created if missing; earlier ``meshes/frame_*.ply`` and ``multiview/cam*/*.png`` in it
+        are replaced.
+    motion : Motion
+    voxel : float, optional
+        Grid pitch of the body's distance field (default H / 128). Also the contact distance.
+    cameras : int
+        Number of ring cameras (:func:`core.cameras.ring_rig`) for ``multiview/``; 0 for none.
+    image_size : int
+        Silhouette width and height in pixels.
+    jobs : int
+        Worker processes (1: in this process).
+    progress : callable, optional
+        ``progress(done, total)`` after each frame.
+
+    Returns
+    -------
+    CaptureSummary
+    """
+    t0 = time.perf_counter()
+    H = float(motion.height)
+    body = Body(H, voxel)
+    if cameras and (int(cameras) != cameras or cameras < 2):
+        raise InputError(f"cameras: need 0 or at least 2 cameras, got {cameras}")
+    if int(image_size) != image_size or image_size < 16:
+        raise InputError(f"image_size: must be an integer of at least 16, got {image_size}")
+    if int(jobs) != jobs or jobs < 1:
+        raise InputError(f"jobs: must be a positive integer, got {jobs}")
+    out = Path(out_dir)
+    (out / "meshes").mkdir(parents=True, exist_ok=True)
+    _clear(out)
+    cams = []
+    mv = out / "multiview"
+    if cameras:
+        from .cameras import ring_rig, write_cameras_json
+        pos = motion.positions
+        lo = pos.reshape(-1, 3).min(axis=0) - 0.12 * H
+        hi = pos.reshape(-1, 3).max(axis=0) + 0.12 * H
+        lo[2], hi[2] = min(lo[2], -0.02 * H), max(hi[2], 1.04 * H)
+        volume = np.stack([lo, hi])
+        centre = volume.mean(axis=0)
+        radius = max(4.0 * H / 1.75, 1.6 * float(np.linalg.norm(hi - lo)))
+        cams = ring_rig(n=int(cameras), center=centre, radius=radius, width=int(image_size),
+                        height=int(image_size), volume=volume)
+        mv.mkdir(exist_ok=True)
+        for c in cams:
+            (mv / c.name).mkdir(exist_ok=True)
+        write_cameras_json(mv / "cameras.json", cams, volume=volume)
+    job_list = [dict(height=H, voxel=body.voxel, blend=body.blend, pose=motion.positions[i],
+                     frame=int(f), mesh_path=str(out / "meshes" / f"frame_{int(f):04d}.ply"),
+                     cameras=cams, mv_dir=str(mv)) for i, f in enumerate(motion.frames)]
+    results = []
+    total = len(job_list)
+    if jobs == 1 or total == 1:
+        for job in job_list:
+            results.append(_frame_job(job))
+            if progress:
+                progress(len(results), total)
+    else:
+        with _pool(int(jobs)) as pool:
+            for r in pool.map(_frame_job, job_list, chunksize=1):
+                results.append(r)
+                if progress:
+                    progress(len(results), total)
+    frames_doc = []
+    for i, (f, r) in enumerate(zip(motion.frames, results)):
+        pose = motion.positions[i]
+        ext = body.extremities(pose)
+        frames_doc.append({"frame": int(f),
+                           "positions": np.round(pose[:len(SCORED)], 6).tolist(),
+                           "contact": bool(r["contact"]),
+                           "extremities": {k: np.round(v, 6).tolist() for k, v in ext.items()}})
+    params = {"height": H, "voxel": body.voxel, "blend": body.blend, "fps": motion.fps,
+              "stride": motion.parameters.get("stride", 1), "cameras": int(cameras),
+              "image_size": int(image_size), "motion": motion.name, "source": motion.source,
+              "frame_count": total, "motion_parameters": _jsonable(motion.parameters)}
+    doc = {"format": FORMAT, "version": VERSION, "height": H, "up": "Z", "units": "m",
+           "joints": [{"name": n, "parent": p} for n, p in zip(SCORED, SCORED_PARENTS)],
+           "parameters": params, "frames": frames_doc}
+    path = out / "ground_truth.json"
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, path)
+    return CaptureSummary(out_dir=out, frames=list(motion.frames),
+                          vertices=[r["vertices"] for r in results],
+                          contact_frames=[r["frame"] for r in results if r["contact"]],
+                          voxel=body.voxel, height=H, cameras=int(cameras),
+                          seconds=time.perf_counter() - t0,
+                          watertight=all(r["watertight"] for r in results))
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def demo_capture(out_dir, cameras: int = 0, jobs: int = 1, progress=None) -> CaptureSummary:
+    """The built-in demo: 60 frames of the procedural walk at default settings."""
+    return write_capture(out_dir, walk(), cameras=cameras, jobs=jobs, progress=progress)
+
+
+# --------------------------------------------------------------------------------------------
+# Reading ground truth
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class GroundTruth:
+    """A parsed ``ground_truth.json``.
+
+    Attributes
+    ----------
+    height : float
+    joint_names : list of str
+    parents : list of (str or None)
+    frames : list of int
+    positions : (F, J, 3) float array
+    contact : (F,) bool array
+    extremities : dict name -> (F, 3) float array
+    parameters : dict
+    source : str
+    """
+
+    height: float
+    joint_names: list
+    parents: list
+    frames: list
+    positions: np.ndarray
+    contact: np.ndarray
+    extremities: dict
+    parameters: dict
+    source: str
+
+    def parent_indices(self) -> list:
+        return [-1 if p is None else self.joint_names.index(p) for p in self.parents]
+
+
+def read_ground_truth(path) -> GroundTruth:
+    """Read and validate a ``ground_truth.json`` (DESIGN.md contract).
+
+    Raises
+    ------
+    InputError
+        One line naming the file and the problem.
+    """
+    path = Path(path)
+
+    def fail(problem):
+        raise InputError(f"{path}: {problem}")
+
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        fail("no such ground-truth file")
+    except OSError as exc:
+        fail(f"cannot read ({exc.strerror or exc})")
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        fail(f"not valid JSON ({exc})")
+    if not isinstance(doc, dict):
+        fail("not a ground-truth file (the top level is not an object)")
+    if doc.get("format") != FORMAT:
+        fail(f"format is {doc.get('format')!r}, expected {FORMAT!r}")
+    if doc.get("version") != VERSION:
+        fail(f"unsupported version {doc.get('version')!r} (this reader knows {VERSION})")
+    height = doc.get("height")
+    if isinstance(height, bool) or not isinstance(height, (int, float)) or not height > 0:
+        fail(f"height must be a positive number, found {height!r}")
+    if doc.get("up", "Z") != "Z":
+        fail(f"up must be 'Z', found {doc.get('up')!r}")
+    joints = doc.get("joints")
+    if not isinstance(joints, list) or not joints:
+        fail("joints must be a non-empty list")
+    names, parents = [], []
+    for i, j in enumerate(joints):
+        if not isinstance(j, dict) or not isinstance(j.get("name"), str) or not j["name"]:
+            fail(f"joints[{i}] must be an object with a name")
+        if j["name"] in names:
+            fail(f"joints[{i}]: duplicate joint name {j['name']!r}")
+        p = j.get("parent")
+        if p is not None and p not in names:
+            fail(f"joints[{i}] ({j['name']}): parent {p!r} is not an earlier joint")
+        names.append(j["name"])
+        parents.append(p)
+    frames = doc.get("frames")
+    if not isinstance(frames, list) or not frames:
+        fail("frames must be a non-empty list")
+    numbers, positions, contact = [], [], []
+    ext = {k: [] for k in EXTREMITIES}
+    for i, fr in enumerate(frames):
+        where = f"frames[{i}]"
+        if not isinstance(fr, dict):
+            fail(f"{where} is not an object")
+        n = fr.get("frame")
+        if isinstance(n, bool) or not isinstance(n, int):
+            fail(f"{where}.frame must be an integer, found {n!r}")
+        if numbers and n <= numbers[-1]:
+            fail(f"{where}.frame {n} does not increase (previous {numbers[-1]})")
+        numbers.append(n)
+        p = _array(fr.get("positions"), (len(names), 3), f"{where}.positions", fail)
+        positions.append(p)
+        c = fr.get("contact")
+        if not isinstance(c, bool):
+            fail(f"{where}.contact must be true or false, found {c!r}")
+        contact.append(c)
+        e = fr.get("extremities")
+        if not isinstance(e, dict):
+            fail(f"{where}.extremities must be an object")
+        for k in EXTREMITIES:
+            if k not in e:
+                fail(f"{where}.extremities has no {k!r}")
+            ext[k].append(_array(e[k], (3,), f"{where}.extremities.{k}", fail))
+    params = doc.get("parameters", {})
+    if not isinstance(params, dict):
+        fail("parameters must be an object")
+    return GroundTruth(height=float(height), joint_names=names, parents=parents, frames=numbers,
+                       positions=np.array(positions), contact=np.array(contact, dtype=bool),
+                       extremities={k: np.array(v) for k, v in ext.items()},
+                       parameters=params, source=str(path))
+
+
+def _array(value, shape, where, fail):
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        fail(f"{where} must hold numbers")
+    if a.shape != shape:
+        fail(f"{where} has shape {a.shape}, expected {shape}")
+    if not np.all(np.isfinite(a)):
+        fail(f"{where} holds non-finite values")
+    return a
