@@ -103,7 +103,8 @@ class MultiViewCapture:
     scale : float
         Multiplies the output coordinates (to metres).
     tight : bool
-        Carve only the bounding box of each frame's silhouette cones (same result, less work).
+        Carve only the bounding box of each frame's silhouette cones (same result; the
+        linear programs cost about as much as they save with 15 views, so off by default).
     cameras : sequence of Camera, optional
         Use these cameras instead of ``cameras.json`` (e.g. a Blender scene's).
     folders : mapping, optional
@@ -113,7 +114,7 @@ class MultiViewCapture:
     def __init__(self, path, threshold: float = 127, backgrounds=None,
                  background_threshold: float = 30, resolution: int = 128, coarse: int = 16,
                  volume=None, frames=None, up: str = "Z", scale: float = 1.0,
-                 tight: bool = True, cameras=None, folders=None):
+                 tight: bool = False, cameras=None, folders=None):
         path = Path(path)
         if path.name == "cameras.json" and path.is_file():
             path = path.parent

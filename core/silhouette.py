@@ -47,7 +47,8 @@ def render_silhouette(camera, vertices, faces) -> np.ndarray:
     mask = np.zeros((camera.height, camera.width), dtype=bool)
     if len(faces) == 0:
         return mask
-    used = np.unique(faces)
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.reshape(-1)] = True
     if np.any(camera.depth(vertices[used]) <= 1e-9):
         raise InputError(f"camera {camera.name!r}: the mesh reaches behind the camera; "
                          "move the camera or the mesh")
@@ -71,11 +72,11 @@ def rasterise_triangles(tri: np.ndarray, mask: np.ndarray) -> np.ndarray:
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     area2 = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
     # Columns j whose centre j + 0.5 lies in [umin, umax]; likewise rows.
-    lo = np.ceil(tri.min(axis=1) - 0.5)
-    hi = np.floor(tri.max(axis=1) - 0.5)
-    lo = np.maximum(lo, 0)
-    hi = np.minimum(hi, [width - 1, height - 1])
-    keep = (area2 != 0) & np.all(hi >= lo, axis=1) & np.all(np.isfinite(tri), axis=(1, 2))
+    lo = np.ceil(np.minimum(np.minimum(a, b), c) - 0.5)
+    hi = np.floor(np.maximum(np.maximum(a, b), c) - 0.5)
+    np.maximum(lo, 0, out=lo)
+    np.minimum(hi, [width - 1, height - 1], out=hi)
+    keep = (area2 != 0) & (hi[:, 0] >= lo[:, 0]) & (hi[:, 1] >= lo[:, 1]) & np.isfinite(area2)
     if not np.any(keep):
         return mask
     tri, area2, lo, hi = tri[keep], area2[keep], lo[keep].astype(np.int64), hi[keep].astype(np.int64)

@@ -251,14 +251,31 @@ class _Views:
         return empty, full
 
     def _classify(self, lo, hi):
-        M = len(lo)
-        corners = (lo[None, :, :] + (hi - lo)[None, :, :] * _CORNERS[:, None, :]).reshape(-1, 3)
-        u, v, front = self._project(corners)   # corner-major: (C, 8 * M)
+        # The box's pixel rectangle, bounded without projecting its 8 corners: with the box
+        # centre c (projected to u_c, depth z_c) and half-size h, every point X of the box has
+        # u - u_c = ((P0 - u_c P2) . (X - c)) / (P2 . X + P23), whose numerator lies within
+        # +-sum_j |P0j - u_c P2j| h_j and whose denominator is at least z_c - sum_j |P2j| h_j.
+        c = 0.5 * (lo + hi)
+        half = 0.5 * (hi - lo)
         C = len(self.P)
-        u, v, front = u.reshape(C, 8, M), v.reshape(C, 8, M), front.reshape(C, 8, M).all(axis=1)
+        A = self.P[:, :, :3]                                            # (C, 3, 3)
+        p = (A.reshape(3 * C, 3) @ c.T).reshape(C, 3, -1) + self.P[:, :, 3, None]
+        zc = p[:, 2]
+        zmin = zc - np.abs(A[:, 2]) @ half.T                            # (C, M)
+        front = zmin > 1e-9
+        zc = np.where(front, zc, 1.0)
+        zmin = np.where(front, zmin, 1.0)
+        uc, vc = p[:, 0] / zc, p[:, 1] / zc
+        du = np.zeros_like(uc)
+        dv = np.zeros_like(vc)
+        for j in range(3):
+            du += np.abs(A[:, 0, j, None] - uc * A[:, 2, j, None]) * half[:, j]
+            dv += np.abs(A[:, 1, j, None] - vc * A[:, 2, j, None]) * half[:, j]
+        du /= zmin
+        dv /= zmin
         w, h = self.w[:, None], self.h[:, None]
-        j0, j1 = np.floor(u.min(axis=1)), np.floor(u.max(axis=1))
-        i0, i1 = np.floor(v.min(axis=1)), np.floor(v.max(axis=1))
+        j0, j1 = np.floor(uc - du), np.floor(uc + du)
+        i0, i1 = np.floor(vc - dv), np.floor(vc + dv)
         outside = front & ((j1 < 0) | (i1 < 0) | (j0 >= w) | (i0 >= h))
         within = front & (j0 >= 0) & (i0 >= 0) & (j1 < w) & (i1 < h)
         a0 = np.clip(j0, 0, w - 1).astype(np.int64)

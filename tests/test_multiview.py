@@ -82,7 +82,7 @@ def test_frame_selection_up_scale_and_cone_volume(tmp_path):
 def test_non_tight_carving_gives_the_same_surface(tmp_path):
     _write_capture(tmp_path, frames=(1,))
     a = MultiViewCapture(tmp_path, resolution=64).load(0)
-    b = MultiViewCapture(tmp_path, resolution=64, tight=False).load(0)
+    b = MultiViewCapture(tmp_path, resolution=64, tight=True).load(0)
     np.testing.assert_allclose(np.sort(a.vertices, axis=0), np.sort(b.vertices, axis=0))
 
 

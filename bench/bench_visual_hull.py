@@ -1,0 +1,193 @@
+"""Benchmark: multi-view silhouettes -> visual hull -> surface (paper steps 1-2).
+
+15 cameras at 320 x 320 (``core.cameras.ring_rig``, as in the paper's experiment) around a
+moving synthetic body. The silhouettes are rendered into the DESIGN.md capture contract in a
+temporary directory; then for each effective resolution the script times, per frame, the
+reading of the 15 PNGs, the coarse-to-fine carving and the surface (marching cubes, largest
+component), and reports the hull's accuracy: the symmetric chamfer distance between the hull
+surface and the true surface, over the body height H.
+
+The body comes from ``core.synthetic`` when that module offers a walk, else from a union of
+capsules swinging its limbs (``--capsules`` forces it).
+
+    .venv/bin/python bench/bench_visual_hull.py [--frames 8] [--resolutions 128 256]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from core.cameras import ring_rig, ring_volume, write_cameras_json  # noqa: E402
+from core.multiview import MultiViewCapture  # noqa: E402
+from core.silhouette import render_silhouette, write_silhouette_png  # noqa: E402
+from core.surface import mesh_from_field  # noqa: E402
+from core.visual_hull import carve, cone_volume, hull_mesh  # noqa: E402
+
+
+def capsule_walk(n_frames: int, height: float = 1.75, pitch: float = 0.006):
+    """A walking union of capsules: (meshes, H). Limbs swing with the phase of the frame."""
+    H = height
+    meshes = []
+    for f in range(n_frames):
+        ph = 2 * np.pi * f / max(n_frames, 1)
+        sw = 0.45 * np.sin(ph)
+        hip_l, hip_r = np.array([0.09, 0, 0.53]) * H, np.array([-0.09, 0, 0.53]) * H
+        sh_l, sh_r = np.array([0.2, 0, 0.81]) * H, np.array([-0.2, 0, 0.81]) * H
+        leg = 0.49 * H
+        arm = 0.33 * H
+
+        def limb(root, length, angle, bend=0.0):
+            knee = root + 0.5 * length * np.array([0, -np.sin(angle), -np.cos(angle)])
+            a2 = angle + bend
+            return [(root, knee), (knee, knee + 0.5 * length * np.array([0, -np.sin(a2), -np.cos(a2)]))]
+
+        segs = [((0, 0, 0.55 * H), (0, 0, 0.78 * H)), ((0, 0, 0.87 * H), (0, 0, 0.93 * H)),
+                ((0.17 * H, 0, 0.8 * H), (-0.17 * H, 0, 0.8 * H))]
+        radii = [0.1 * H, 0.06 * H, 0.045 * H]
+        for segs_l, r in ((limb(hip_l, leg, sw, 0.3 * max(0, -sw)), 0.045 * H),
+                          (limb(hip_r, leg, -sw, 0.3 * max(0, sw)), 0.045 * H),
+                          (limb(sh_l, arm, -0.6 * sw, -0.3), 0.028 * H),
+                          (limb(sh_r, arm, 0.6 * sw, -0.3), 0.028 * H)):
+            segs += segs_l
+            radii += [r, 0.85 * r]
+        segs = np.array(segs, dtype=float)
+        radii = np.array(radii)
+
+        def sdf(X, segs=segs, radii=radii):
+            d = np.full(X.shape[:-1], np.inf)
+            for (a, b), r in zip(segs, radii):
+                ab = b - a
+                t = np.clip(((X - a) @ ab) / (ab @ ab), 0, 1)
+                d = np.minimum(d, np.linalg.norm(X - (a + t[..., None] * ab), axis=-1) - r)
+            return d
+
+        lo = segs.reshape(-1, 3).min(0) - radii.max() - 2 * pitch
+        hi = segs.reshape(-1, 3).max(0) + radii.max() + 2 * pitch
+        axes = [np.arange(a, b, pitch) for a, b in zip(lo, hi)]
+        X = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+        mesh = mesh_from_field(sdf(X), lo, pitch, level=0.0, inside_is_low=True)
+        mesh.apply_translation((0, 0, -mesh.bounds[0, 2] + 0.0))
+        meshes.append(mesh)
+    return meshes, H, "capsule walk"
+
+
+def synthetic_walk(n_frames: int):
+    """Meshes of core.synthetic's procedural walk, when that module provides one."""
+    try:
+        from core import synthetic
+    except ImportError:
+        return None
+    for name in ("procedural_capture", "generate", "walk"):
+        fn = getattr(synthetic, name, None)
+        if fn is None:
+            continue
+        try:
+            cap = fn("walk", frames=n_frames) if name != "walk" else fn(frames=n_frames)
+        except TypeError:
+            continue
+        meshes = getattr(cap, "meshes", None)
+        H = getattr(cap, "height", 1.75)
+        if meshes:
+            return list(meshes)[:n_frames], float(H), f"core.synthetic.{name}('walk')"
+    return None
+
+
+def chamfer(hull, truth, n=30000, seed=0):
+    """Symmetric chamfer distance (mean of both directions' mean nearest distances)."""
+    from scipy.spatial import cKDTree
+    import trimesh
+
+    a = trimesh.sample.sample_surface(hull, n, seed=seed)[0]
+    b = trimesh.sample.sample_surface(truth, n, seed=seed + 1)[0]
+    d_ab = cKDTree(b).query(a)[0].mean()
+    d_ba = cKDTree(a).query(b)[0].mean()
+    return 0.5 * (d_ab + d_ba), d_ab, d_ba
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=8)
+    ap.add_argument("--resolutions", type=int, nargs="+", default=[128, 256])
+    ap.add_argument("--capsules", action="store_true", help="use the capsule body")
+    ap.add_argument("--repeat", type=int, default=2, help="timing passes (best kept)")
+    args = ap.parse_args(argv)
+
+    made = None if args.capsules else synthetic_walk(args.frames)
+    meshes, H, label = made if made else capsule_walk(args.frames)
+    cams = ring_rig(15, width=320, height=320)
+    print(f"body: {label}, {len(meshes)} frames, H = {H:.2f} m; 15 cameras at 320x320")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        write_cameras_json(root / "cameras.json", cams, volume=ring_volume())
+        t0 = time.perf_counter()
+        for f, mesh in enumerate(meshes, start=1):
+            for cam in cams:
+                (root / cam.name).mkdir(exist_ok=True)
+                write_silhouette_png(root / cam.name / f"{f:04d}.png",
+                                     render_silhouette(cam, mesh.vertices, mesh.faces))
+        dt = (time.perf_counter() - t0) / len(meshes)
+        print(f"render + write 15 silhouettes: {dt:.3f} s/frame "
+              f"({np.mean([len(m.faces) for m in meshes]):.0f} faces)")
+
+        for res in args.resolutions:
+            cap = MultiViewCapture(root, resolution=res)
+            best = None
+            cpu0 = time.process_time()
+            for _ in range(args.repeat):
+                t_read = t_carve = t_surf = 0.0
+                hulls = []
+                for i in range(len(cap.frames)):
+                    a = time.perf_counter()
+                    masks = cap.masks(i)
+                    b = time.perf_counter()
+                    hull = cap.carve(i, masks)
+                    c = time.perf_counter()
+                    surf = hull_mesh(hull)
+                    d = time.perf_counter()
+                    t_read += b - a
+                    t_carve += c - b
+                    t_surf += d - c
+                    hulls.append((hull, surf))
+                n = len(cap.frames)
+                times = (t_read / n, t_carve / n, t_surf / n)
+                if best is None or sum(times) < sum(best):
+                    best = times
+            cpu = (time.process_time() - cpu0) / (args.repeat * len(cap.frames))
+            r, cv, s = best
+            ch = [chamfer(surf, m) for (_, surf), m in zip(hulls, meshes)]
+            vols = [surf.volume / m.volume for (_, surf), m in zip(hulls, meshes)]
+            print(f"{res}^3 effective (pitch {hulls[0][0].pitch * 1000:.1f} mm): "
+                  f"{r + cv + s:.3f} s/frame = read {r:.3f} + carve {cv:.3f} + surface {s:.3f} "
+                  f"(CPU {cpu:.3f} s/frame); "
+                  f"chamfer/H {np.mean([c[0] for c in ch]) / H:.4f} "
+                  f"(hull->true {np.mean([c[1] for c in ch]) / H:.4f}, "
+                  f"true->hull {np.mean([c[2] for c in ch]) / H:.4f}); "
+                  f"volume hull/true {np.mean(vols):.3f}; "
+                  f"{np.mean([len(sf.faces) for _, sf in hulls]):.0f} faces")
+        # With the per-frame silhouette-cone region (tight=True) instead of the whole volume.
+        cap = MultiViewCapture(root, resolution=args.resolutions[0])
+        masks = [cap.masks(i) for i in range(len(cap.frames))]
+        res = args.resolutions[0]
+        a = time.perf_counter()
+        for m in masks:
+            carve(cams, m, cap.volume, resolution=res, region=cone_volume(cams, m))
+        b = time.perf_counter()
+        for m in masks:
+            cone_volume(cams, m)
+        c = time.perf_counter()
+        print(f"{res}^3 carving restricted to the silhouette cones (tight=True): "
+              f"{(b - a) / len(masks):.3f} s/frame, of which the cones' LP "
+              f"{(c - b) / len(masks):.3f} s/frame")
+
+if __name__ == "__main__":
+    main()
