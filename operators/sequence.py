@@ -50,6 +50,19 @@ def _key_visibility(obj, frame: int, first: int, last: int) -> None:
         curve.update()
 
 
+def _raw_mesh(file: str, up: str, scale: float):
+    """A frame's file as it is (no repair: the viewport shows the data), Z-up metres."""
+    import trimesh
+    from ..core.capture import convert_up
+    try:
+        mesh = trimesh.load(file, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        raise InputError(f"{file}: cannot be read as a mesh ({exc})") from None
+    if len(mesh.faces) == 0:
+        raise InputError(f"{file}: the mesh is empty (no faces)")
+    return convert_up(mesh.vertices, up, scale), np.asarray(mesh.faces)
+
+
 def streaming_object(name: str, numbers, files, up: str = "Z", scale: float = 1.0):
     """One mesh object that reads frame ``numbers[k]`` from ``files[k]`` when it is shown.
 
@@ -125,8 +138,7 @@ def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frame
         return collection
 
     from ..core.capture import open_capture
-    capture = open_capture(str(source), up=up, scale=scale, frames=frames, repair=False,
-                           vertex_budget=None)
+    capture = open_capture(str(source), up=up, scale=scale, frames=frames)
     numbers = list(capture.frames)
     if not numbers:
         raise InputError(f"{path}: no frames")
@@ -148,8 +160,8 @@ def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frame
     created = []
     try:
         for i, frame in enumerate(numbers):
-            tm = capture.load(i)
-            mesh = mesh_from_arrays(f"{source.name}_{frame:04d}", tm.vertices, tm.faces)
+            vertices, faces = _raw_mesh(capture.name(i), up, scale)
+            mesh = mesh_from_arrays(f"{source.name}_{frame:04d}", vertices, faces)
             obj = bpy.data.objects.new(mesh.name, mesh)
             created.append(obj)
             obj[FRAME_KEY] = int(frame)

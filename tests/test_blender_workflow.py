@@ -160,3 +160,50 @@ def test_fbx_export_with_preset_reimports(ctx, tmp_path):
     ctx.scene.reebrig.armature = arm
     assert bpy.ops.reebrig.show_structure() == {"FINISHED"}
     assert [m.name for m in ctx.scene.timeline_markers] == ["ReebRig coherent 10-21"]
+
+
+def test_bound_capture_mesh_follows_a_synthetic_walk(ctx, tmp_path):
+    """Rig the ground-truth skeleton of a synthetic walk, bind the rest-frame capture mesh with
+    ReebRig weights: on every frame the deformed mesh is within 0.02 H (mean symmetric surface
+    distance) of that frame's capture."""
+    from scipy.spatial import cKDTree
+    from core import evaluate, synthetic
+    from core.capture import open_capture
+    from core.result import KinematicResult
+    writers = _mod("operators.writers")
+    armature = _mod("operators.armature")
+    summary = synthetic.write_capture(tmp_path / "walk", synthetic.walk(frames=10), jobs=1)
+    truth = evaluate.read_ground_truth(tmp_path / "walk" / "ground_truth.json")
+    result = KinematicResult(truth.frames, truth.joint_names, truth.parents, truth.positions)
+    arm = armature.build_armature(ctx, result, name="Walker")
+    capture = open_capture(tmp_path / "walk" / "meshes", vertex_budget=None)
+    rest = capture.load(0)
+    body = bpy.data.objects.new("Body", writers.mesh_from_arrays("Body", rest.vertices,
+                                                                 rest.faces))
+    ctx.scene.collection.objects.link(body)
+    assert writers.bind_mesh(ctx, body, arm) == "REEBRIG"
+    height = summary.height
+    for i, frame in enumerate(result.frames):
+        ctx.scene.frame_set(frame)
+        deformed, _ = writers.mesh_arrays(body, ctx.evaluated_depsgraph_get())
+        target = capture.load(i).vertices
+        dist = 0.5 * (cKDTree(target).query(deformed)[0].mean()
+                      + cKDTree(deformed).query(target)[0].mean())
+        assert dist < 0.02 * height, (frame, dist / height)
+
+
+def test_automatic_weights_or_fallback(ctx):
+    writers = _mod("operators.writers")
+    armature = _mod("operators.armature")
+    result = walking_result(n_frames=4, seed=2)
+    arm = armature.build_armature(ctx, result, name="Rig")
+    body = _body_mesh(result)
+    mesh_obj = bpy.data.objects.new("Body", writers.mesh_from_arrays("Body", body.vertices,
+                                                                     body.faces))
+    ctx.scene.collection.objects.link(mesh_obj)
+    used = writers.bind_mesh(ctx, mesh_obj, arm, method="AUTO")
+    assert used in ("AUTO", "REEBRIG (bone heat failed)")
+    names = writers.bone_segments(arm)[0]
+    assert writers._weighted_vertices(mesh_obj, names).all()
+    assert sum(m.type == "ARMATURE" for m in mesh_obj.modifiers) == 1
+    assert mesh_obj.parent == arm
