@@ -80,25 +80,39 @@ def capsule_walk(n_frames: int, height: float = 1.75, pitch: float = 0.006):
     return meshes, H, "capsule walk"
 
 
-def synthetic_walk(n_frames: int):
-    """Meshes of core.synthetic's procedural walk, when that module provides one."""
+def synthetic_capture(root: Path, n_frames: int):
+    """core.synthetic's procedural walk written with 15 ring cameras at 320 x 320:
+    (capture dir, true meshes, H, label), or None when core.synthetic is missing."""
     try:
         from core import synthetic
     except ImportError:
         return None
-    for name in ("procedural_capture", "generate", "walk"):
-        fn = getattr(synthetic, name, None)
-        if fn is None:
-            continue
-        try:
-            cap = fn("walk", frames=n_frames) if name != "walk" else fn(frames=n_frames)
-        except TypeError:
-            continue
-        meshes = getattr(cap, "meshes", None)
-        H = getattr(cap, "height", 1.75)
-        if meshes:
-            return list(meshes)[:n_frames], float(H), f"core.synthetic.{name}('walk')"
-    return None
+    import trimesh
+
+    motion = synthetic.walk(frames=n_frames)
+    summary = synthetic.write_capture(root, motion, cameras=15, image_size=320, jobs=1)
+    meshes = [trimesh.load(root / "meshes" / f"frame_{int(f):04d}.ply", process=False)
+              for f in summary.frames]
+    return (root / "multiview", meshes, float(summary.height),
+            f"core.synthetic.walk({n_frames}), written by write_capture in "
+            f"{summary.seconds / n_frames:.2f} s/frame")
+
+
+def capsule_capture(root: Path, n_frames: int):
+    """The capsule walk rendered by 15 ring cameras at 320 x 320 into ``root``."""
+    meshes, H, label = capsule_walk(n_frames)
+    cams = ring_rig(15, width=320, height=320)
+    write_cameras_json(root / "cameras.json", cams, volume=ring_volume())
+    t0 = time.perf_counter()
+    for f, mesh in enumerate(meshes, start=1):
+        for cam in cams:
+            (root / cam.name).mkdir(exist_ok=True)
+            write_silhouette_png(root / cam.name / f"{f:04d}.png",
+                                 render_silhouette(cam, mesh.vertices, mesh.faces))
+    dt = (time.perf_counter() - t0) / len(meshes)
+    label += (f"; render + write 15 silhouettes {dt:.3f} s/frame "
+              f"({np.mean([len(m.faces) for m in meshes]):.0f} faces)")
+    return root, meshes, H, label
 
 
 def chamfer(hull, truth, n=30000, seed=0):
@@ -121,23 +135,11 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=2, help="timing passes (best kept)")
     args = ap.parse_args(argv)
 
-    made = None if args.capsules else synthetic_walk(args.frames)
-    meshes, H, label = made if made else capsule_walk(args.frames)
-    cams = ring_rig(15, width=320, height=320)
-    print(f"body: {label}, {len(meshes)} frames, H = {H:.2f} m; 15 cameras at 320x320")
-
     with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp)
-        write_cameras_json(root / "cameras.json", cams, volume=ring_volume())
-        t0 = time.perf_counter()
-        for f, mesh in enumerate(meshes, start=1):
-            for cam in cams:
-                (root / cam.name).mkdir(exist_ok=True)
-                write_silhouette_png(root / cam.name / f"{f:04d}.png",
-                                     render_silhouette(cam, mesh.vertices, mesh.faces))
-        dt = (time.perf_counter() - t0) / len(meshes)
-        print(f"render + write 15 silhouettes: {dt:.3f} s/frame "
-              f"({np.mean([len(m.faces) for m in meshes]):.0f} faces)")
+        made = None if args.capsules else synthetic_capture(Path(tmp), args.frames)
+        root, meshes, H, label = made if made else capsule_capture(Path(tmp), args.frames)
+        print(f"body: {label}; {len(meshes)} frames, H = {H:.2f} m; 15 cameras at 320x320")
+        cams = MultiViewCapture(root).cameras
 
         for res in args.resolutions:
             cap = MultiViewCapture(root, resolution=res)
