@@ -80,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--blend", metavar="OUT.blend", help="write a .blend with the rig")
     parser.add_argument("--bvh", metavar="OUT.bvh", help="write a Y-up BVH")
     parser.add_argument("--fbx", metavar="OUT.fbx", help="write an FBX")
+    parser.add_argument("--render", metavar="OUT.png",
+                        help="write a Workbench still of the armature over the bound mesh")
     parser.add_argument("--frames", metavar="FIRST:LAST", help="frame range (inclusive)")
     parser.add_argument("--topology", choices=("human", "auto"), default="human")
     parser.add_argument("--ends", type=int, help="expected number of end points")
@@ -117,7 +119,7 @@ def check_args(args) -> None:
         raise UsageError(f"--ends: must be at least 1, got {args.ends}")
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs: must be at least 1, got {args.jobs}")
-    for option in ("json", "blend", "bvh", "fbx"):
+    for option in ("json", "blend", "bvh", "fbx", "render"):
         value = getattr(args, option)
         if value is not None:
             folder = Path(value).resolve().parent
@@ -277,7 +279,7 @@ def write_outputs(pkg, output, args, outputs: Outputs) -> None:
     if args.bvh:
         import_module(f"{pkg.__name__}.core.bvh_export").write_bvh(
             result, outputs.temp(args.bvh), fps=args.fps, naming=args.naming)
-    if args.blend or args.fbx:
+    if args.blend or args.fbx or args.render:
         import bpy
         writers = import_module(f"{pkg.__name__}.operators.writers")
         bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -287,6 +289,10 @@ def write_outputs(pkg, output, args, outputs: Outputs) -> None:
                               fps=args.fps)
         if args.blend:
             writers.write_blend(outputs.temp(args.blend))
+        if args.render:
+            frames = result.frames
+            writers.render_preview(outputs.temp(args.render), scene_objects,
+                                   frame=frames[len(frames) // 2])
 
 
 def main(argv: list[str] | None = None, out=None, err=None) -> int:

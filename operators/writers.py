@@ -231,3 +231,96 @@ def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | No
 def write_blend(path: str) -> None:
     """Save a copy of the current file (the caller renames it into place)."""
     bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True, compress=True)
+
+
+def _bone_sticks(arm_obj, name: str):
+    """A mesh of one slim octahedron per posed bone (armatures do not show in renders)."""
+    world = np.array(arm_obj.matrix_world)
+    verts, faces = [], []
+    for pb in arm_obj.pose.bones:
+        head = world[:3, :3] @ np.array(pb.head) + world[:3, 3]
+        tail = world[:3, :3] @ np.array(pb.tail) + world[:3, 3]
+        axis = tail - head
+        length = np.linalg.norm(axis)
+        if length < 1e-9:
+            continue
+        y = axis / length
+        helper = np.array([0.0, 0.0, 1.0]) if abs(y[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        x = np.cross(y, helper)
+        x /= np.linalg.norm(x)
+        z = np.cross(x, y)
+        r = 0.1 * length
+        mid = head + 0.2 * axis
+        base = len(verts)
+        verts += [head, mid + r * x, mid + r * z, mid - r * x, mid - r * z, tail]
+        for k in range(4):
+            a, b = base + 1 + k, base + 1 + (k + 1) % 4
+            faces += [(base, b, a), (a, b, base + 5)]
+    obj = bpy.data.objects.new(name, mesh_from_arrays(name, np.array(verts), np.array(faces)))
+    return obj
+
+
+def render_preview(path: str, objects: dict, frame: int | None = None, size=(960, 960),
+                   context=None) -> None:
+    """A Workbench still of the armature (as bone sticks) over its bound mesh, from the front.
+
+    Temporary objects (sticks, camera) are removed afterwards; the scene is otherwise unchanged.
+    """
+    context = context or bpy.context
+    scene = context.scene
+    arm = objects["armature"]
+    keep = (scene.frame_current, scene.camera, scene.render.engine, scene.render.filepath,
+            scene.render.resolution_x, scene.render.resolution_y)
+    if frame is not None:
+        scene.frame_set(int(frame))
+    temp = []
+    try:
+        sticks = _bone_sticks(arm, "ReebRigPreviewBones")
+        sticks.color = (1.0, 0.45, 0.05, 1.0)
+        scene.collection.objects.link(sticks)
+        temp.append(sticks)
+        meshes = [o for o in objects.values() if o.type == "MESH"]
+        for m in meshes:
+            m.color = (0.75, 0.78, 0.82, 1.0)
+        points = np.array([v.co for v in sticks.data.vertices])
+        for m in meshes:
+            v, _ = mesh_arrays(m, context.evaluated_depsgraph_get())
+            points = np.vstack([points, v])
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        cam_data = bpy.data.cameras.new("ReebRigPreviewCamera")
+        cam_data.type = "ORTHO"
+        cam_data.ortho_scale = 1.15 * float(max(hi[2] - lo[2], hi[0] - lo[0], 1e-3))
+        cam = bpy.data.objects.new("ReebRigPreviewCamera", cam_data)
+        cam.location = (centre[0] + 0.35 * (hi[2] - lo[2]), lo[1] - 4.0 * (hi[2] - lo[2]),
+                        centre[2])
+        direction = centre - np.array(cam.location)
+        from mathutils import Vector
+        cam.rotation_euler = Vector(direction).to_track_quat("-Z", "Y").to_euler()
+        cam_data.clip_end = 100.0 * float(hi[2] - lo[2] + 1.0)
+        scene.collection.objects.link(cam)
+        temp.append(cam)
+        scene.camera = cam
+        scene.render.engine = "BLENDER_WORKBENCH"
+        shading = scene.display.shading
+        shading.light = "STUDIO"
+        shading.color_type = "OBJECT"
+        shading.show_xray = True
+        shading.xray_alpha = 0.4
+        scene.render.resolution_x, scene.render.resolution_y = size
+        scene.render.film_transparent = False
+        scene.render.filepath = str(path)
+        scene.render.image_settings.file_format = "PNG"
+        bpy.ops.render.render(write_still=True)
+    finally:
+        for obj in temp:
+            data = obj.data
+            bpy.data.objects.remove(obj)
+            if isinstance(data, bpy.types.Mesh):
+                bpy.data.meshes.remove(data)
+            elif isinstance(data, bpy.types.Camera):
+                bpy.data.cameras.remove(data)
+        (frame0, camera, engine, filepath, rx, ry) = keep
+        scene.camera, scene.render.engine, scene.render.filepath = camera, engine, filepath
+        scene.render.resolution_x, scene.render.resolution_y = rx, ry
+        scene.frame_set(frame0)

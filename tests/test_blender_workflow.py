@@ -207,3 +207,26 @@ def test_automatic_weights_or_fallback(ctx):
     assert writers._weighted_vertices(mesh_obj, names).all()
     assert sum(m.type == "ARMATURE" for m in mesh_obj.modifiers) == 1
     assert mesh_obj.parent == arm
+
+
+def test_render_preview_writes_png_and_cleans_up(ctx, tmp_path):
+    writers = _mod("operators.writers")
+    armature = _mod("operators.armature")
+    result = walking_result(n_frames=6, seed=2)
+    arm = armature.build_armature(ctx, result, name="Rig")
+    body = _body_mesh(result)
+    mesh_obj = bpy.data.objects.new("Body", writers.mesh_from_arrays("Body", body.vertices,
+                                                                     body.faces))
+    ctx.scene.collection.objects.link(mesh_obj)
+    writers.bind_mesh(ctx, mesh_obj, arm)
+    before = sorted(o.name for o in bpy.data.objects)
+    out = tmp_path / "preview.png"
+    writers.render_preview(str(out), {"armature": arm, "mesh": mesh_obj}, frame=12,
+                           size=(96, 96))
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(o.name for o in bpy.data.objects) == before
+    from PIL import Image
+    pixels = np.asarray(Image.open(out).convert("RGB"), dtype=float)
+    assert pixels.shape == (96, 96, 3)
+    orange = (pixels[..., 0] > pixels[..., 2] + 25)  # bone sticks show through the mesh
+    assert orange.sum() > 10
