@@ -1,0 +1,230 @@
+"""Tests of core.naming: retargeting names, facing, human template completion."""
+
+import numpy as np
+import pytest
+
+from core import naming
+from core.errors import InputError
+
+#: A T-pose stick figure of height 1 facing -Y (left at +X), as in core.body's proportions.
+_FIGURE = {
+    "hips": ((0, 0, 0.57), None), "spine": ((0, 0, 0.65), "hips"),
+    "spine.001": ((0, 0, 0.74), "spine"), "neck": ((0, 0, 0.83), "spine.001"),
+    "head": ((0, 0, 0.88), "neck"), "head_end": ((0, 0, 1.0), "head"),
+    "thigh.L": ((0.055, 0, 0.53), "hips"), "shin.L": ((0.055, 0, 0.285), "thigh.L"),
+    "foot.L": ((0.055, 0, 0.039), "shin.L"), "toe.L": ((0.055, -0.075, 0.018), "foot.L"),
+    "toe.L_end": ((0.055, -0.112, 0.012), "toe.L"),
+    "upper_arm.L": ((0.12, 0, 0.815), "spine.001"), "forearm.L": ((0.306, 0, 0.815),
+                                                                   "upper_arm.L"),
+    "hand.L": ((0.452, 0, 0.815), "forearm.L"), "hand.L_end": ((0.56, 0, 0.815), "hand.L"),
+}
+for _k in list(_FIGURE):
+    if _k.endswith(".L") or ".L_" in _k:
+        (x, y, z), par = _FIGURE[_k]
+        _FIGURE[_k.replace(".L", ".R")] = ((-x, y, z), par.replace(".L", ".R"))
+
+SCORED = ["hips", "spine", "spine.001", "neck", "head", "head_end"] + [
+    f"{b}{s}" for s in (".L", ".R") for b in ("thigh", "shin", "foot", "toe")] + [
+    f"{b}{s}" for s in (".L", ".R") for b in ("upper_arm", "forearm", "hand")] + [
+    "hand.L_end", "hand.R_end"]
+
+
+def figure(drop=(), rotate=0.0, root=None, seed=0):
+    """Positions, parents and true names of the figure without ``drop`` joints, shuffled."""
+    names = [n for n in _FIGURE if n not in drop]
+
+    def parent(n):
+        p = _FIGURE[n][1]
+        while p in drop:
+            p = _FIGURE[p][1]
+        return p
+    rng = np.random.default_rng(seed)
+    order = list(rng.permutation(len(names)))
+    names = [names[i] for i in order]
+    X = np.array([_FIGURE[n][0] for n in names], float)
+    c, s = np.cos(rotate), np.sin(rotate)
+    X = X @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+    # as a tree rooted at `root` (any joint): re-derive parents by BFS over the undirected edges
+    edges = [(names.index(n), names.index(parent(n))) for n in names if parent(n) is not None]
+    adj = [[] for _ in names]
+    for a, b in edges:
+        adj[a].append(b)
+        adj[b].append(a)
+    r = names.index(root or "hips")
+    parents = np.full(len(names), -2)
+    parents[r] = -1
+    stack = [r]
+    while stack:
+        a = stack.pop()
+        for b in adj[a]:
+            if parents[b] == -2:
+                parents[b] = a
+                stack.append(b)
+    return X, parents, names
+
+
+def _by_name(sk, X_out):
+    return {n: X_out[i] for i, n in enumerate(sk.names)}
+
+
+def test_tpose_facing_minus_y_gets_left_and_right():
+    X, parents, truth = figure(root="hand.R_end")
+    sk = naming.name_joints(parents, X)
+    assert sk.mode == "human"
+    assert sk.facing_cue == "feet"
+    assert np.allclose(sk.facing, [0, -1, 0], atol=1e-6)
+    assert np.allclose(sk.left, [1, 0, 0], atol=1e-6)
+    assert sk.names[0] == "hips" and sk.parents[0] == -1
+    assert not sk.inserted.any()
+    got = {n: truth[sk.source[i]] for i, n in enumerate(sk.names)}
+    for n in SCORED + ["toe.L_end", "toe.R_end"]:
+        assert got[n] == n
+    # parents come first and the hips' first child is the spine (bone hips -> spine)
+    assert np.all(sk.parents[1:] < np.arange(1, len(sk.names)))
+    assert sk.names[int(np.flatnonzero(sk.parents == 0)[0])] == "spine"
+    assert sk.names[int(np.flatnonzero(sk.parents == sk.index("spine.001"))[0])] == "neck"
+
+
+def test_facing_plus_y_from_feet_and_from_travel():
+    X, parents, truth = figure(rotate=np.pi)          # facing +Y: the body's left is -X
+    sk = naming.name_joints(parents, X)
+    assert np.allclose(sk.facing, [0, 1, 0], atol=1e-6)
+    out = _by_name(sk, sk.positions(X))
+    assert out["hand.L"][0] < 0 and out["thigh.L"][0] < 0 and out["upper_arm.R"][0] > 0
+    # no feet: a pure T-pose stick figure (legs end at the ankles) walking towards +Y
+    X, parents, truth = figure(drop=("toe.L", "toe.L_end", "toe.R", "toe.R_end"),
+                               rotate=np.pi, seed=3)
+    F = 20
+    P = X[None] + np.linspace(0, 1.0, F)[:, None, None] * np.array([0, 1.0, 0])
+    sk = naming.name_joints(parents, X, P)
+    assert sk.facing_cue == "travel"
+    assert np.allclose(sk.facing, [0, 1, 0], atol=1e-6)
+    out = _by_name(sk, sk.positions(X))
+    assert out["hand.L_end"][0] < 0 and out["foot.L"][0] < 0 and out["hand.R"][0] > 0
+    # the same figure walking towards -Y is mirrored in its labels
+    sk2 = naming.name_joints(parents, X, X[None] - (P - X[None]))
+    out2 = _by_name(sk2, sk2.positions(X))
+    assert out2["hand.L_end"][0] > 0 and sk2.facing_cue == "travel"
+    # a body that turns around mid-sequence keeps its labels (lateral axis per frame)
+    ang = np.linspace(0, np.pi, F)
+    Rz = np.stack([np.stack([np.cos(ang), -np.sin(ang), 0 * ang], -1),
+                   np.stack([np.sin(ang), np.cos(ang), 0 * ang], -1),
+                   np.tile([0, 0, 1.0], (F, 1))], 1)
+    Xr, parents_r, _ = figure(rotate=np.pi)
+    Pt = np.einsum("fab,jb->fja", Rz, Xr)
+    sk3 = naming.name_joints(parents_r, Xr, Pt)
+    out3 = _by_name(sk3, sk3.positions(Xr))
+    assert out3["hand.L"][0] < 0
+
+
+def test_feet_beat_travel_for_a_moonwalk():
+    X, parents, truth = figure()                      # feet point -Y
+    F = 20
+    P = X[None] + np.linspace(0, 1.0, F)[:, None, None] * np.array([0, 1.0, 0])  # moves +Y
+    sk = naming.name_joints(parents, X, P)
+    assert sk.facing_cue == "feet"
+    assert np.allclose(sk.facing, [0, -1, 0], atol=1e-6)
+
+
+def test_classification_by_geometry_with_arms_up():
+    # arms raised above the head in the rest pose still come out as arms over a motion
+    X, parents, truth = figure()
+    F = 30
+    P = np.repeat(X[None], F, 0)
+    for side in ("L", "R"):
+        arm = [truth.index(n) for n in (f"forearm.{side}", f"hand.{side}", f"hand.{side}_end")]
+        sh = X[truth.index(f"upper_arm.{side}")]
+        ang = np.linspace(0.0, 1.5, F)                # arm swings from horizontal to up
+        for j in arm:
+            r = X[j] - sh
+            P[:, j] = sh + np.stack([r[0] * np.cos(ang), 0 * ang, np.abs(r[0]) * np.sin(ang)], -1)
+    sk = naming.name_joints(parents, P[-1], P)
+    got = {n: truth[sk.source[i]] for i, n in enumerate(sk.names)}
+    assert got["head_end"] == "head_end"
+    assert got["hand.L_end"] == "hand.L_end" and got["toe.R_end"] == "toe.R_end"
+
+
+def test_template_inserts_a_wrist_at_the_right_fraction():
+    X, parents, truth = figure(drop=("hand.L",))      # the wrist never bent
+    sk = naming.name_joints(parents, X)
+    k = sk.index("hand.L")
+    assert sk.inserted[k] and sk.inserted.sum() == 1
+    out = _by_name(sk, sk.positions(X))
+    elbow, tip = out["forearm.L"], out["hand.L_end"]
+    frac = np.linalg.norm(out["hand.L"] - elbow) / np.linalg.norm(tip - elbow)
+    assert frac == pytest.approx(0.146 / (0.146 + 0.108), abs=0.01)
+    assert np.linalg.norm(out["hand.L"] - np.array(_FIGURE["hand.L"][0])) < 0.01
+    # inserted joints follow the motion (fixed fraction of their segment)
+    P = X[None] + np.array([[0, 0, 0], [0.1, 0.2, 0.3]])[:, None, :]
+    assert np.allclose(sk.positions(P)[1] - sk.positions(P)[0], [0.1, 0.2, 0.3])
+    W = np.ones((2, len(truth)))
+    W[1, truth.index("forearm.L")] = 0
+    assert sk.weights(W)[1, k] == 0 and sk.weights(W)[0, k] == 1
+
+
+def test_sparse_structure_completed_to_the_scored_joints():
+    drop = ("spine", "neck", "toe.L", "hand.R", "shin.R", "head")
+    X, parents, truth = figure(drop=drop, root="foot.L", seed=5)
+    sk = naming.name_joints(parents, X)
+    assert set(SCORED) <= set(sk.names)
+    assert len(set(sk.names)) == len(sk.names)
+    assert sk.inserted.sum() == len(drop)
+    out = _by_name(sk, sk.positions(X))
+    for n in drop:
+        assert np.linalg.norm(out[n] - np.array(_FIGURE[n][0])) < 0.06, n
+    # found joints are never moved or renamed by the template
+    for i, n in enumerate(sk.names):
+        if not sk.inserted[i]:
+            assert truth[sk.source[i]] == n
+
+
+def test_extra_joints_keep_numbered_names():
+    # a structure with an extra joint in the forearm and three trunk joints
+    names = list(_FIGURE)
+    X = np.array([_FIGURE[n][0] for n in names], float)
+    parents = np.array([-1 if _FIGURE[n][1] is None else names.index(_FIGURE[n][1])
+                        for n in names])
+    fa, hd = names.index("forearm.L"), names.index("hand.L")
+    X = np.vstack([X, 0.5 * (X[fa] + X[hd])])
+    parents = np.append(parents, fa)
+    parents[hd] = len(names)
+    sk = naming.name_joints(parents, X)
+    assert "forearm.L.001" in sk.names
+    assert not sk.inserted.any()
+
+
+def test_six_ends_in_auto_mode_give_limbs():
+    # an insect: body along Y (front at -Y), three pairs of legs
+    body = [(0, -0.3, 0.2), (0, 0.0, 0.2), (0, 0.3, 0.2)]
+    X = list(body)
+    parents = [-1, 0, 1]
+    for b in range(3):
+        for sx in (1, -1):
+            knee = (sx * 0.2, body[b][1], 0.3)
+            foot = (sx * 0.4, body[b][1] - 0.05, 0.0)
+            X += [knee, foot]
+            parents += [b, len(X) - 2]
+    X = np.array(X, float)
+    sk = naming.name_joints(parents, X, mode="auto")
+    assert sk.mode == "auto"
+    names = set(sk.names)
+    for N in range(3):
+        for s in (".L", ".R"):
+            assert f"limb_{N}{s}" in names and f"limb_{N}{s}_end" in names
+    out = _by_name(sk, sk.positions(X))
+    assert out["limb_0.L"][0] > 0 and out["limb_0.R"][0] < 0      # facing -Y: left is +X
+    assert out["limb_0.L"][1] < out["limb_2.L"][1]                 # numbered front to back
+    assert len(set(sk.names)) == len(sk.names)
+    # human mode on a non-human body falls back to auto
+    assert naming.name_joints(parents, X, mode="human").mode == "auto"
+
+
+def test_align_to_template_and_errors():
+    tpl = naming.TEMPLATES["arm"][:-1][::-1]
+    # shoulder (0.44 from the tip), elbow (0.254): the wrist is missing
+    assert naming.align_to_template(np.array([0.45, 0.25]), tpl) == [1, 2]
+    assert naming.align_to_template(np.array([0.45, 0.35, 0.25]), tpl) == [1, -1, 2]
+    with pytest.raises(InputError):
+        naming.name_joints([-1, 0], np.zeros((3, 3)))
+    with pytest.raises(InputError):
+        naming.name_joints([-1, 0], np.zeros((2, 3)), mode="robot")
