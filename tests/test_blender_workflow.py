@@ -230,3 +230,33 @@ def test_render_preview_writes_png_and_cleans_up(ctx, tmp_path):
     assert pixels.shape == (96, 96, 3)
     orange = (pixels[..., 0] > pixels[..., 2] + 25)  # bone sticks show through the mesh
     assert orange.sum() > 10
+
+
+def test_alembic_file_through_blenders_importer(ctx, tmp_path):
+    sequence = _mod("operators.sequence")
+    writers = _mod("operators.writers")
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.4)
+    src = bpy.data.objects.new("Ball", writers.mesh_from_arrays("Ball", sphere.vertices,
+                                                                sphere.faces))
+    ctx.scene.collection.objects.link(src)
+    src.location = (0.0, 0.0, 1.0)
+    src.keyframe_insert("location", frame=1)
+    src.location = (1.0, 0.0, 1.0)
+    src.keyframe_insert("location", frame=5)
+    ctx.scene.frame_start, ctx.scene.frame_end = 1, 5
+    for o in ctx.view_layer.objects.selected:
+        o.select_set(False)
+    src.select_set(True)
+    path = tmp_path / "ball.abc"
+    assert bpy.ops.wm.alembic_export(filepath=str(path), selected=True, start=1, end=5,
+                                     as_background_job=False) == {"FINISHED"}
+    bpy.data.objects.remove(src)
+    assert bpy.ops.reebrig.import_sequence(filepath=str(path)) == {"FINISHED"}
+    col = ctx.scene.reebrig.collection
+    meshes = [o for o in col.all_objects if o.type == "MESH"]
+    assert len(meshes) == 1
+    capture = sequence.capture_from_scene(ctx, col)
+    assert list(capture.frames) == [1, 2, 3, 4, 5]
+    first, last = capture.load(0), capture.load(4)
+    assert last.vertices.mean(axis=0)[0] - first.vertices.mean(axis=0)[0] == pytest.approx(
+        1.0, abs=1e-3)
