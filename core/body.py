@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
+from scipy.spatial.distance import cdist
 
 from .errors import InputError
 
@@ -223,14 +224,17 @@ def round_cone_sdf(p: np.ndarray, a, b, r1: float, r2: float) -> np.ndarray:
     pa = p - a
     y = pa @ ba
     z = y - l2
-    x2 = np.einsum("ni,ni->n", pa * l2 - y[:, None] * ba, pa * l2 - y[:, None] * ba)
+    pp = np.einsum("ni,ni->n", pa, pa)
+    x2 = np.maximum(l2 * (l2 * pp - y * y), 0.0)  # |pa l2 - y ba|^2
     y2 = y * y * l2
     z2 = z * z * l2
     k = np.sign(rr) * rr * rr * x2
-    d_b = np.sqrt(x2 + z2) * il2 - r2
-    d_a = np.sqrt(x2 + y2) * il2 - r1
-    d_s = (np.sqrt(x2 * a2 * il2) + y * rr) * il2 - r1
-    return np.where(np.sign(z) * a2 * z2 > k, d_b, np.where(np.sign(y) * a2 * y2 < k, d_a, d_s))
+    near_b = np.sign(z) * a2 * z2 > k
+    near_a = ~near_b & (np.sign(y) * a2 * y2 < k)
+    d = (np.sqrt(x2 * a2 * il2) + y * rr) * il2 - r1
+    d[near_b] = np.sqrt(x2[near_b] + z2[near_b]) * il2 - r2
+    d[near_a] = np.sqrt(x2[near_a] + y2[near_a]) * il2 - r1
+    return d
 
 
 def smooth_min(d1, d2, k: float):
@@ -329,8 +333,9 @@ class Body:
         """The signed-distance field on a grid around the pose's bounding box.
 
         Each round cone is evaluated only inside its own box grown by the blend radius plus
-        two voxels; elsewhere the field holds that margin (a positive "far" value), which
-        leaves the zero set exact.
+        a voxel; elsewhere the field holds that margin (a positive "far" value). Every grid
+        edge that crosses the surface has both ends within a voxel of it, so inside the box
+        of each cone that shapes it there, and the zero set is exact.
 
         Returns
         -------
@@ -339,7 +344,7 @@ class Body:
         """
         v = self.voxel
         prims = self.primitives(pose)
-        margin = self.blend + 2.0 * v
+        margin = self.blend + 1.05 * v
         lo = np.min([np.minimum(p.a, p.b) - max(p.ra, p.rb) for p in prims], axis=0) - margin
         hi = np.max([np.maximum(p.a, p.b) + max(p.ra, p.rb) for p in prims], axis=0) + margin
         origin = np.floor(lo / v) * v
@@ -394,10 +399,9 @@ class Body:
                 if {si.a, si.b} & {sk.a, sk.b} or frozenset((si.name, sk.name)) in ATTACHED:
                     adjacent[i, k] = True
         # candidate pairs: surfaces closer than one voxel, segments not adjacent
-        diff = P[:, None, :] - P[None, :, :]
-        gap = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)) - R[:, None] - R[None, :]
-        cand = (gap < v) & ~adjacent[S][:, S]
-        ii, kk = np.nonzero(np.triu(cand, 1))
+        gap = cdist(P, P) - R[:, None] - R[None, :]
+        gap[adjacent[S][:, S]] = np.inf
+        ii, kk = np.nonzero(np.triu(gap < v, 1))
         if len(ii) == 0:
             return []
         # path length along the skeleton tree between the two samples
