@@ -140,7 +140,8 @@ def occupancy_from_mesh(mesh: trimesh.Trimesh, pitch: float, margin: int = 2) ->
     """
     v = np.asarray(mesh.vertices, dtype=float)
     f = np.asarray(mesh.faces)
-    lo = v.min(0) - margin * pitch
+    # A small fixed offset keeps the z-rays off vertices and edges of meshes built on grids.
+    lo = v.min(0) - (margin + np.array([0.0137, 0.0291, 0.0])) * pitch
     shape = np.ceil((v.max(0) + margin * pitch - lo) / pitch).astype(int) + 1
     tri = v[f]  # (F, 3, 3)
     # Column (i, j) through voxel centres x = lo + i*pitch, y = lo + j*pitch, parallel to z.
@@ -165,10 +166,11 @@ def occupancy_from_mesh(mesh: trimesh.Trimesh, pitch: float, margin: int = 2) ->
     with np.errstate(divide="ignore", invalid="ignore"):
         l1 = ((b[:, 1] - c[:, 1]) * (px - c[:, 0]) + (c[:, 0] - b[:, 0]) * (py - c[:, 1])) / d
         l2 = ((c[:, 1] - a[:, 1]) * (px - c[:, 0]) + (a[:, 0] - c[:, 0]) * (py - c[:, 1])) / d
-    l3 = 1 - l1 - l2
+        l3 = 1 - l1 - l2
     hit = (d != 0) & (l1 >= 0) & (l2 >= 0) & (l3 > 0) | (d != 0) & (l1 > 0) & (l2 > 0) & (l3 >= 0)
     hit &= np.isfinite(l1) & np.isfinite(l2)
-    z = (l1 * tri[owner, 0, 2] + l2 * tri[owner, 1, 2] + l3 * tri[owner, 2, 2])[hit]
+    with np.errstate(invalid="ignore"):
+        z = (l1 * tri[owner, 0, 2] + l2 * tri[owner, 1, 2] + l3 * tri[owner, 2, 2])[hit]
     col = (ci * shape[1] + cj)[hit]
     order = np.lexsort((z, col))
     col, z = col[order], z[order]
