@@ -1,0 +1,220 @@
+"""From per-frame shape structures to one named skeleton moving on every frame (paper steps 5-7).
+
+Sec. 2.3: in every topologically coherent interval the initial model (the pERG most similar to
+all others, :mod:`core.similarity`) is deformed onto every frame (:mod:`core.deform`, Eq. 2-4, in
+the paper's order), which gives the interval's nodes a correspondence over time, and the nodes are
+clustered by their motion (:mod:`core.clustering`, Eq. 5-6) into a piecewise kinematic structure.
+
+Sec. 2.4: the piecewise structures are integrated. Each is labelled (:mod:`core.naming`: the
+branches head/arms/legs, left and right from the body's facing, completed to the human template
+where motion could not show a joint), branches are matched across intervals by those labels, and
+for each branch the structure whose motion shows the most joints gives the branch's joint
+placement; trunk variants (4, 3) and (3, 3, 3) meet in the same named trunk.
+
+Sec. 2.5: the integrated structure is fitted to every frame. Frames of coherent intervals take
+their joints from the interval's deformed model; frames outside (self-contact, loops, wrong end
+counts) are reached by deforming the nearest interval's model on from its last fitted frame, kept
+inside the body, with a lower confidence. :mod:`core.motion` then fits one skeleton with one fixed
+length per bone to all frames and smooths it without lag, so the result's positions are exactly
+that skeleton's forward kinematics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import clustering, deform, motion, naming, similarity, skinning, topology
+from .errors import StructureError
+from .result import KinematicResult
+
+#: Confidence of joints in frames reached by deformation outside a coherent interval.
+INCOHERENT_WEIGHT = 0.5
+
+
+@dataclass
+class IntervalModel:
+    """A coherent interval's deformed model and its piecewise kinematic structure."""
+
+    interval: object                 # topology.Interval
+    indices: np.ndarray              # indices (into the sequence) of the interval's frames
+    model_pos: np.ndarray            # (N, 3) initial model nodes (rest shapes of the segments)
+    model_edges: np.ndarray          # (E, 2)
+    tracks: np.ndarray               # (F_i, N, 3) deformed model per frame of the interval
+    piece: clustering.PiecewiseStructure
+    named: naming.NamedSkeleton | None = None
+
+    def joints_from_nodes(self, nodes: np.ndarray) -> np.ndarray:
+        """Joint positions (F, J, 3) of the piecewise structure for node positions (F, N, 3).
+
+        Every joint moves rigidly with the segment on its child side (ends and the root with
+        their own segment): the segment's best rigid transform from the rest nodes.
+        """
+        piece = self.piece
+        rest_nodes = self.tracks[piece.reference]
+        out = np.empty((len(nodes), len(piece.kind), 3))
+        for j in range(len(piece.kind)):
+            parent_side, child_side = piece.joint_segments[j]
+            seg = child_side if child_side >= 0 else parent_side
+            members = piece.segments[seg]
+            R, t, _ = clustering.rigid_fit(rest_nodes[members], nodes[:, members])
+            out[:, j] = np.einsum("fij,j->fi", R, piece.rest[j]) + t
+        return out
+
+
+def graph_arrays(perg):
+    """Node positions (N, 3) and edges (E, 2) of a pERG, nodes in sorted key order."""
+    keys = sorted(perg.nodes)
+    index = {k: i for i, k in enumerate(keys)}
+    pos = np.array([perg.nodes[k]["pos"] for k in keys], float)
+    edges = np.array([(index[a], index[b]) for a, b in perg.edges], int).reshape(-1, 2)
+    return pos, edges
+
+
+def interval_model(structures, indices, cluster_params=None, deform_params=None,
+                   progress=None) -> IntervalModel:
+    """Paper sec. 2.3 for one coherent interval: initial model, deformation, clustering."""
+    subset = [structures[i] for i in indices]
+    graphs = [graph_arrays(s.perg) for s in subset]
+    targets = [g[0] for g in graphs]
+    shape_similarity = similarity.similarity_matrix(subset, max_pairs=800)
+    start = similarity.initial_model_frame(subset, similarity=shape_similarity)
+    # The MRG similarity is pose-invariant; the pose term makes the order follow small changes.
+    combined = np.nan_to_num(shape_similarity, nan=0.0) * deform.pose_similarity(targets)
+    model_pos, model_edges = graphs[start]
+    tracks = deform.deform_interval(
+        model_pos, model_edges, targets, combined, start,
+        inside=[s.occupancy for s in subset], params=deform_params or deform.DeformParams(),
+        progress=progress, target_edges=[g[1] for g in graphs])
+    params = cluster_params or clustering.ClusterParams()
+    params = clustering.ClusterParams(**{**params.__dict__, "reference": start})
+    piece = clustering.piecewise_structure(tracks, model_edges, params)
+    return IntervalModel(interval=None, indices=np.asarray(indices), model_pos=model_pos,
+                         model_edges=model_edges, tracks=tracks, piece=piece)
+
+
+def _distance_order(n_frames: int, solved: np.ndarray) -> list:
+    """Unsolved frame indices ordered by their distance to the nearest solved frame, each with
+    the neighbour (one step closer to the solved frames) to deform from."""
+    order = []
+    done = solved.copy()
+    while not done.all():
+        grown = done.copy()
+        for i in np.nonzero(~done)[0]:
+            for nb in (i - 1, i + 1):
+                if 0 <= nb < n_frames and done[nb]:
+                    order.append((int(i), int(nb)))
+                    grown[i] = True
+                    break
+        done = grown
+    return order
+
+
+def kinematic_structure(capture, structures, coherent, intervals, options, params, progress,
+                        close_stage):
+    """Steps 5-7 of the paper; a generator of progress returning a ``PipelineOutput``."""
+    from .pipeline import PipelineOutput
+
+    frames = [s.frame for s in structures]
+    n = len(structures)
+    mode = options.topology
+    cluster_params = clustering.ClusterParams(**options.extra.get("clustering", {}))
+    deform_params = deform.DeformParams(**options.extra.get("deform", {}))
+
+    # --- step 5: a piecewise kinematic structure per coherent interval
+    models = []
+    coherent_runs = [iv for iv in intervals if iv.coherent]
+    for k, iv in enumerate(coherent_runs):
+        indices = [i for i, f in enumerate(frames) if iv.start <= f <= iv.end]
+        model = interval_model(structures, indices, cluster_params, deform_params)
+        model.interval = iv
+        model.named = naming.name_joints(model.piece.parents, model.piece.rest,
+                                         model.piece.positions, mode=mode)
+        models.append(model)
+        yield progress("structure", k + 1, len(coherent_runs),
+                       f"piecewise structure of frames {iv.start}-{iv.end}: "
+                       f"{model.piece.n_articulations} joints from motion")
+    close_stage("structure")
+
+    # --- step 6: integration: one named skeleton; every interval gives targets by name
+    reference = max(models, key=lambda m: (int(np.sum(~m.named.inserted)), len(m.indices)))
+    names = list(reference.named.names)
+    parents = np.asarray(reference.named.parents)
+    index_of = {name: j for j, name in enumerate(names)}
+    targets = np.full((n, len(names), 3), np.nan)
+    weights = np.zeros((n, len(names)))
+    owner = np.full(n, -1)
+    last_nodes = {}
+
+    def place(model_index, frame_indices, nodes, weight):
+        model = models[model_index]
+        joints = model.named.positions(model.joints_from_nodes(nodes))
+        for k2, name in enumerate(model.named.names):
+            j = index_of.get(name)
+            if j is not None:
+                targets[frame_indices, j] = joints[:, k2]
+                weights[frame_indices, j] = weight
+        owner[frame_indices] = model_index
+
+    for m, model in enumerate(models):
+        place(m, model.indices, model.tracks, 1.0)
+        for local, i in enumerate(model.indices):
+            last_nodes[int(i)] = model.tracks[local]
+
+    # --- step 7: frames outside the coherent intervals, by deformation from their neighbours
+    order = _distance_order(n, owner >= 0)
+    for done, (i, source) in enumerate(order, 1):
+        m = int(owner[source])
+        model = models[m]
+        target_pos, _ = graph_arrays(structures[i].perg)
+        nodes = deform.deform_graph(model.tracks[model.piece.reference], model.model_edges,
+                                    target_pos, structures[i].occupancy, deform_params,
+                                    start_pos=last_nodes[source])
+        last_nodes[i] = nodes
+        place(m, [i], nodes[None], INCOHERENT_WEIGHT)
+        if done % 5 == 0 or done == len(order):
+            yield progress("motion", done, len(order) + 1,
+                           f"fitting frame {frames[i]} outside the coherent intervals")
+
+    rest_index = _rest_index(options, frames, reference)
+    fit = motion.fit_motion(parents, targets, weights,
+                            inside=[s.occupancy for s in structures], rest_frame=rest_index,
+                            **options.extra.get("motion", {}))
+    yield progress("motion", 1, 1, "one skeleton fitted to every frame")
+    close_stage("motion")
+
+    runs = topology.segment(frames, coherent, int(options.extra.get("min_interval", 5)))
+    result = KinematicResult(
+        frames=frames, joint_names=names, parents=parents.tolist(), positions=fit.positions,
+        intervals=[{"start": r.start, "end": r.end, "coherent": bool(r.coherent)} for r in runs],
+        parameters=_parameters(options, params),
+        extras={"rest_frame": frames[fit.rest_frame],
+                "coherent": [bool(owner[i] >= 0 and weights[i].max() >= 1.0) for i in range(n)],
+                "residuals": fit.residuals, "facing": reference.named.facing})
+
+    rest_mesh = capture.load(fit.rest_frame)
+    bones = result.bones()
+    rest = fit.positions[fit.rest_frame]
+    heads = np.array([rest[a] for a, _ in bones])
+    tails = np.array([rest[b] for _, b in bones])
+    weights_v = skinning.skin_weights(rest_mesh.vertices, rest_mesh.faces, heads, tails)
+    yield progress("skinning", 1, 1, "skinning weights of the rest frame")
+    close_stage("skinning")
+    return PipelineOutput(result=result, rest_mesh=rest_mesh, skin_weights=weights_v,
+                          bone_names=[names[a] for a, _ in bones], structures=structures)
+
+
+def _rest_index(options, frames, reference) -> int:
+    if options.rest_frame is not None:
+        if options.rest_frame not in frames:
+            raise StructureError(f"--rest-frame: frame {options.rest_frame} is not in the "
+                                 f"sequence ({frames[0]}-{frames[-1]})")
+        return frames.index(options.rest_frame)
+    return int(reference.indices[reference.piece.reference])
+
+
+def _parameters(options, params) -> dict:
+    return {"topology": options.topology, "ends": options.ends, "up": options.up,
+            "scale": options.scale, "fps": options.fps, "shape": params.__dict__,
+            **{k: v for k, v in options.extra.items() if k != "shape"}}

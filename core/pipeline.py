@@ -1,0 +1,142 @@
+"""The whole method, stage by stage, as a generator of progress (paper sec. 2, steps 1-7).
+
+``iter_pipeline(options)`` yields :class:`Progress` items (stage, frame counts, a message and the
+overall fraction) and returns a :class:`PipelineOutput`; the Blender operator steps it on a timer
+so the interface redraws and Esc cancels, the batch command and ``execute()`` drain it with
+``run_pipeline``. Stages:
+
+1-2. capture -> watertight surface per frame (``capture`` / ``multiview`` + ``visual_hull``),
+3.   integral geodesic, multiresolution Reeb graph and pERG per frame (``frames``; parallel),
+4.   topologically coherent intervals (``topology``),
+5.   per interval: initial model, graph deformation, correlation clustering
+     (``similarity``, ``deform``, ``clustering``),
+6.   integration of the piecewise structures (``integrate``),
+7.   the integrated structure fitted to every frame (``motion``), named for retargeting
+     (``naming``), with skinning weights for the rest frame (``skinning``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Generator
+
+import numpy as np
+
+from .errors import InputError
+from .result import KinematicResult
+
+# Relative weight of each stage in the overall progress fraction.
+STAGE_WEIGHTS = {"shape": 0.70, "intervals": 0.02, "structure": 0.18, "motion": 0.08,
+                 "skinning": 0.02}
+
+
+@dataclass
+class PipelineOptions:
+    """Everything a run needs; the batch command's options map onto these one to one."""
+
+    source: object                      # a path, or a capture object (frames/name/load)
+    kind: str = "meshes"                # "meshes" | "multiview"
+    frames: tuple | None = None         # (first, last) frame numbers, inclusive
+    topology: str = "human"             # "human" | "auto"
+    ends: int | None = None             # expected end-point count (overrides the mode's)
+    up: str = "Z"
+    scale: float = 1.0
+    fps: float = 30.0
+    jobs: int | None = None
+    cache: str | None = None
+    rest_frame: int | None = None
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class Progress:
+    stage: str
+    done: int
+    total: int
+    message: str
+    fraction: float
+
+
+@dataclass
+class PipelineOutput:
+    result: KinematicResult
+    rest_mesh: object = None            # trimesh.Trimesh of the rest frame
+    skin_weights: np.ndarray | None = None
+    bone_names: list = field(default_factory=list)
+    structures: list = field(default_factory=list)   # per-frame summaries (for Show Structure)
+
+
+class _Fraction:
+    """Turns (stage, done, total) into the overall fraction using STAGE_WEIGHTS."""
+
+    def __init__(self):
+        self.finished = 0.0
+
+    def __call__(self, stage: str, done: int, total: int) -> float:
+        return min(1.0, self.finished + STAGE_WEIGHTS[stage] * (done / max(total, 1)))
+
+    def close(self, stage: str) -> None:
+        self.finished += STAGE_WEIGHTS[stage]
+
+
+def open_source(options: PipelineOptions):
+    """The capture object for the options: a given object, a mesh folder or a multi-view folder."""
+    if hasattr(options.source, "load") and hasattr(options.source, "frames"):
+        return options.source
+    if options.kind == "meshes":
+        from .capture import open_capture
+        return open_capture(options.source, up=options.up, scale=options.scale,
+                            frames=options.frames)
+    if options.kind == "multiview":
+        from .multiview import MultiViewCapture
+        return MultiViewCapture(options.source, frames=options.frames,
+                                **options.extra.get("multiview", {}))
+    raise InputError(f"--kind: unknown source kind {options.kind!r} (meshes or multiview)")
+
+
+def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, PipelineOutput]:
+    """Run every stage, yielding progress; the generator's return value is the output."""
+    from . import frames as frames_stage
+    from . import integrate, topology
+
+    fraction = _Fraction()
+    capture = open_source(options)
+    params = frames_stage.ShapeParams(**options.extra.get("shape", {}))
+    structures = []
+    for _, done, total, structure in frames_stage.analyse_sequence(
+            capture, params, jobs=options.jobs, cache=options.cache):
+        structures.append(structure)
+        yield Progress("shape", done, total, f"shape structure of frame {structure.frame}",
+                       fraction("shape", done, total))
+    fraction.close("shape")
+
+    frame_numbers = [s.frame for s in structures]
+    coherent = topology.classify(structures, mode=options.topology, ends=options.ends)
+    min_length = int(options.extra.get("min_interval", 5))
+    intervals = topology.coherent_intervals(frame_numbers, coherent, min_length,
+                                           topologies=structures)
+    yield Progress("intervals", 1, 1,
+                   f"{sum(coherent)} of {len(coherent)} frames topologically coherent, "
+                   f"{sum(1 for i in intervals if i.coherent)} coherent intervals",
+                   fraction("intervals", 1, 1))
+    fraction.close("intervals")
+
+    output = yield from integrate.kinematic_structure(
+        capture, structures, coherent, intervals, options, params,
+        lambda stage, done, total, message: Progress(stage, done, total, message,
+                                                     fraction(stage, done, total)),
+        fraction.close)
+    return output
+
+
+def run_pipeline(options: PipelineOptions,
+                 on_progress: Callable[[Progress], None] | None = None) -> PipelineOutput:
+    """Drain ``iter_pipeline``, passing each progress item to ``on_progress``."""
+    generator = iter_pipeline(options)
+    while True:
+        try:
+            progress = next(generator)
+        except StopIteration as stop:
+            return stop.value
+        if on_progress is not None:
+            on_progress(progress)
