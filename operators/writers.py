@@ -19,6 +19,7 @@ from ..core.result import result_from_dict
 from .armature import ROOT_BONE, build_armature
 
 RESULT_TEXT_KEY = "reebrig_result_text"
+GRAPHS_TEXT_KEY = "reebrig_graphs_text"
 
 
 def mesh_from_arrays(name: str, vertices, faces):
@@ -64,6 +65,45 @@ def store_result(obj, result) -> None:
     text = bpy.data.texts.new(f"{obj.name}.reebrig.json")
     text.from_string(json.dumps(result.to_dict(), separators=(",", ":")))
     obj[RESULT_TEXT_KEY] = text.name
+
+
+def structure_graphs(structures) -> list:
+    """Per-frame pERG node positions and edges from the pipeline's per-frame structures.
+
+    Accepts ``core.frames.FrameStructure`` objects (``perg`` graphs with ``pos``) or dicts
+    with ``frame``, ``nodes`` (N, 3) and ``edges`` (E, 2); others are skipped.
+    """
+    graphs = []
+    for s in structures or []:
+        if isinstance(s, dict) and "nodes" in s:
+            graphs.append({"frame": int(s["frame"]), "nodes": np.asarray(s["nodes"]).tolist(),
+                           "edges": np.asarray(s.get("edges", []), dtype=int).tolist()})
+            continue
+        graph = getattr(s, "perg", None)
+        if graph is None:
+            continue
+        keys = list(graph.nodes)
+        index = {k: i for i, k in enumerate(keys)}
+        nodes = [np.asarray(graph.nodes[k]["pos"], dtype=float).tolist() for k in keys]
+        edges = [[index[a], index[b]] for a, b in graph.edges]
+        graphs.append({"frame": int(s.frame), "nodes": nodes, "edges": edges})
+    return graphs
+
+
+def store_graphs(obj, graphs) -> None:
+    """Keep the per-frame graphs with the armature for Show Structure."""
+    if not graphs:
+        return
+    text = bpy.data.texts.new(f"{obj.name}.reebrig-graphs.json")
+    text.from_string(json.dumps(graphs, separators=(",", ":")))
+    obj[GRAPHS_TEXT_KEY] = text.name
+
+
+def stored_graphs(obj) -> list:
+    name = obj.get(GRAPHS_TEXT_KEY) if obj is not None else None
+    if not name or name not in bpy.data.texts:
+        return []
+    return json.loads(bpy.data.texts[name].as_string())
 
 
 def stored_result(obj):
@@ -176,6 +216,7 @@ def scene_from_output(output, fps: float = 30.0, context=None, name: str = "Reeb
     scene.frame_start, scene.frame_end = int(min(result.frames)), int(max(result.frames))
     arm = build_armature(context, result, name=name)
     store_result(arm, result)
+    store_graphs(arm, structure_graphs(getattr(output, "structures", None)))
     objects = {"armature": arm}
     mesh = getattr(output, "rest_mesh", None)
     if bind and mesh is not None:

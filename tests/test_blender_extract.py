@@ -53,8 +53,10 @@ def fake(monkeypatch, tmp_path):
             raise state["raise"]
         import trimesh
         body = _body_mesh(base)
+        graphs = [{"frame": f, "nodes": base.positions[i, :3], "edges": [[0, 1], [1, 2]]}
+                  for i, f in enumerate(base.frames)]
         return pipeline.PipelineOutput(result=result, rest_mesh=trimesh.Trimesh(
-            body.vertices, body.faces, process=False))
+            body.vertices, body.faces, process=False), structures=graphs)
 
     def run_pipeline(options, on_progress=None):
         gen = iter_pipeline(options)
@@ -90,6 +92,16 @@ def test_extract_creates_bound_animated_armature(ctx, fake):
     got = armature.joint_positions(ctx, arm, result)
     assert np.abs(got - result.positions).max() < 0.005 * HEIGHT
     assert (ctx.scene.frame_start, ctx.scene.frame_end) == (10, 25)
+    # Show Structure: interval markers and one keyed pERG mesh per frame.
+    assert bpy.ops.reebrig.show_structure() == {"FINISHED"}
+    assert [m.name for m in ctx.scene.timeline_markers] == ["ReebRig coherent 10-25"]
+    graphs = bpy.data.collections["ReebRig Structure"].objects
+    assert len(graphs) == 16
+    ctx.scene.frame_set(13)
+    shown = [o for o in graphs if not o.hide_viewport]
+    assert [o.name for o in shown] == ["pERG 0013"] and len(shown[0].data.edges) == 2
+    assert bpy.ops.reebrig.show_structure() == {"FINISHED"}  # re-run replaces, not duplicates
+    assert len(bpy.data.collections["ReebRig Structure"].objects) == 16
 
 
 @pytest.mark.parametrize("kind", ["structure", "input"])
