@@ -448,7 +448,7 @@ def map_limbs(bvh: BVH) -> LimbMap:
             fail(f"{sname} knee", f"no joint named like Knee/Leg/Shin on the {sname} side")
         knee = min(knees, key=lambda j: len(ancestors(j)))
         hip = nearest_distinct_ancestor(knee)
-        if hip is None or bvh.parents[hip] < 0 and not distinct(hip, knee):
+        if hip is None:
             fail(f"{sname} hip", f"no joint above {names[knee]!r}")
         ankle = next_distinct_descendant(knee, prefer=("ankle", "foot"))
         if ankle is None or bvh.is_end[ankle]:
@@ -467,7 +467,8 @@ def map_limbs(bvh: BVH) -> LimbMap:
         elbows = [j for j in range(len(names)) if not bvh.is_end[j] and _is_elbow(lows[j])
                   and side_of(names[j]) == side]
         if not elbows:
-            fail(f"{sname} elbow", f"no joint named like Elbow/ForeArm/LowerArm on the {sname} side")
+            fail(f"{sname} elbow",
+                 f"no joint named like Elbow/ForeArm/LowerArm on the {sname} side")
         elbow = min(elbows, key=lambda j: len(ancestors(j)))
         shoulder = nearest_distinct_ancestor(elbow)
         if shoulder is None:

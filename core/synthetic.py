@@ -707,3 +707,52 @@ def _array(value, shape, where, fail):
     if not np.all(np.isfinite(a)):
         fail(f"{where} holds non-finite values")
     return a
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+def main(argv=None) -> int:
+    """``python -m core.synthetic OUT_DIR [options]``: write a synthetic capture.
+
+    Exit status 0, or 2 with a one-line message for bad input (DESIGN.md, "Batch command").
+    """
+    import argparse
+    import sys
+    ap = argparse.ArgumentParser(prog="python -m core.synthetic",
+                                 description="Write a synthetic capture with ground truth.")
+    ap.add_argument("out_dir")
+    ap.add_argument("--motion", choices=sorted(PROCEDURAL), default="walk")
+    ap.add_argument("--bvh", help="pose the body by this BVH clip instead")
+    ap.add_argument("--frames", type=int, help="frame count (procedural default: the "
+                    "motion's; BVH default: to the end of the clip)")
+    ap.add_argument("--fps", type=float, default=30.0, help="procedural motions only")
+    ap.add_argument("--height", type=float, default=1.75)
+    ap.add_argument("--stride", type=int, default=4, help="BVH frames per output frame")
+    ap.add_argument("--start", type=int, default=None, help="first BVH frame (0-based)")
+    ap.add_argument("--voxel", type=float, default=None)
+    ap.add_argument("--cameras", type=int, default=0)
+    ap.add_argument("--image-size", type=int, default=320)
+    ap.add_argument("--jobs", type=int, default=1)
+    args = ap.parse_args(argv)
+    try:
+        if args.bvh:
+            motion = bvh_motion(args.bvh, height=args.height, stride=args.stride,
+                                start=args.start, count=args.frames)
+        else:
+            kw = dict(fps=args.fps, height=args.height)
+            if args.frames is not None:
+                kw["frames"] = args.frames
+            motion = PROCEDURAL[args.motion](**kw)
+        summary = write_capture(args.out_dir, motion, voxel=args.voxel, cameras=args.cameras,
+                                image_size=args.image_size, jobs=args.jobs)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(summary)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -93,7 +93,6 @@ def test_y_up_to_z_up():
 
 def _common_bvh(prefix="", knee="LeftLeg"):
     """A small skeleton in the common naming (LeftShoulder = clavicle), 3 frames."""
-    joints = []
 
     def leg(side, sx):
         return f"""
@@ -158,7 +157,6 @@ Frame Time: 0.0333333
         v[1] = 100.0
         v[2] = 10.0 * f
         rows.append(" ".join(f"{x:g}" for x in v))
-    del joints
     return text + "\n".join(rows) + "\n"
 
 

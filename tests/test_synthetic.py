@@ -1,6 +1,7 @@
 """Synthetic captures: body meshes, contact flags, motions, ground_truth.json (core.synthetic)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +11,8 @@ from scipy.spatial import cKDTree
 from core import body as B
 from core import synthetic as S
 from core.errors import InputError
+
+S_BVH = Path(__file__).parent / "data" / "cmu_131_01.bvh"
 
 
 @pytest.fixture(scope="module")
@@ -224,9 +227,6 @@ def test_bvh_capture_records_stride(tmp_path):
         S.bvh_motion(S_BVH, start=5000)
 
 
-S_BVH = str(__import__("pathlib").Path(__file__).parent / "data" / "cmu_131_01.bvh")
-
-
 def _good_doc():
     return {"format": "reebrig-ground-truth", "version": 1, "height": 1.75, "up": "Z",
             "joints": [{"name": "hips", "parent": None}, {"name": "spine", "parent": "hips"}],
@@ -274,3 +274,14 @@ def test_parameter_errors():
         B.Body(-1.0)
     with pytest.raises(InputError, match="cameras"):
         S.write_capture("/nonexistent/x", S.walk(frames=1), cameras=1)
+
+
+def test_command_line(tmp_path, capsys):
+    assert S.main([str(tmp_path / "c"), "--motion", "arm_swing", "--frames", "2",
+                   "--voxel", "0.03", "--height", "1.6"]) == 0
+    assert "2 frames (H 1.600 m" in capsys.readouterr().out
+    gt = S.read_ground_truth(tmp_path / "c" / "ground_truth.json")
+    assert gt.parameters["motion"] == "arm_swing" and gt.height == 1.6
+    assert S.main([str(tmp_path / "d"), "--bvh", str(tmp_path / "none.bvh")]) == 2
+    err = capsys.readouterr().err
+    assert "none.bvh: cannot read" in err and err.count("\n") == 1
