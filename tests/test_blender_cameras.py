@@ -119,3 +119,113 @@ def test_orthographic_and_skew_are_refused(scene):
     K = np.array([[300.0, 5.0, 160], [0, 300, 160], [0, 0, 1]])
     with pytest.raises(ReebRigError, match="skew"):
         cams.blender_from_opencv(Camera("s", K, np.eye(3), [0, 0, 5], 320, 320), scene)
+
+
+def _animated_sphere_scene(scene, rig):
+    cams = _mod("operators.blender_cameras")
+    for c in rig:
+        cams.blender_from_opencv(c, scene)
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=48, ring_count=24, radius=0.45,
+                                         location=(-0.2, 0.0, 0.9))
+    sphere = bpy.context.active_object
+    sphere.keyframe_insert("location", frame=1)
+    sphere.location = (0.2, 0.1, 1.0)
+    sphere.keyframe_insert("location", frame=3)
+    scene.frame_start, scene.frame_end = 1, 3
+    # Something that must not appear in "selected only" renders.
+    bpy.ops.mesh.primitive_cube_add(size=0.3, location=(0.0, 0.0, 0.1))
+    cube = bpy.context.active_object
+    cube.select_set(False)
+    sphere.select_set(True)
+    return sphere, cube
+
+
+def test_render_silhouettes_writes_the_capture_contract(scene, tmp_path):
+    from core.cameras import read_cameras_json
+    from core.silhouette import read_silhouette, render_silhouette
+    render = _mod("operators.render_silhouettes")
+    rig = ring_rig(6, width=160, height=160)
+    sphere, cube = _animated_sphere_scene(scene, rig)
+    scene.render.engine = "CYCLES"
+    info = render.render_silhouettes(bpy.context, tmp_path, selected_only=True)
+    assert scene.render.engine == "CYCLES" and not cube.hide_render  # settings restored
+    assert info["frames"] == [1, 2, 3] and len(info["cameras"]) == 6
+    back = read_cameras_json(tmp_path / "cameras.json")
+    by_name = {c.name: c for c in rig}
+    for c in back:
+        ref = by_name[c.name]
+        np.testing.assert_allclose(c.K, ref.K, atol=1e-6)
+        np.testing.assert_allclose(c.R, ref.R, atol=1e-6)
+        np.testing.assert_allclose(c.t, ref.t, atol=1e-5)
+    assert np.all(back.volume[0] < [-0.65, -0.45, 0.45])
+    assert np.all(back.volume[1] > [0.65, 0.55, 1.45])
+    # Each PNG is the silhouette of the evaluated sphere through the exported camera.
+    for f in (1, 3):
+        scene.frame_set(f)
+        dg = bpy.context.evaluated_depsgraph_get()
+        ev = sphere.evaluated_get(dg)
+        M = np.array(ev.matrix_world)
+        mesh = ev.to_mesh()
+        mesh.calc_loop_triangles()
+        V = np.array([tuple(v.co) for v in mesh.vertices]) @ M[:3, :3].T + M[:3, 3]
+        F = np.array([tuple(t.vertices) for t in mesh.loop_triangles])
+        ev.to_mesh_clear()
+        for c in back:
+            got = read_silhouette(tmp_path / c.name / f"{f:04d}.png", shape=(160, 160))
+            ref = render_silhouette(c, V, F)
+            iou = (got & ref).sum() / (got | ref).sum()
+            assert iou > 0.97, (c.name, f, iou)
+
+
+def test_import_multiview_builds_the_hull_sequence(scene, tmp_path):
+    render = _mod("operators.render_silhouettes")
+    imp = _mod("operators.import_multiview")
+    rig = ring_rig(6, width=160, height=160)
+    _animated_sphere_scene(scene, rig)
+    render.render_silhouettes(bpy.context, tmp_path, selected_only=True)
+    for use_scene in (False, True):
+        col = imp.import_multiview(bpy.context, tmp_path, resolution=64,
+                                   use_scene_cameras=use_scene)
+        objs = sorted(col.objects, key=lambda o: o["reebrig_frame"])
+        assert [o["reebrig_frame"] for o in objs] == [1, 2, 3]
+        for o, centre in zip(objs, [(-0.2, 0, 0.9), (0.0, 0.05, 0.95), (0.2, 0.1, 1.0)]):
+            V = np.array([tuple(v.co) for v in o.data.vertices])
+            np.testing.assert_allclose(V.mean(axis=0), centre, atol=0.03)
+            assert 0.42 < np.linalg.norm(V - V.mean(0), axis=1).mean() < 0.52
+        scene.frame_set(2)
+        bpy.context.view_layer.update()
+        visible = [o["reebrig_frame"] for o in objs if not o.hide_get() and not o.hide_viewport]
+        assert visible == [2]
+    # A broken capture leaves nothing behind.
+    (tmp_path / rig[0].name / "0002.png").write_bytes(b"broken")
+    before = (len(bpy.data.objects), len(bpy.data.collections))
+    with pytest.raises(_mod("core.errors").ReebRigError, match="cannot read image"):
+        imp.import_multiview(bpy.context, tmp_path, resolution=32)
+    assert (len(bpy.data.objects), len(bpy.data.collections)) == before
+
+
+def test_operators_render_then_import(scene, tmp_path):
+    pkg = batch.package()
+    pkg.register()
+    try:
+        rig = ring_rig(4, width=96, height=96)
+        _animated_sphere_scene(scene, rig)
+        out = tmp_path / "mv"
+        assert bpy.ops.reebrig.render_silhouettes(directory=str(out), use_scene_range=False,
+                                                  frame_start=2, frame_end=3,
+                                                  selected_only=True) == {"FINISHED"}
+        assert sorted(p.name for p in (out / rig[0].name).iterdir()) == ["0002.png", "0003.png"]
+        assert scene.reebrig.kind == "multiview" and scene.reebrig.source == str(out)
+        assert bpy.ops.reebrig.import_multiview(directory=str(out), resolution=48) == {"FINISHED"}
+        col = scene.reebrig.collection
+        assert col is not None and scene.reebrig.kind == "meshes"
+        assert sorted(o["reebrig_frame"] for o in col.objects) == [2, 3]
+        assert (scene.frame_start, scene.frame_end) == (2, 3)
+        # An error is reported as one line (bpy.ops turns the report into a RuntimeError in
+        # background mode) and changes nothing.
+        n = len(bpy.data.objects)
+        with pytest.raises(RuntimeError, match="cameras.json: no such file"):
+            bpy.ops.reebrig.import_multiview(directory=str(tmp_path))
+        assert len(bpy.data.objects) == n
+    finally:
+        pkg.unregister()
