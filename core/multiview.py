@@ -28,7 +28,7 @@ import numpy as np
 from .cameras import read_cameras_json
 from .errors import InputError
 from .silhouette import load_image, silhouette_from_array
-from .visual_hull import carve, cone_volume, hull_mesh
+from .visual_hull import carve, cone_volume, decimate_hull, hull_mesh
 
 #: Image files a camera folder may hold (anything Pillow reads without plug-ins).
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".tga")
@@ -109,12 +109,16 @@ class MultiViewCapture:
         Use these cameras instead of ``cameras.json`` (e.g. a Blender scene's).
     folders : mapping, optional
         Camera name -> image folder, instead of ``path / name``.
+    vertex_budget : int or None
+        Surfaces with more vertices are decimated to it (as mesh captures are; see
+        ``core.visual_hull.decimate_hull``); None keeps the marching-cubes surface.
     """
 
     def __init__(self, path, threshold: float = 127, backgrounds=None,
                  background_threshold: float = 30, resolution: int = 128, coarse: int = 16,
                  volume=None, frames=None, up: str = "Z", scale: float = 1.0,
-                 tight: bool = False, cameras=None, folders=None):
+                 tight: bool = False, cameras=None, folders=None,
+                 vertex_budget: int | None = 20000):
         path = Path(path)
         if path.name == "cameras.json" and path.is_file():
             path = path.parent
@@ -136,6 +140,7 @@ class MultiViewCapture:
         self.resolution = int(resolution)
         self.coarse = int(coarse)
         self.tight = bool(tight)
+        self.vertex_budget = None if vertex_budget is None else int(vertex_budget)
         up = str(up).upper()
         if up not in ("Z", "Y"):
             raise InputError(f"--up: expected Z or Y, got {up!r}")
@@ -239,7 +244,7 @@ class MultiViewCapture:
         h.update(self._cameras_digest.encode())
         h.update(repr((self.threshold, self.background_threshold, self.resolution,
                        self.coarse, self.volume.round(9).tolist(), self.up, self.scale,
-                       "hull-v1")).encode())
+                       self.vertex_budget, "hull-v1")).encode())
         paths = self.image_paths(i)
         if self.backgrounds:
             paths = paths + [self.backgrounds[c.name] for c in self.cameras]
@@ -290,8 +295,10 @@ class MultiViewCapture:
 
     def load(self, i: int):
         """The visual-hull surface of frame index ``i``: a watertight ``trimesh.Trimesh``,
-        Z-up, scaled by ``scale``."""
+        Z-up, scaled by ``scale``, within the vertex budget."""
         mesh = hull_mesh(self.carve(i), source=self.name(i))
+        if self.vertex_budget is not None:
+            mesh = decimate_hull(mesh, self.vertex_budget)
         if self.up == "Y":
             v = mesh.vertices
             mesh.vertices = np.column_stack([v[:, 0], -v[:, 2], v[:, 1]])

@@ -367,6 +367,30 @@ def hull_mesh(hull: VoxelHull, source: str = "visual hull"):
     return trimesh.Trimesh(vertices=verts, faces=faces, process=False)
 
 
+def decimate_hull(mesh, vertex_budget: int):
+    """Quadric decimation of a closed hull surface to at most ``vertex_budget`` vertices
+    (fast-simplification), kept only when it stays one closed, consistently wound surface;
+    otherwise ``core.surface.clean_mesh`` takes over."""
+    import fast_simplification
+    import trimesh
+
+    if len(mesh.vertices) <= vertex_budget:
+        return mesh
+    v = np.asarray(mesh.vertices, dtype=np.float32)
+    f = np.asarray(mesh.faces, dtype=np.int32)
+    for margin in (0.98, 0.9, 0.8):
+        reduction = 1.0 - margin * vertex_budget / len(v)
+        dv, df = fast_simplification.simplify(v, f, target_reduction=reduction)
+        out = trimesh.Trimesh(vertices=dv.astype(float), faces=df, process=False)
+        if len(out.vertices) <= vertex_budget:
+            break
+    if (len(out.vertices) <= vertex_budget and out.is_watertight
+            and out.is_winding_consistent and out.volume > 0):
+        return out
+    from .surface import clean_mesh
+    return clean_mesh(mesh, vertex_budget=vertex_budget)
+
+
 def visual_hull(cameras, masks, volume=None, resolution: int = 128, coarse: int = 16,
                 region=None, source: str = "visual hull"):
     """Carve and mesh in one call: ``hull_mesh(carve(...))``; returns a trimesh.Trimesh."""

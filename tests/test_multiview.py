@@ -198,3 +198,12 @@ def test_fewer_than_two_cameras(tmp_path):
     assert cap.frames == [1] and cap.load(0).is_watertight
     with pytest.raises(InputError, match="at least 2"):
         MultiViewCapture(tmp_path, cameras=cams[:1])
+
+
+def test_vertex_budget(tmp_path):
+    _write_capture(tmp_path, frames=(1,), size=160)
+    full = MultiViewCapture(tmp_path, resolution=128, vertex_budget=None).load(0)
+    small = MultiViewCapture(tmp_path, resolution=128, vertex_budget=5000).load(0)
+    assert len(full.vertices) > 8000 and len(small.vertices) <= 5000
+    assert small.is_watertight
+    assert abs(small.volume - full.volume) < 0.002 * full.volume
