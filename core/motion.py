@@ -496,6 +496,27 @@ def _inside_eval(fn, pts, h):
 # the per-frame solver
 
 
+def _batched_spd_solve(A, b):
+    """Solve A x = b for a stack of small SPD matrices (F, n, n), (F, n) by Cholesky.
+
+    The triangular solves run column by column in numpy over the whole stack: for thousands of
+    50x50 systems this beats ``np.linalg.solve`` (one threaded LAPACK call per matrix).
+    """
+    F, n, _ = A.shape
+    try:
+        L = np.linalg.cholesky(A)
+    except np.linalg.LinAlgError:
+        scale = np.maximum(np.abs(np.diagonal(A, axis1=1, axis2=2)).max(1), 1e-300)
+        return np.linalg.solve(A + 1e-10 * scale[:, None, None] * np.eye(n), b[..., None])[..., 0]
+    y = np.zeros((F, n))
+    for k in range(n):
+        y[:, k] = (b[:, k] - np.einsum("fi,fi->f", L[:, k, :k], y[:, :k])) / L[:, k, k]
+    x = np.zeros((F, n))
+    for k in range(n - 1, -1, -1):
+        x[:, k] = (y[:, k] - np.einsum("fi,fi->f", L[:, k + 1:, k], x[:, k + 1:])) / L[:, k, k]
+    return x
+
+
 class _Problem:
     """Vectorised Levenberg-Marquardt over all frames at once (see module docstring, step 3)."""
 
@@ -528,9 +549,10 @@ class _Problem:
         return r[:, None, :] + np.einsum("nm,fma->fna", P, self.L[None, :, None] * d,
                                          optimize=True)
 
-    def inside_terms(self, r, d):
+    def inside_terms(self, r, d, frames=None):
         """Targets and weights of the bone sample points: projections of outside samples."""
         F = r.shape[0]
+        frames = np.arange(F) if frames is None else frames
         Ns = self.C.shape[0]
         Y = np.zeros((F, Ns, 3))
         W = np.zeros((F, Ns))
@@ -539,18 +561,18 @@ class _Problem:
         if Ns == 0:
             return Y, W, pen, worst
         q = self.points(r, d, self.C)
-        for f in range(F):
+        for i, f in enumerate(frames):
             fn = self.inside[f]
             if fn is None:
-                Y[f] = q[f]
+                Y[i] = q[i]
                 continue
-            sd, nrm = _inside_eval(fn, q[f], self.h)
+            sd, nrm = _inside_eval(fn, q[i], self.h)
             viol = sd + self.margin
             out = viol > 0
-            Y[f] = q[f] - np.where(out, viol, 0.0)[:, None] * nrm
-            W[f] = np.where(out, self.w_in, 0.0)
-            pen[f] = self.w_in * np.sum(np.where(out, viol, 0.0) ** 2)
-            worst[f] = max(0.0, float(sd.max()))
+            Y[i] = q[i] - np.where(out, viol, 0.0)[:, None] * nrm
+            W[i] = np.where(out, self.w_in, 0.0)
+            pen[i] = self.w_in * np.sum(np.where(out, viol, 0.0) ** 2)
+            worst[i] = max(0.0, float(sd.max()))
         return Y, W, pen, worst
 
     def cost(self, r, d, T, Wt, G, lam, r0, lam_r):
@@ -560,69 +582,89 @@ class _Problem:
         c += lam_r * np.sum((r - r0) ** 2, -1)
         return c
 
-    def solve(self, r, d, T, Wt, G, lam, r0, lam_r, iterations=12, tol=1e-10):
-        """Minimise the step-3 objective from (r, d); returns (r, d)."""
+    def _normal_equations(self, r, d, Y, W, G, lam, r0, lam_r, P):
+        """Gauss-Newton system (H, g) of the frames given, and the tangent bases."""
+        F, J = d.shape[:2]
+        L = self.L
+        n_u = 3 + 2 * J
+        B = _tangent_basis(d)                             # (F,J,3,2)
+        Gm = L[None, :, None, None] * B                   # (F,J,3,2)
+        res = self.points(r, d, P) - Y                    # (F,N,3)
+        Wsum = W.sum(1)
+        S = W @ P                                         # (F,J)
+        Q = (P.T[None] * W[:, None, :]) @ P               # (F,J,J)
+        H = np.zeros((F, n_u, n_u))
+        H[:, :3, :3] = (Wsum + lam_r)[:, None, None] * np.eye(3)
+        Hrm = S[:, :, None, None] * Gm                    # (F,J,3,2)
+        H[:, :3, 3:] = Hrm.transpose(0, 2, 1, 3).reshape(F, 3, 2 * J)
+        H[:, 3:, :3] = np.swapaxes(H[:, :3, 3:], 1, 2)
+        X = Gm.transpose(0, 1, 3, 2).reshape(F, 2 * J, 3)
+        GG = X @ np.swapaxes(X, 1, 2)                     # blocks G_k^T G_m
+        Q = Q + lam[:, :, None] * np.eye(J)[None]
+        H[:, 3:, 3:] = np.repeat(np.repeat(Q, 2, axis=1), 2, axis=2) * GG
+        WR = W[..., None] * res                           # (F,N,3)
+        g = np.zeros((F, n_u))
+        g[:, :3] = WR.sum(1) + lam_r[:, None] * (r - r0)
+        PR = np.einsum("nk,fna->fka", P, WR, optimize=True)   # (F,J,3)
+        PR += (lam * L[None])[..., None] * (d - G)
+        g[:, 3:] = np.einsum("fkai,fka->fki", Gm, PR).reshape(F, 2 * J)
+        return H, g, B, Wsum
+
+    def solve(self, r, d, T, Wt, G, lam, r0, lam_r, iterations=8, tol=1e-4):
+        """Minimise the step-3 objective from (r, d); returns (r, d).
+
+        Levenberg-Marquardt per frame (a step is kept only where it lowers that frame's cost),
+        iterating only the frames that have not converged.
+        """
+        r, d = r.copy(), d.copy()
         F, J = Wt.shape
         L = self.L
         mu = np.full(F, 1e-3)
         use_inside = self.C.shape[0] > 0
-        Ys, Ws, pen, _ = self.inside_terms(r, d) if use_inside else (None, None, np.zeros(F), None)
+        Ns = self.C.shape[0]
+        if use_inside:
+            Ys, Ws, pen, _ = self.inside_terms(r, d)
+        else:
+            Ys, Ws, pen = np.zeros((F, 0, 3)), np.zeros((F, 0)), np.zeros(F)
         cur = self.cost(r, d, T, Wt, G, lam, r0, lam_r) + pen
-        P = np.concatenate([self.A, self.C], axis=0)
+        P = np.concatenate([self.A, self.C], axis=0) if Ns else self.A
         n_u = 3 + 2 * J
         eye = np.eye(n_u)
         scale = max(float(np.median(L[L > 0])) if np.any(L > 0) else 1.0, 1e-9)
-        for _ in range(iterations):
-            B = _tangent_basis(d)                             # (F,J,3,2)
-            Gm = L[None, :, None, None] * B                   # (F,J,3,2)
-            if use_inside:
-                Y = np.concatenate([T, Ys], axis=1)
-                W = np.concatenate([Wt, Ws], axis=1)
-            else:
-                Y, W = T, Wt
-            res = self.points(r, d, P) - Y                    # (F,N,3)
-            Wsum = W.sum(1)
-            S = W @ P                                         # (F,J)
-            Q = (P.T[None] * W[:, None, :]) @ P               # (F,J,J)
-            H = np.zeros((F, n_u, n_u))
-            H[:, :3, :3] = (Wsum + lam_r)[:, None, None] * np.eye(3)
-            Hrm = S[:, :, None, None] * Gm                    # (F,J,3,2)
-            H[:, :3, 3:] = Hrm.transpose(0, 2, 1, 3).reshape(F, 3, 2 * J)
-            H[:, 3:, :3] = np.swapaxes(H[:, :3, 3:], 1, 2)
-            X = Gm.transpose(0, 1, 3, 2).reshape(F, 2 * J, 3)
-            GG = X @ np.swapaxes(X, 1, 2)                     # blocks G_k^T G_m
-            Q2 = np.repeat(np.repeat(Q, 2, axis=1), 2, axis=2)
-            Q2 += np.repeat(np.repeat(lam[:, :, None] * np.eye(J)[None], 2, axis=1), 2, axis=2)
-            H[:, 3:, 3:] = Q2 * GG
-            WR = W[..., None] * res                           # (F,N,3)
-            g = np.zeros((F, n_u))
-            g[:, :3] = WR.sum(1) + lam_r[:, None] * (r - r0)
-            PR = np.einsum("nk,fna->fka", P, WR, optimize=True)   # (F,J,3)
-            PR += (lam * L[None])[..., None] * (d - G)
-            g[:, 3:] = np.einsum("fkai,fka->fki", Gm, PR).reshape(F, 2 * J)
-            diag = np.diagonal(H, axis1=1, axis2=2)
-            damp = mu[:, None] * (diag + 1e-9 * scale ** 2 * (1 + Wsum[:, None]))
-            Hd = H + damp[:, :, None] * eye[None]
-            step = -np.linalg.solve(Hd, g[..., None])[..., 0]
-            r_new = r + step[:, :3]
-            dd = np.einsum("fkij,fkj->fki", B, step[:, 3:].reshape(F, J, 2))
-            d_new = _normalize(d + dd)
-            if use_inside:
-                Ys_n, Ws_n, pen_n, _ = self.inside_terms(r_new, d_new)
-            else:
-                pen_n = np.zeros(F)
-            new = self.cost(r_new, d_new, T, Wt, G, lam, r0, lam_r) + pen_n
-            ok = new <= cur
-            r = np.where(ok[:, None], r_new, r)
-            d = np.where(ok[:, None, None], d_new, d)
-            if use_inside:
-                Ys = np.where(ok[:, None, None], Ys_n, Ys)
-                Ws = np.where(ok[:, None], Ws_n, Ws)
-            improvement = np.where(ok, cur - new, 0.0)
-            cur = np.where(ok, new, cur)
-            mu = np.where(ok, np.maximum(mu * 0.3, 1e-7), mu * 10.0)
-            if np.all(improvement <= tol * (1.0 + cur)) and np.all(ok):
+        active = np.ones(F, bool)
+        it = 0
+        for it in range(1, iterations + 1):
+            a = np.flatnonzero(active)
+            if len(a) == 0:
                 break
+            Y = np.concatenate([T[a], Ys[a]], axis=1) if Ns else T[a]
+            W = np.concatenate([Wt[a], Ws[a]], axis=1) if Ns else Wt[a]
+            H, g, B, Wsum = self._normal_equations(r[a], d[a], Y, W, G[a], lam[a], r0[a],
+                                                   lam_r[a], P)
+            diag = np.diagonal(H, axis1=1, axis2=2)
+            damp = mu[a, None] * (diag + 1e-9 * scale ** 2 * (1 + Wsum[:, None]))
+            step = -_batched_spd_solve(H + damp[:, :, None] * eye[None], g)
+            r_new = r[a] + step[:, :3]
+            dd = np.einsum("fkij,fkj->fki", B, step[:, 3:].reshape(len(a), J, 2))
+            d_new = _normalize(d[a] + dd)
+            if use_inside:
+                Ys_n, Ws_n, pen_n, _ = self.inside_terms(r_new, d_new, a)
+            else:
+                pen_n = np.zeros(len(a))
+            new = self.cost(r_new, d_new, T[a], Wt[a], G[a], lam[a], r0[a], lam_r[a]) + pen_n
+            ok = new <= cur[a]
+            acc = a[ok]
+            r[acc] = r_new[ok]
+            d[acc] = d_new[ok]
+            if use_inside:
+                Ys[acc] = Ys_n[ok]
+                Ws[acc] = Ws_n[ok]
+            improvement = np.where(ok, cur[a] - new, 0.0)
+            cur[acc] = new[ok]
+            mu[a] = np.where(ok, np.maximum(mu[a] * 0.3, 1e-7), mu[a] * 10.0)
+            done = (ok & (improvement <= tol * (1e-12 + cur[a]))) | (mu[a] > 1e8)
+            active[a[done]] = False
+        self.last_iterations = it
         return r, d
 
 
@@ -747,7 +789,7 @@ def bone_rotations(parents, positions, rest_positions, rest_frame=0, twist=None)
 def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callable]] = None,
                rest_frame: Optional[int] = None, smoothing: float = 2.0, window: int = 7,
                polyorder: int = 2, prior: float = 1e-2, robust: Optional[float] = 3.0,
-               iterations: int = 12, samples=(0.25, 0.5, 0.75, 1.0), inside_weight: float = 4.0,
+               iterations: int = 8, samples=(0.25, 0.5, 0.75, 1.0), inside_weight: float = 4.0,
                inside_step: Optional[float] = None, margin: float = 0.0,
                twist=None) -> MotionFit:
     """Fit one skeleton with fixed bone lengths to every frame (module docstring, steps 1-5).
