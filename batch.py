@@ -170,7 +170,10 @@ class Outputs:
         return tmp
 
     def commit(self) -> None:
+        umask = os.umask(0)
+        os.umask(umask)
         for tmp, final in self.pending:
+            os.chmod(tmp, 0o666 & ~umask)  # temporary files are private; results are not
             os.replace(tmp, final)
         self.pending.clear()
 
@@ -205,6 +208,8 @@ def run(args, out=None, err=None) -> int:
     errors = import_module(f"{pkg.__name__}.core.errors")
     outputs = Outputs()
     try:
+        if args.demo:
+            Path(args.output_dir or ROOT / "demo_output").mkdir(parents=True, exist_ok=True)
         check_args(args)
         frames = parse_frames(args.frames)
         ground_truth = None

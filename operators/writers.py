@@ -223,13 +223,28 @@ def scene_from_output(output, fps: float = 30.0, context=None, name: str = "Reeb
         mesh_obj = bpy.data.objects.new(f"{name}Mesh",
                                         mesh_from_arrays(f"{name}Mesh", mesh.vertices, mesh.faces))
         (context.collection or scene.collection).objects.link(mesh_obj)
-        weights = getattr(output, "skin_weights", None)
-        names = bone_segments(arm)[0]
-        if weights is not None and np.shape(weights) != (len(mesh.vertices), len(names)):
-            weights = None
+        weights = _weights_for_bones(getattr(output, "skin_weights", None),
+                                     list(getattr(output, "bone_names", None) or []),
+                                     bone_segments(arm)[0], len(mesh.vertices))
         bind_mesh(context, mesh_obj, arm, weights=weights)
         objects["mesh"] = mesh_obj
     return objects
+
+
+def _weights_for_bones(weights, weight_names, bone_names, n_vertices):
+    """The pipeline's (V, B) weights with columns reordered to ``bone_names`` (Blender lists
+    bones in hierarchy order); None when they do not fit, so the binding computes its own."""
+    if weights is None or not weight_names:
+        return None
+    weights = np.asarray(weights, dtype=float)
+    if weights.shape != (n_vertices, len(weight_names)) or set(bone_names) - set(weight_names):
+        return None
+    column = {name: k for k, name in enumerate(weight_names)}
+    out = weights[:, [column[name] for name in bone_names]]
+    total = out.sum(axis=1, keepdims=True)
+    if not np.all(total > 0):
+        return None
+    return out / total
 
 
 def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | None = None,
@@ -331,10 +346,12 @@ def render_preview(path: str, objects: dict, frame: int | None = None, size=(960
         centre = 0.5 * (lo + hi)
         cam_data = bpy.data.cameras.new("ReebRigPreviewCamera")
         cam_data.type = "ORTHO"
-        cam_data.ortho_scale = 1.15 * float(max(hi[2] - lo[2], hi[0] - lo[0], 1e-3))
+        cam_data.ortho_scale = 1.2 * float(max(hi[2] - lo[2], np.linalg.norm(hi[:2] - lo[:2]),
+                                               1e-3))
         cam = bpy.data.objects.new("ReebRigPreviewCamera", cam_data)
-        cam.location = (centre[0] + 0.35 * (hi[2] - lo[2]), lo[1] - 4.0 * (hi[2] - lo[2]),
-                        centre[2])
+        extent = float(hi[2] - lo[2])
+        cam.location = (centre[0] + 2.2 * extent, centre[1] - 3.8 * extent,
+                        centre[2] + 0.6 * extent)
         direction = centre - np.array(cam.location)
         from mathutils import Vector
         cam.rotation_euler = Vector(direction).to_track_quat("-Z", "Y").to_euler()

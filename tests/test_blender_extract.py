@@ -55,8 +55,15 @@ def fake(monkeypatch, tmp_path):
         body = _body_mesh(base)
         graphs = [{"frame": f, "nodes": base.positions[i, :3], "edges": [[0, 1], [1, 2]]}
                   for i, f in enumerate(base.frames)]
+        from core import skinning
+        bones = result.bones()
+        rest = result.rest_positions()
+        weights = skinning.skin_weights(body.vertices, body.faces, rest[[a for a, _ in bones]],
+                                        rest[[b for _, b in bones]])
+        state["weights"] = (weights, [result.joint_names[a] for a, _ in bones])
         return pipeline.PipelineOutput(result=result, rest_mesh=trimesh.Trimesh(
-            body.vertices, body.faces, process=False), structures=graphs)
+            body.vertices, body.faces, process=False), structures=graphs,
+            skin_weights=weights, bone_names=state["weights"][1])
 
     def run_pipeline(options, on_progress=None):
         gen = iter_pipeline(options)
@@ -88,6 +95,15 @@ def test_extract_creates_bound_animated_armature(ctx, fake):
     assert arm["reebrig_incoherent_frames"] == 4
     meshes = [c for c in arm.children if c.type == "MESH"]
     assert len(meshes) == 1 and meshes[0].modifiers[0].object == arm
+    # The pipeline's weights land in the vertex groups of the same-named bones.
+    weights, names = state["weights"]
+    mesh = meshes[0]
+    groups = {g.index: g.name for g in mesh.vertex_groups}
+    got_w = np.zeros_like(weights)
+    for v in mesh.data.vertices:
+        for g in v.groups:
+            got_w[v.index, names.index(groups[g.group])] = g.weight
+    assert np.abs(got_w - weights).max() < 2e-3
     armature = import_module(batch.package().__name__ + ".operators.armature")
     got = armature.joint_positions(ctx, arm, result)
     assert np.abs(got - result.positions).max() < 0.005 * HEIGHT
