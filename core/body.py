@@ -266,8 +266,9 @@ class Body:
     voxel : float, optional
         Grid pitch of the signed-distance field (default H / 128).
     blend : float, optional
-        Smooth-union radius (default 1.5 voxels: joints look organic, limbs 1-2 voxels apart
-        stay apart).
+        Smooth-union radius (default one voxel: joints look organic, and surfaces merge in
+        the marching-cubes mesh only where they come closer than about one voxel, the
+        contact distance of the ground truth; limbs 1-2 voxels apart stay apart).
     """
 
     def __init__(self, height: float = 1.75, voxel: float | None = None,
@@ -278,7 +279,7 @@ class Body:
         self.voxel = float(voxel) if voxel else self.height / 128.0
         if not self.voxel > 0:
             raise InputError(f"voxel: must be positive, got {voxel}")
-        self.blend = 1.5 * self.voxel if blend is None else float(blend)
+        self.blend = self.voxel if blend is None else float(blend)
 
     # -- geometry ---------------------------------------------------------------------------
     def points(self, pose: np.ndarray) -> dict:

@@ -277,7 +277,7 @@ def self_contact(frames: int = 90, fps: float = 30.0, height: float = 1.75) -> M
     H = height
     rest = rest_pose(H, abduction=8.0)
     u = np.arange(frames) / max(frames - 1, 1)
-    times = [0.0, 0.06, 0.18, 0.32, 0.42, 0.52, 0.66, 0.76, 0.90, 1.0]
+    times = [0.0, 0.05, 0.17, 0.31, 0.37, 0.44, 0.52, 0.66, 0.74, 0.81, 0.93, 1.0]
     pos = np.repeat(rest[None], frames, axis=0)
     for side, sx in (("L", 1.0), ("R", -1.0)):
         S = rest[J[f"upper_arm.{side}"]]
@@ -286,17 +286,26 @@ def self_contact(frames: int = 90, fps: float = 30.0, height: float = 1.75) -> M
         m = np.array([sx, 1.0, 1.0])
         w_hip = np.array([0.100, 0.0, 0.63]) * H * m
         h_hip = np.array([0.05, 0.0, -1.0]) * m
-        w_out = np.array([0.33, -0.12, 0.78]) * H * m
-        h_out = np.array([0.5, -0.3, 0.8]) * m
-        w_head = np.array([0.066, 0.0, 0.90]) * H * m
-        h_head = np.array([-0.08, 0.0, 1.0]) * m
+        w_side = np.array([0.30, -0.10, 0.62]) * H * m
+        h_side = np.array([0.6, -0.2, -0.6]) * m
+        w_up = np.array([0.28, -0.10, 0.98]) * H * m
+        h_up = np.array([0.3, -0.2, 1.0]) * m
+        # on the upper side of the head: the hand's axis tangent to the head sphere 60 deg
+        # from its top, a little inside the sum of the radii
+        c_head = rest[J["head_end"]] - 0.05 * H * np.array([0, 0, 1.0])
+        n_head = np.array([np.sin(np.radians(60)), 0.0, np.cos(np.radians(60))])
+        t_head = np.array([-n_head[2], 0.0, n_head[0]])
+        w_head = (c_head + H * (0.061 * n_head - 0.054 * t_head)) * m
+        h_head = t_head * m
         p_rest = np.array([0.3, 1.0, 0.0]) * m
         p_hip = np.array([1.0, 0.5, 0.0]) * m
-        p_out = np.array([0.3, 0.3, -1.0]) * m
+        p_side = np.array([0.5, 0.5, -1.0]) * m
+        p_up = np.array([0.6, 0.2, -1.0]) * m
         p_head = np.array([1.0, -0.15, 0.3]) * m
-        keys_w = [W0, W0, w_hip, w_hip, w_out, w_head, w_head, w_out, W0, W0]
-        keys_h = [h0, h0, h_hip, h_hip, h_out, h_head, h_head, h_out, h0, h0]
-        keys_p = [p_rest, p_rest, p_hip, p_hip, p_out, p_head, p_head, p_out, p_rest, p_rest]
+        keys_w = [W0, W0, w_hip, w_hip, w_side, w_up, w_head, w_head, w_up, w_side, W0, W0]
+        keys_h = [h0, h0, h_hip, h_hip, h_side, h_up, h_head, h_head, h_up, h_side, h0, h0]
+        keys_p = [p_rest, p_rest, p_hip, p_hip, p_side, p_up, p_head, p_head, p_up, p_side,
+                  p_rest, p_rest]
         target = _keyframes(u, times, keys_w)
         hand = _keyframes(u, times, keys_h)
         hand /= np.linalg.norm(hand, axis=1, keepdims=True)
@@ -304,6 +313,12 @@ def self_contact(frames: int = 90, fps: float = 30.0, height: float = 1.75) -> M
         l1 = np.linalg.norm(rest[J[f"forearm.{side}"]] - S)
         l2 = np.linalg.norm(rest[J[f"hand.{side}"]] - rest[J[f"forearm.{side}"]])
         l3 = np.linalg.norm(rest[J[f"hand.{side}_end"]] - W0)
+        # keep the elbow's inner angle >= 40 degrees: push targets closer than that reach
+        # radially away from the shoulder
+        d_min = math.sqrt(l1 * l1 + l2 * l2 - 2 * l1 * l2 * math.cos(math.radians(40.0)))
+        rel = target - S
+        dist = np.linalg.norm(rel, axis=1, keepdims=True)
+        target = S + rel * np.maximum(dist, d_min) / np.maximum(dist, 1e-12)
         elbow, wrist = two_bone_ik(np.tile(S, (frames, 1)), target, l1, l2, pole)
         pos[:, J[f"forearm.{side}"]] = elbow
         pos[:, J[f"hand.{side}"]] = wrist

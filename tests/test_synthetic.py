@@ -285,3 +285,20 @@ def test_command_line(tmp_path, capsys):
     assert S.main([str(tmp_path / "d"), "--bvh", str(tmp_path / "none.bvh")]) == 2
     err = capsys.readouterr().err
     assert "none.bvh: cannot read" in err and err.count("\n") == 1
+
+
+def test_contact_flag_agrees_with_mesh_genus():
+    """A hand touching the body closes a handle in the surface (genus > 0, Euler number
+    < 2); without contact the surface is a sphere (Euler number 2)."""
+    m = S.self_contact(frames=30)
+    b = B.Body(m.height)
+    for i in (0, 7, 10, 17, 24):
+        pose = m.positions[i]
+        mesh = b.mesh(pose)
+        assert mesh.is_watertight
+        if b.contact(pose):
+            assert mesh.euler_number <= -2, i  # both hands
+        else:
+            assert mesh.euler_number == 2, i
+    assert b.contact(m.positions[7]) and b.contact(m.positions[17])
+    assert not b.contact(m.positions[0]) and not b.contact(m.positions[24])
