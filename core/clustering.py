@@ -33,13 +33,13 @@ the centre of rotation of ball joints", J. Biomech. 39, 2006 (SCoRE).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import networkx as nx
 import numpy as np
 import scipy.sparse as sp
 from scipy.ndimage import gaussian_filter1d
-from scipy.sparse.csgraph import dijkstra, minimum_spanning_tree
+from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
 
 from .errors import InputError, StructureError
 
@@ -53,22 +53,48 @@ class ClusterParams:
 
     Attributes
     ----------
+    method : str
+        ``"profile"`` (default): cut the tree where the bend energy of a symmetric window
+        (one rigid body versus two, see ``bend_tol``) peaks. ``"split"``: top-down, a segment is cut where two rigid motions meet while one
+        part is not explained by the union's motion. ``"merge"``: the paper's bottom-up merging
+        of correlated neighbours, Kruskal-style, with the same rigidity test per merge (it can
+        creep across joints that move little: nodes join one by one).
+    bend_tol : float
+        ``"profile"``: RMS residual per node that one rigid body must leave unexplained in an
+        edge's window (against two bodies) for the edge to be a joint.
+    bend_ratio : float
+        ``"profile"``: the bend energy must also exceed this many times its median over the
+        edges (the noise's contribution).
+    max_cut_correlation : float
+        ``"profile"``: edges whose velocity correlation (Eq. 5) exceeds this are never cut.
+    split_candidates : int
+        Edges tried per split: the least rigid windows first.
+    split_rounds : int
+        Rounds of splitting followed by merging adjacent segments whose union is rigid (a
+        first cut may fall between two joints; the merge pass undoes it).
     rigid_tol : float
-        Largest RMS residual, over each of the two parts of a merge, of the best per-frame rigid
-        transform of their union.
+        Largest RMS residual, over each of the two parts of a merge (or a split), of the best
+        per-frame rigid transform of their union.
+    noise_factor : float
+        The tolerances are raised to at least this many times the median rigid-fit residual of
+X
     node_tol : float
         Largest RMS residual (over the frames) of any single node of a merged segment.
     min_correlation : float
         Neighbours whose velocity correlation ``r(i, j)`` (Eq. 5) is below this are never merged.
     smooth : float
-        Gaussian smoothing (in frames) of the trajectories before the velocities of Eq. 5 are
-        taken (differences amplify capture noise); 0 for none.
+        Gaussian smoothing (in frames) of the node trajectories before anything else: the
+        velocities of Eq. 5 (differences amplify capture noise), the rigid fits and the joint
+        trajectories; 0 for none.
     window_hops : int
         Half-width, in hops, of the node window whose rigidity ranks an edge for merging.
     min_segment_nodes : int
         Segments with fewer nodes are absorbed by their most rigid neighbour.
     min_segment_length : float
         Segments whose extent is shorter are absorbed likewise.
+    push_margin : float
+        A node at a segment's proximal end moves to the parent segment when the parent's motion
+        carries it (RMS) within ``rigid_tol`` and within this much of the child's own.
     joint_prior : float
         Weight of the prior "the joint is at the boundary of the two segments on the pERG path"
         relative to the functional (motion) term, per frame.
@@ -78,13 +104,23 @@ class ClusterParams:
         Frame whose node positions are the segments' rest shapes (the initial model's frame).
     """
 
+    method: str = "split"
+    bend_tol: float = 1.0
+    bend_ratio: float = 3.0
+    bend_scales: tuple = (3, 6, 10)
+    noise_floor: float = 0.002
+    max_cut_correlation: float = 1.0
+    split_candidates: int = 40
+    split_rounds: int = 3
     rigid_tol: float = 0.015
+    noise_factor: float = 2.0
     node_tol: float = 0.03
     min_correlation: float = 0.2
     smooth: float = 1.0
     window_hops: int = 3
     min_segment_nodes: int = 3
     min_segment_length: float = 0.05
+    push_margin: float = 0.005
     joint_prior: float = 0.01
     joint_max_offset: float = 0.03
     reference: int = 0
@@ -300,8 +336,10 @@ def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), ret
     p = params
     ref = x[min(max(p.reference, 0), f - 1)]
     tedges = _tree_edges(n, edges, ref)
-    xs = gaussian_filter1d(x, p.smooth, axis=0, mode="nearest") if p.smooth > 0 else x
-    r = velocity_correlation(node_velocities(xs), tedges) if len(tedges) else np.zeros(0)
+    if p.smooth > 0:
+        x = gaussian_filter1d(x, p.smooth, axis=0, mode="nearest")
+        ref = x[min(max(p.reference, 0), f - 1)]
+    r = velocity_correlation(node_velocities(x), tedges) if len(tedges) else np.zeros(0)
     if len(tedges) == 0:
         labels = np.arange(n)
         return (labels, {"edges": tedges, "correlation": r, "cost": r}) if return_info else labels
@@ -313,6 +351,11 @@ def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), ret
     for e, (i, j) in enumerate(tedges):          # rigidity of the window around each edge
         win = np.nonzero(near[i] | near[j])[0]
         cost[e] = _rms(rigid_fit(ref[win], x[:, win])[2])
+    if p.noise_factor > 0:                       # tolerances never below the noise's own level
+        noise = float(np.percentile(cost, 25))
+        tol = max(p.rigid_tol, p.noise_factor * noise)
+        if tol > p.rigid_tol:
+            p = replace(p, rigid_tol=tol, node_tol=p.node_tol * tol / p.rigid_tol)
     cost = cost / p.rigid_tol + (1.0 - r)
 
     parent = np.arange(n)
@@ -332,6 +375,19 @@ def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), ret
         k = len(part_a)
         return (_rms(res[:, :k]) <= p.rigid_tol and _rms(res[:, k:]) <= p.rigid_tol
                 and np.sqrt((res ** 2).mean(0)).max() <= p.node_tol)
+
+    if p.method == "profile":
+        labels, score = _profile_cuts(ref, x, tedges, r, p)
+        _, labels = np.unique(_absorb_small(labels, ref, x, tedges, p), return_inverse=True)
+        if return_info:
+            return labels, {"edges": tedges, "correlation": r, "cost": cost, "bend": score}
+        return labels
+    if p.method == "split":
+        labels = _split(ref, x, tedges, cost, p)
+        _, labels = np.unique(_absorb_small(labels, ref, x, tedges, p), return_inverse=True)
+        if return_info:
+            return labels, {"edges": tedges, "correlation": r, "cost": cost}
+        return labels
 
     order = np.argsort(cost, kind="stable")
     merged = True
@@ -356,6 +412,181 @@ def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), ret
     _, labels = np.unique(labels, return_inverse=True)
     if return_info:
         return labels, {"edges": tedges, "correlation": r, "cost": cost}
+    return labels
+
+
+def _side(adj_list, start, block, hops):
+    """Nodes within ``hops`` of ``start`` in the tree without passing through ``block``."""
+    seen = {start}
+    frontier = [start]
+    for _ in range(hops):
+        nxt = []
+        for a in frontier:
+            for b in adj_list[a]:
+                if b != block and b not in seen:
+                    seen.add(b)
+                    nxt.append(b)
+        frontier = nxt
+    return np.fromiter(seen, int)
+
+
+def _profile_cuts(ref, x, tedges, r, p):
+    """Cut the model tree where two rigid motions meet: a bend profile along the tree.
+
+    For every edge (u, v) the nodes within ``window_hops`` of u on its side and of v on its
+    side are fitted once as one rigid body and once as two; the bend energy is the mean squared
+    residual the single body leaves unexplained (``(SSE_1 - SSE_2) / (n F)``). Windows are
+    symmetric about the edge, so a joint is located where the energy peaks and no node-by-node
+    growth can creep across it. Edges whose energy exceeds ``bend_tol^2`` (and ``bend_ratio``
+    times the median, the noise's own contribution) and is the largest within
+    ``window_hops - 1`` edges are cut.
+    """
+    n = len(ref)
+    adj_list = [[] for _ in range(n)]
+    for a, b in tedges:
+        adj_list[a].append(b)
+        adj_list[b].append(a)
+    f = x.shape[0]
+    score = np.zeros(len(tedges))
+    floor = f * p.noise_floor ** 2
+    for e, (u, v) in enumerate(tedges):
+        for hops in p.bend_scales:
+            left = _side(adj_list, u, v, hops)
+            right = _side(adj_list, v, u, hops)
+            if len(left) < 3 or len(right) < 3:
+                continue
+            both = np.r_[left, right]
+            sse2 = _sse(ref, x, left) + _sse(ref, x, right)
+            gain = _sse(ref, x, both) - sse2
+            score[e] = max(score[e], gain / (sse2 + len(both) * floor))
+    thr = max(p.bend_tol, p.bend_ratio * float(np.median(score)))
+    # non-maximum suppression over the edges' line graph
+    lg = nx.Graph()
+    lg.add_nodes_from(range(len(tedges)))
+    by_node = [[] for _ in range(n)]
+    for e, (a, b) in enumerate(tedges):
+        by_node[a].append(e)
+        by_node[b].append(e)
+    for edges_at in by_node:
+        for i in range(len(edges_at)):
+            for j in range(i + 1, len(edges_at)):
+                lg.add_edge(edges_at[i], edges_at[j])
+    cut = []
+    for e in np.nonzero(score > thr)[0]:
+        near = nx.single_source_shortest_path_length(lg, int(e), cutoff=max(1, p.window_hops - 1))
+        if all(score[e] >= score[o] for o in near if o != e) and r[e] <= p.max_cut_correlation:
+            cut.append(e)
+    keep = np.ones(len(tedges), bool)
+    keep[cut] = False
+    adj = sp.coo_matrix((np.ones(int(keep.sum())), (tedges[keep, 0], tedges[keep, 1])), shape=(n, n))
+    _, labels = connected_components(adj, directed=False)
+    return labels, score
+
+
+def _sse(ref, x, nodes):
+    return float((rigid_fit(ref[nodes], x[:, nodes])[2] ** 2).sum())
+
+
+def _split(ref, x, tedges, cost, p):
+    """Top-down: split segments at the model edge that best separates two rigid motions.
+
+    A segment is cut at the edge (among the ``split_candidates`` least rigid windows) that
+    minimises the two parts' summed squared rigid-fit residuals; the cut is kept when one part
+    is not explained by the union's rigid motion (its RMS residual there exceeds ``rigid_tol``,
+    or a node's exceeds ``node_tol``) and both parts are large enough. Whole parts are tested,
+    so no node-by-node creep across a joint can hide its motion.
+    """
+    n = len(ref)
+    adj = sp.coo_matrix((np.ones(len(tedges)), (tedges[:, 0], tedges[:, 1])), shape=(n, n))
+    _, labels = connected_components(adj, directed=False)
+    for _ in range(p.split_rounds):
+        before = labels.copy()
+        labels = _split_pass(ref, x, tedges, cost, p, labels)
+        labels = _merge_pass(ref, x, tedges, p, labels)
+        if np.array_equal(np.unique(before, return_inverse=True)[1],
+                          np.unique(labels, return_inverse=True)[1]):
+            break
+    return labels
+
+
+def _explained(ref, x, a, b, p):
+    """Whether one rigid motion explains both parts ``a`` and ``b``.
+
+    Returns the largest RMS residual of a part under the union's fit, and the verdict: both
+    parts within ``rigid_tol`` of the union's fit, every node within ``node_tol``, and the
+    smaller part carried by the larger part's own motion within ``rigid_tol`` too (a small part
+    cannot bend the union's fit towards itself that way).
+    """
+    nodes = np.r_[a, b]
+    res = rigid_fit(ref[nodes], x[:, nodes])[2]
+    worst = max(_rms(res[:, :len(a)]), _rms(res[:, len(a):]))
+    ok = worst <= p.rigid_tol and np.sqrt((res ** 2).mean(0)).max() <= p.node_tol
+    if ok:
+        small, big = (a, b) if len(a) <= len(b) else (b, a)
+        r, t, _ = rigid_fit(ref[big], x[:, big])
+        moved = np.einsum("fij,nj->fni", r, ref[small]) + t[:, None, :]
+        ok = _rms(np.linalg.norm(moved - x[:, small], axis=2)) <= p.rigid_tol
+    return worst, ok
+
+
+def _merge_pass(ref, x, tedges, p, labels):
+    """Merge adjacent whole segments whose union explains both (most rigid union first)."""
+    labels = labels.copy()
+    while True:
+        ls = labels[tedges]
+        pairs = {tuple(sorted(q)) for q in ls[ls[:, 0] != ls[:, 1]].tolist()}
+        best = None
+        for a, b in pairs:
+            worst, ok = _explained(ref, x, np.nonzero(labels == a)[0], np.nonzero(labels == b)[0], p)
+            if ok and (best is None or worst < best[0]):
+                best = (worst, a, b)
+        if best is None:
+            return labels
+        labels[labels == best[2]] = best[1]
+
+
+def _split_pass(ref, x, tedges, cost, p, labels):
+    labels = labels.copy()
+    queue = list(np.unique(labels))
+    next_label = int(labels.max()) + 1
+    while queue:
+        s = queue.pop()
+        nodes = np.nonzero(labels == s)[0]
+        if len(nodes) < 2 * p.min_segment_nodes:
+            continue
+        inner = np.nonzero((labels[tedges[:, 0]] == s) & (labels[tedges[:, 1]] == s))[0]
+        if len(inner) == 0:
+            continue
+        cand = inner[np.argsort(-cost[inner], kind="stable")[:p.split_candidates]]
+        local = {v: k for k, v in enumerate(nodes)}
+        le = np.array([(local[a], local[b]) for a, b in tedges[inner]])
+        options = []
+        for e in cand:
+            keep = inner != e
+            m = len(nodes)
+            sub = sp.coo_matrix((np.ones(int(keep.sum())), (le[keep, 0], le[keep, 1])), shape=(m, m))
+            _, part = connected_components(sub, directed=False)
+            side = part == part[local[tedges[e, 1]]]
+            a, b = nodes[~side], nodes[side]
+            if min(len(a), len(b)) < p.min_segment_nodes:
+                continue
+            if min(np.linalg.norm(np.ptp(ref[a], axis=0)),
+                   np.linalg.norm(np.ptp(ref[b], axis=0))) < p.min_segment_length:
+                continue
+            options.append((_sse(ref, x, a) + _sse(ref, x, b), a, b))
+        if not options:
+            continue
+        res = rigid_fit(ref[nodes], x[:, nodes])[2]
+        pos_of = {v: k for k, v in enumerate(nodes)}
+        for _, a, b in sorted(options, key=lambda o: o[0]):
+            ra = res[:, [pos_of[v] for v in a]]
+            rb = res[:, [pos_of[v] for v in b]]
+            node_rms = np.sqrt((res ** 2).mean(0)).max()
+            if max(_rms(ra), _rms(rb)) > p.rigid_tol or node_rms > p.node_tol:
+                labels[b] = next_label
+                queue += [s, next_label]
+                next_label += 1
+                break
     return labels
 
 
@@ -504,6 +735,9 @@ def piecewise_structure(positions, edges, params: ClusterParams = ClusterParams(
         When the model graph has no edges.
     """
     x = np.asarray(positions, float)
+    if x.ndim == 3 and len(x) >= 3 and params.smooth > 0:
+        x = gaussian_filter1d(x, params.smooth, axis=0, mode="nearest")
+        params = replace(params, smooth=0.0)
     labels, info = segment_nodes(x, edges, params, return_info=True)
     tedges, corr = info["edges"], info["correlation"]
     f, n, _ = x.shape
@@ -512,10 +746,10 @@ def piecewise_structure(positions, edges, params: ClusterParams = ClusterParams(
     ref_i = min(max(params.reference, 0), f - 1)
     rest = x[ref_i]
     g, sub, centre, ends, branch_nodes, attach = _branches(n, tedges, rest)
-    labels = _push_ambiguous_to_parent(labels, sub, centre, rest, x, params)
+    labels = _refine_boundaries(labels, sub, centre, rest, x, params)
     n_seg = int(labels.max()) + 1
     segments = [np.nonzero(labels == s)[0] for s in range(n_seg)]
-    fits = [rigid_fit(rest[s], x[:, s]) for s in segments]
+    fits = [rigid_fit(rest[c], x[:, c]) for c in _core_nodes(segments, labels, tedges, params)]
     seg_res = np.array([_rms(fi[2]) for fi in fits])
     branch_of = np.full(n, -1)
     for b, nodes in enumerate(branch_nodes):
@@ -535,7 +769,7 @@ def piecewise_structure(positions, edges, params: ClusterParams = ClusterParams(
         if su == sv or sv in seen_seg:
             continue
         seen_seg.add(sv)
-        prior = 0.5 * (rest[u] + rest[v])
+        prior = _axis_prior(0.5 * (rest[u] + rest[v]), rest[segments[sv]])
         local = [w for w in nx.single_source_shortest_path_length(sub, v, params.window_hops)
                  if labels[w] in (su, sv)]
         path = _path_polyline(sub, local, rest, v)
@@ -567,6 +801,101 @@ def piecewise_structure(positions, edges, params: ClusterParams = ClusterParams(
         segment_residual=seg_res, edges=tedges, correlation=corr, reference=ref_i)
 
 
+def _axis_prior(p0, child):
+    """Boundary point moved onto the child segment's axis line when the child is elongated.
+
+    A hinge leaves the joint free along its axis; a limb's joint lies where that axis meets the
+    limb's own centre line, so the prior is taken there rather than at the segment boundary
+    (which may sit anywhere along the hinge axis, e.g. on a pelvis piece lying along it).
+    """
+    if len(child) < 3:
+        return p0
+    c = child.mean(axis=0)
+    _, sv, vt = np.linalg.svd(child - c, full_matrices=False)
+    if sv[0] < 3.0 * max(sv[1], 1e-12):
+        return p0
+    d = vt[0]
+    return c + np.dot(p0 - c, d) * d
+
+
+def _core_nodes(segments, labels, tedges, p):
+    """Nodes of each segment away from its boundary (at least ``min_segment_nodes`` kept).
+
+    Boundary nodes may belong to the neighbour; leaving them out of the rigid transforms keeps
+    one misassigned node from bending a segment's motion (and the joint fitted from it).
+    """
+    border = np.zeros(len(labels), bool)
+    cut = labels[tedges[:, 0]] != labels[tedges[:, 1]]
+    border[tedges[cut].ravel()] = True
+    out = []
+    for seg in segments:
+        core = seg[~border[seg]]
+        out.append(core if len(core) >= max(3, p.min_segment_nodes) else seg)
+    return out
+
+
+def _carried_rms(rest, x, seg, v):
+    """RMS distance of node ``v`` from its rest position carried by segment ``seg``'s motion."""
+    r, t, _ = rigid_fit(rest[seg], x[:, seg])
+    moved = np.einsum("fij,j->fi", r, rest[v]) + t
+    return float(np.sqrt(((moved - x[:, v]) ** 2).sum(1).mean()))
+
+
+def _refine_boundaries(labels, sub, centre, rest, x, p):
+    """Slide each segment boundary along its chain to the place that best splits the motions.
+
+    For a child segment C hanging from P at the tree edge (u, v), the boundary is moved up to
+    ``window_hops`` nodes either way along the chain, and the position with the smallest
+    ``SSE(P') + SSE(C')`` of the two rigid fits is kept; near-ties (within ``1 + tie``) go to
+    the parent (nodes on a hinge's axis fit both). This undoes a boundary that a merge or a
+    split placed a few nodes off.
+    """
+    labels = labels.copy()
+    tie = 0.02
+    for u, v in nx.bfs_edges(sub, centre):
+        su, sv = labels[u], labels[v]
+        if su == sv:
+            continue
+        # chain nodes: proximal side (from u towards the centre), distal (from v away)
+        prox, a, prev = [], u, v
+        while len(prox) < p.window_hops and labels[a] == su:
+            nxt = [w for w in sub.neighbors(a) if w != prev]
+            if sub.degree(a) != 2 or not nxt:
+                break
+            prox.append(a)
+            prev, a = a, nxt[0]
+        dist, a, prev = [], v, u
+        while len(dist) < p.window_hops and labels[a] == sv:
+            nxt = [w for w in sub.neighbors(a) if w != prev]
+            if sub.degree(a) != 2 or not nxt:
+                break
+            dist.append(a)
+            prev, a = a, nxt[0]
+        par = set(np.nonzero(labels == su)[0].tolist())
+        chi = set(np.nonzero(labels == sv)[0].tolist())
+        options = []
+        for k in range(-len(prox), len(dist) + 1):
+            if k < 0:
+                move = set(prox[:-k])
+                pp, cc = par - move, chi | move
+            else:
+                move = set(dist[:k])
+                pp, cc = par | move, chi - move
+            if len(pp) < p.min_segment_nodes or len(cc) < p.min_segment_nodes:
+                continue
+            pp, cc = np.fromiter(pp, int), np.fromiter(cc, int)
+            options.append((_sse(rest, x, pp) + _sse(rest, x, cc), k, pp, cc))
+        if not options:
+            continue
+        best = min(o[0] for o in options)
+        ok = [o for o in options if o[0] <= best * (1 + tie)]
+        _, k, pp, cc = max(ok, key=lambda o: o[1])
+        labels[pp] = su
+        labels[cc] = sv
+    _, labels = np.unique(labels, return_inverse=True)
+    return labels
+
+
 def _push_ambiguous_to_parent(labels, sub, centre, rest, x, p):
     """Move nodes at a segment's proximal end that also follow the parent's motion to the parent.
 
@@ -584,9 +913,10 @@ def _push_ambiguous_to_parent(labels, sub, centre, rest, x, p):
             if len(child) <= p.min_segment_nodes or len(nxt) != 1:
                 break
             par = np.nonzero(labels == su)[0]
-            r, t, _ = rigid_fit(rest[par], x[:, par])
-            moved = np.einsum("fij,j->fi", r, rest[v]) + t
-            if np.sqrt(((moved - x[:, v]) ** 2).sum(1).mean()) > p.rigid_tol:
+            rest_child = child[child != v]
+            res_p = _carried_rms(rest, x, par, v)
+            res_c = _carried_rms(rest, x, rest_child, v)
+            if res_p > p.rigid_tol or res_p > res_c + p.push_margin:
                 break
             labels[v] = su
             v = nxt[0]

@@ -46,6 +46,7 @@ from scipy.sparse.csgraph import dijkstra
 from .errors import InputError
 
 __all__ = ["DeformParams", "spring_pairs", "external_force", "project_inside", "deform_graph",
+           "pose_similarity",
            "deformation_order", "deform_interval"]
 
 
@@ -58,7 +59,11 @@ class DeformParams:
     hops : int
         Springs connect every node to every node within this many hops (Eq. 4: two).
     stiffness : float
-        Spring constant ``k_j`` (same for every spring).
+        Spring constant ``k_j`` of the one-hop springs.
+    far_stiffness : float
+        Factor per extra hop: a spring over ``h`` hops has ``k_j = stiffness *
+        far_stiffness ** (h - 1)`` (1: the paper's equal constants; below 1 lets the model bend
+        at joints more easily).
     external_gain : float
         Scale of the external force (Eq. 2) relative to the springs (explicit in the step, so
         keep it below about ``mass + damping``).
@@ -79,6 +84,8 @@ class DeformParams:
     tol : float
         Stop when the largest node update is below ``tol`` median edge lengths (after sigma has
         reached ``sigma_end``).
+    end_gain : float
+        Pull of the model's end nodes to the target's end nodes (only with ``target_edges``).
     project_below : float
         Projection into the body starts once sigma is below this many ``sigma_end`` (coarse
         steps may cross the outside; projecting them would trap nodes on the wrong limb).
@@ -88,7 +95,8 @@ class DeformParams:
     """
 
     hops: int = 2
-    stiffness: float = 1.0
+    stiffness: float = 2.0
+    far_stiffness: float = 1.0
     external_gain: float = 0.8
     damping: float = 1.0
     mass: float = 0.2
@@ -99,6 +107,7 @@ class DeformParams:
     max_iter: int = 150
     tol: float = 2e-3
     inside_margin: float = 0.0
+    end_gain: float = 0.5
     project_below: float = 3.0
 
 
@@ -113,7 +122,7 @@ def _check_positions(a, name: str, n: int | None = None) -> np.ndarray:
     return a
 
 
-def spring_pairs(n: int, edges, hops: int = 2) -> np.ndarray:
+def spring_pairs(n: int, edges, hops: int = 2, return_hops: bool = False):
     """Node pairs joined by a spring: every pair within ``hops`` hops of the model graph.
 
     Parameters
@@ -125,19 +134,23 @@ def spring_pairs(n: int, edges, hops: int = 2) -> np.ndarray:
     hops : int
         Largest hop distance of a spring (Eq. 4 uses two).
 
+    return_hops : bool
+        Also return each pair's hop distance.
+
     Returns
     -------
     (P, 2) int array
-        Pairs ``i < j``.
+        Pairs ``i < j`` (and their (P,) hop counts with ``return_hops``).
     """
     edges = np.asarray(edges, dtype=int).reshape(-1, 2)
     if len(edges) == 0:
-        return np.zeros((0, 2), int)
+        return (np.zeros((0, 2), int), np.zeros(0, int)) if return_hops else np.zeros((0, 2), int)
     a = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
     a = ((a + a.T) > 0).astype(float)
     hop = dijkstra(a, unweighted=True, limit=hops + 0.5)
     i, j = np.nonzero(np.triu(np.isfinite(hop) & (hop > 0), k=1))
-    return np.stack([i, j], axis=1).astype(int)
+    pairs = np.stack([i, j], axis=1).astype(int)
+    return (pairs, hop[i, j].astype(int)) if return_hops else pairs
 
 
 def _spread(points: np.ndarray, anchors: np.ndarray, drifts: np.ndarray, sigma: float) -> np.ndarray:
@@ -295,7 +308,7 @@ def project_inside(pos: np.ndarray, edges: np.ndarray, inside, anchors: np.ndarr
 
 def deform_graph(model_pos, model_edges, target_pos, inside=None,
                  params: DeformParams = DeformParams(), start_pos=None,
-                 return_info: bool = False):
+                 return_info: bool = False, target_edges=None):
     """Deform a model graph onto a target pERG, keeping its nodes and connectivity (Eq. 2-4).
 
     Parameters
@@ -315,6 +328,10 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
         Starting positions (another frame's deformed model); defaults to ``model_pos``.
     return_info : bool
         Also return a dict with ``iterations`` and ``last_update``.
+    target_edges : (E', 2) int array, optional
+        The target pERG's edges. When given, the model's end nodes (degree 1) are also pulled to
+        the nearest end node of the target (``params.end_gain``): in a coherent interval both
+        graphs have the same ends, and anchoring them stops the chains sliding along themselves.
 
     Returns
     -------
@@ -337,11 +354,11 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
     scale = float(np.median(elen)) if len(elen) and np.median(elen) > 0 else \
         float(np.linalg.norm(np.ptp(rest, axis=0))) / max(n, 1) or 1.0
 
-    pairs = spring_pairs(n, edges, p.hops)
+    pairs, hop = spring_pairs(n, edges, p.hops, return_hops=True)
     rest_len = np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=1)
-    k = p.stiffness
     i, j = pairs[:, 0], pairs[:, 1]
-    w = np.full(len(pairs), k)
+    w = p.stiffness * p.far_stiffness ** (hop - 1.0)   # k_j per spring
+    kl = w * rest_len
     lap = sp.coo_matrix((np.concatenate([-w, -w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
                         shape=(n, n)).tocsr()
     lap = lap - sp.diags(np.asarray(lap.sum(axis=1)).ravel())
@@ -353,17 +370,27 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
     sigma = max(p.sigma_start * diag, p.sigma_end * scale)
     sigma_end = p.sigma_end * scale
     tree = cKDTree(target)
+    m_ends = t_ends = None
+    if target_edges is not None and p.end_gain > 0 and len(edges):
+        te = np.asarray(target_edges, int).reshape(-1, 2)
+        tdeg = np.bincount(te.ravel(), minlength=len(target))
+        mdeg = np.bincount(edges.ravel(), minlength=n)
+        if (tdeg == 1).any() and (mdeg == 1).any():
+            m_ends, t_ends = np.nonzero(mdeg == 1)[0], target[tdeg == 1]
     v = np.zeros_like(x)
     norm_inside = inside
     it = 0
     upd = np.inf
     for it in range(1, p.max_iter + 1):
         f_ext = p.external_gain * external_force(x, target, sigma, tree)
+        if m_ends is not None:
+            d_end = t_ends[cKDTree(t_ends).query(x[m_ends])[1]] - x[m_ends]
+            f_ext[m_ends] += p.end_gain * d_end
         d = x[j] - x[i]
         u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
         b = np.zeros_like(x)          # b_i = sum_j k l_ij u_ij  (F_int = -L x - b)
-        np.add.at(b, i, (k * rest_len)[:, None] * u)
-        np.add.at(b, j, -(k * rest_len)[:, None] * u)
+        np.add.at(b, i, kl[:, None] * u)
+        np.add.at(b, j, -kl[:, None] * u)
         rhs = (p.mass / h ** 2) * (x + h * v) + (p.damping / h) * x + f_ext - b
         x_new = solver.solve(rhs)
         if norm_inside is not None and sigma <= p.project_below * sigma_end * 1.0001:
@@ -422,7 +449,8 @@ def deformation_order(similarity, start: int) -> list[tuple[int, int]]:
 
 def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start: int,
                     inside: Sequence | None = None, params: DeformParams = DeformParams(),
-                    progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+                    progress: Callable[[int, int], None] | None = None,
+                    target_edges: Sequence | None = None) -> np.ndarray:
     """Deform the initial model to every frame of a coherent interval (sec. 2.3.1).
 
     Parameters
@@ -442,6 +470,8 @@ def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start
     params : DeformParams
     progress : callable(done, total), optional
         Called after each frame.
+    target_edges : sequence of (E_f, 2) int arrays, optional
+        Every frame's pERG edges (anchors the ends, see :func:`deform_graph`).
 
     Returns
     -------
@@ -457,7 +487,42 @@ def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start
     out[start] = rest
     for done, (t, s) in enumerate(order, 1):
         body = inside[t] if inside is not None else None
-        out[t] = deform_graph(rest, model_edges, targets[t], body, params, start_pos=out[s])
+        te = target_edges[t] if target_edges is not None else None
+        out[t] = deform_graph(rest, model_edges, targets[t], body, params, start_pos=out[s],
+                              target_edges=te)
         if progress is not None:
             progress(done, f - 1)
     return out
+
+
+def pose_similarity(targets: Sequence, scale: float | None = None) -> np.ndarray:
+    """Geometric similarity of frames: ``exp(-chamfer / scale)`` of their pERG node sets.
+
+    The paper deforms from the most similar already-deformed frame "to avoid the need to
+    correlate a node to a very distant position"; the MRG similarity of
+    :mod:`core.similarity` is pose-invariant by design (geodesic ``mu``), so multiplying it by
+    this pose term makes the deformation order follow small pose changes.
+
+    Parameters
+    ----------
+    targets : sequence of (M_f, 3) arrays
+        Every frame's pERG node positions.
+    scale : float, optional
+        Chamfer distance giving similarity 1/e; defaults to the median chamfer distance.
+
+    Returns
+    -------
+    (F, F) symmetric array in (0, 1], ones on the diagonal.
+    """
+    pts = [_check_positions(t, f"targets[{i}]") for i, t in enumerate(targets)]
+    trees = [cKDTree(p) for p in pts]
+    f = len(pts)
+    ch = np.zeros((f, f))
+    for a in range(f):
+        for b in range(a + 1, f):
+            d = 0.5 * (trees[b].query(pts[a])[0].mean() + trees[a].query(pts[b])[0].mean())
+            ch[a, b] = ch[b, a] = d
+    if scale is None:
+        off = ch[np.triu_indices(f, 1)]
+        scale = float(np.median(off)) if len(off) else 1.0
+    return np.exp(-ch / max(scale, 1e-12))
