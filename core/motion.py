@@ -668,6 +668,33 @@ class _Problem:
         return r, d
 
 
+def _solve_in_chunks(prob, r, d, T, W, G, lam, r0, lam_r, iterations, chunk=48):
+    """Solve with the body test a few frames at a time, releasing their distance fields.
+
+    Returns (r, d, worst outside distance per frame). Distance fields that an ``inside`` object
+    (e.g. ``core.perg.Occupancy``) builds here are released after their chunk, so memory stays
+    bounded on long sequences; fields the caller had built before are kept.
+    """
+    F = len(r)
+    r, d = r.copy(), d.copy()
+    worst = np.zeros(F)
+    inside = prob.inside
+    for s in range(0, F, chunk):
+        idx = np.arange(s, min(F, s + chunk))
+        owners = [getattr(fn, "__self__", None) for fn in (inside[f] for f in idx)]
+        fresh = [o is not None and hasattr(o, "release") and getattr(o, "_sdf", 1) is None
+                 for o in owners]
+        prob.inside = [inside[f] for f in idx]
+        r[idx], d[idx] = prob.solve(r[idx], d[idx], T[idx], W[idx], G[idx], lam[idx], r0[idx],
+                                    lam_r[idx], iterations)
+        worst[idx] = prob.inside_terms(r[idx], d[idx])[3]
+        for o, fr in zip(owners, fresh):
+            if fr:
+                o.release()
+    prob.inside = inside
+    return r, d, worst
+
+
 # ---------------------------------------------------------------------------------------------
 # rotations
 
@@ -898,18 +925,19 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
             raise InputError("weights: no joint is observed in any frame")
     root0 = _fill_linear(T[:, root_j], root_known) if np.any(root_known) else np.zeros((F, 3))
 
-    # 3. per-frame fit
+    # 3. per-frame fit (without the body: its distance fields are costly, they come last)
     if inside_step is None:
         pos_l = L[L > 0]
         inside_step = 0.05 * (float(np.median(pos_l)) if len(pos_l) else 1.0)
-    prob = _Problem(parents, L, samples, inside, inside_weight * wmean, inside_step, margin)
+    free = _Problem(parents, L, samples, None, 0.0, inside_step, margin)
     lam = np.full((F, J), prior * wmean)
     lam[:, root_j] = 0.0
     lam_r = np.where(root_known, 0.0, prior * wmean)
     # an unobserved root still needs a weak anchor when nothing else pins it
     lam_r = np.where(np.any(W > 0, axis=1), lam_r, 1.0)
     Wfit = W.copy()
-    r, d = prob.solve(root0.copy(), dirs0.copy(), T, Wfit, dirs0, lam, root0, lam_r, iterations)
+    prior_d = dirs0
+    r, d = free.solve(root0.copy(), dirs0.copy(), T, Wfit, dirs0, lam, root0, lam_r, iterations)
     if robust:
         for _ in range(2):
             p = forward_kinematics(parents, r, d, L)
@@ -924,19 +952,31 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
             good = Wfit > 0.1 * W
             trust[:, nr] = known[:, nr] & good[:, nr] & good[:, parents[nr]]
             prior_d = fill_directions(np.where(trust[..., None], dirs0, d), trust)
-            r, d = prob.solve(r, d, T, Wfit, prior_d, lam, root0, lam_r, iterations)
+            r, d = free.solve(r, d, T, Wfit, prior_d, lam, root0, lam_r, iterations)
 
     # 4. zero-phase smoothing of the fitted joint paths, then a refit to the smoothed paths
-    noise_j = np.zeros(J)
+    #    (and to the body: bones pulled inside; joints that were not observed follow it freely)
+    final_T, final_W, final_r0, final_lr = None, None, root0, lam_r
     if smoothing:
         p_raw = forward_kinematics(parents, r, d, L)
         p_s, noise = smooth_zero_phase(p_raw, smoothing, window, polyorder)
         noise_j = np.median(noise, axis=0)
         if not np.allclose(p_s, p_raw, rtol=0.0, atol=1e-12):
-            r, d = prob.solve(r, d, p_s, np.full((F, J), wmean), d, lam, r,
-                              np.zeros(F), iterations)
+            final_T = p_s
+            final_W = np.where(W > 0, wmean, prior * wmean)
+            final_r0, final_lr = r.copy(), np.zeros(F)
     else:
         noise_j = np.median(_noise_level(forward_kinematics(parents, r, d, L), 31), axis=0)
+    if inside is not None:
+        if final_T is None:
+            final_T, final_W = T, Wfit
+        body = _Problem(parents, L, samples, inside, inside_weight * wmean, inside_step, margin)
+        r, d, worst = _solve_in_chunks(body, r, d, final_T, final_W, prior_d, lam, final_r0,
+                                       final_lr, iterations)
+    else:
+        worst = np.full(F, np.nan)
+        if final_T is not None:
+            r, d = free.solve(r, d, final_T, final_W, d, lam, final_r0, final_lr, iterations)
     d[:, root_j] = (0.0, 0.0, 1.0)
 
     # 5. outputs
@@ -952,10 +992,6 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
     jres = np.where(W > 0, err, np.nan)
     wsum = W.sum(1)
     res = np.where(wsum > 0, np.sqrt(np.sum(W * err ** 2, 1) / np.maximum(wsum, _EPS)), np.nan)
-    if inside is not None:
-        _, _, _, worst = prob.inside_terms(r, d)
-    else:
-        worst = np.full(F, np.nan)
     return MotionFit(lengths=L, positions=pos, rotations=rots, rest_positions=rest,
                      residuals=res, root=r, directions=d, joint_residuals=jres,
                      filled=W <= 0, rest_frame=rest_frame, noise=noise_j, outside=worst)

@@ -62,7 +62,7 @@ TEMPLATES = {
 TIPS = {"head": "head_end", "leg": "toe_end", "arm": "hand_end"}
 #: Path lengths hips -> head top and hips -> toe tip, in body heights.
 _AXIAL_H, _LEG_H = 0.43, 0.674
-_EXTRA_COST = 0.05
+_EXTRA_COST = 0.08
 
 
 @dataclass
@@ -488,8 +488,12 @@ def _human_roles(adj, X, P, up, ends, roles):
         if len(heads) != 1 or len(legs) != 2 or len(arms) != 2:
             raise InputError("ends: human roles need one head, two arms and two legs")
         return heads[0], legs, arms
-    if len(ends) != 5:
+    if len(ends) < 5:
         return None
+    if len(ends) > 5:
+        ends = _main_ends(adj, X, ends, 5)
+        if len(ends) != 5:
+            return None
     return _classify_human(adj, X, P, up, ends)
 
 
@@ -541,12 +545,11 @@ def _name_human(adj, X, P, up, roles, facing):
     branches = {}
     covered = {hips}
     # nodes outside every branch (shared arm nodes before the fork): after the axial chain
-    pending_other = [n for n in range(len(adj)) if n not in set().union(
-        axial, *legs, *arms)]
+    pending_other = sorted(shared)
     for gname, kind, chain, side in groups:
         if gname.startswith("arm") and pending_other:
-            _add_other(adj, pending_other, at, out_names, out_u, out_v, out_t, out_par)
-            pending_other = []
+            pending_other = _add_other(adj, pending_other, at, out_names, out_u, out_v, out_t,
+                                       out_par)
         entries = complete_branch(X, chain, kind, H, side)
         parent = at[chain[0]]
         idx = []
@@ -562,17 +565,34 @@ def _name_human(adj, X, P, up, roles, facing):
             idx.append(parent)
         branches[gname] = idx
         covered.update(chain)
+    # side branches pruned from the five main ones (e.g. a thumb): named after their joint
+    rest_nodes = [n for n in range(len(adj)) if n not in at]
+    for n in _side_order(adj, rest_nodes, at):
+        p = next(m for m in adj[n] if m in at)
+        base = out_names[at[p]].replace("_end", "") + ".extra"
+        leaf = len(adj[n]) == 1
+        k = sum(1 for nm in out_names if nm.startswith(base))
+        name = base + ("" if k == 0 else f".{k:03d}")
+        out_names.append(name + "_end" if leaf else name)
+        out_u.append(n)
+        out_v.append(n)
+        out_t.append(0.0)
+        out_par.append(at[p])
+        at[n] = len(out_names) - 1
     return _finish(out_names, out_par, out_u, out_v, out_t, "human", fwd, up, branches, H, cue)
 
 
-def _add_other(adj, nodes, at, names, us, vs, ts, pars):
+def _add_other(adj, nodes, at, names, us, vs, ts, pars, base="junction"):
+    """Place the nodes that touch placed ones (repeatedly); returns those left over."""
     nodes = list(nodes)
-    k = 0
-    while nodes:
+    k = sum(1 for n in names if n == base or n.startswith(base + "."))
+    placed = True
+    while nodes and placed:
+        placed = False
         for n in list(nodes):
             known = [m for m in adj[n] if m in at]
             if known:
-                names.append("junction" if k == 0 else f"junction.{k:03d}")
+                names.append(base if k == 0 else f"{base}.{k:03d}")
                 us.append(n)
                 vs.append(n)
                 ts.append(0.0)
@@ -580,9 +600,59 @@ def _add_other(adj, nodes, at, names, us, vs, ts, pars):
                 at[n] = len(names) - 1
                 nodes.remove(n)
                 k += 1
-                break
-        else:
+                placed = True
+    return nodes
+
+
+def _side_order(adj, nodes, at):
+    """Nodes in an order where each touches an earlier one or a placed one."""
+    nodes, seen, out = list(nodes), set(at), []
+    while nodes:
+        n = next((n for n in nodes if any(m in seen for m in adj[n])), None)
+        if n is None:
             raise InputError("parents: the joints do not form one tree")
+        nodes.remove(n)
+        seen.add(n)
+        out.append(n)
+    return out
+
+
+def _main_ends(adj, X, ends, keep):
+    """Prune the shortest leaf branches (leaf to its junction) until ``keep`` ends remain.
+
+    Only short twigs (e.g. a thumb) are pruned; the ends left may be more than ``keep``.
+    """
+    adj = [list(a) for a in adj]
+    alive = set(range(len(adj)))
+    # only twigs count: shorter than a quarter of the longest end-to-end path's half
+    far = max(_arc(X, _path(adj, ends[0], e))[-1] for e in ends)
+    short = 0.125 * far
+    ends = list(ends)
+    while len(ends) > keep:
+        best = None
+        for e in ends:
+            p = [e]
+            while len(adj[p[-1]]) <= 2 and len(p) < len(adj) and \
+                    (len(p) == 1 or len(adj[p[-1]]) == 2):
+                nxt = [m for m in adj[p[-1]] if m in alive and (len(p) < 2 or m != p[-2])]
+                if not nxt:
+                    break
+                p.append(nxt[0])
+            length = _arc(X, p)[-1]
+            if best is None or length < best[0]:
+                best = (length, e, p)
+        length, e, p = best
+        if length > short:
+            break
+        for n in p[:-1]:
+            alive.discard(n)
+            for m in adj[n]:
+                if n in adj[m]:
+                    adj[m].remove(n)
+            adj[n] = []
+        ends = [x for x in ends if x != e]
+        ends += [x for x in range(len(adj)) if x in alive and len(adj[x]) == 1 and x not in ends]
+    return ends
 
 
 def _finish(names, pars, us, vs, ts, mode, fwd, up, branches, H, cue):

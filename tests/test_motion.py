@@ -270,6 +270,19 @@ def test_bones_kept_inside_the_body():
     assert np.all(np.isnan(free.outside))
     nr, seg = _segment_lengths(parents, held.positions)
     assert np.allclose(seg, held.lengths[nr][None], atol=1e-9)
+    # with the default smoothing too
+    held_s = motion.fit_motion(parents, targets, w, inside=inside)
+    assert np.linalg.norm(held_s.positions[10:, 1] - truth[10:, 1], axis=-1).max() < 0.04
+    # a voxel occupancy (the pipeline's body test): its distance fields are released after use
+    from core.frames import Occupancy
+    pitch = 0.01
+    origin = np.array([-0.1, -0.25, -0.25])
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in (70, 50, 50)], indexing="ij"), -1)
+    pts = origin + pitch * idx.reshape(-1, 3)
+    occ = [Occupancy(origin, pitch, (inside[f](pts) < 0).reshape(70, 50, 50)) for f in range(F)]
+    held_o = motion.fit_motion(parents, targets, w, inside=occ, smoothing=0)
+    assert np.linalg.norm(held_o.positions[10:, 1] - truth[10:, 1], axis=-1).max() < 0.045
+    assert all(o._sdf is None for o in occ)
     # a boolean containment test works too (coarser)
     contains = [lambda p, f=f: inside[f](p) < 0 for f in range(F)]
     held_b = motion.fit_motion(parents, targets, w, inside=contains, smoothing=0)

@@ -228,3 +228,27 @@ def test_align_to_template_and_errors():
         naming.name_joints([-1, 0], np.zeros((3, 3)))
     with pytest.raises(InputError):
         naming.name_joints([-1, 0], np.zeros((2, 3)), mode="robot")
+
+
+def test_cmu_walk_labels_follow_the_body_not_the_file():
+    from test_motion import _parse_bvh        # minimal reader of tests/test_motion.py
+    names, parents, P = _parse_bvh("tests/data/cmu_131_01.bvh")
+    sk = naming.name_joints(parents, P[0], P)
+    assert sk.mode == "human" and sk.facing_cue == "feet"
+    got = {n: names[sk.source[i]] for i, n in enumerate(sk.names) if sk.source[i] >= 0}
+    expect = {"hips": "Hips", "thigh.L": "LeftHip", "shin.L": "LeftKnee", "foot.L": "LeftAnkle",
+              "toe.L_end": "LeftToe_end", "thigh.R": "RightHip", "shin.R": "RightKnee",
+              "upper_arm.L": "LeftShoulder", "forearm.L": "LeftElbow", "hand.L": "LeftWrist",
+              "upper_arm.R": "RightShoulder", "forearm.R": "RightElbow",
+              "hand.R_end": "RFingers_end", "head_end": "Head_end"}
+    for ours, theirs in expect.items():
+        assert got[ours] == theirs
+    # the thumbs are twigs: named after their joint, never taken for a main branch
+    thumb = [n for n, src in got.items() if src == "LThumb_end"]
+    assert thumb and thumb[0].startswith("hand.L") and thumb[0].endswith("_end")
+    assert len(set(sk.names)) == len(sk.names)
+    # a mirror image of the performer swaps the labels (they come from geometry and motion)
+    M = P * np.array([-1.0, 1.0, 1.0])
+    skm = naming.name_joints(parents, M[0], M)
+    gotm = {n: names[skm.source[i]] for i, n in enumerate(skm.names) if skm.source[i] >= 0}
+    assert gotm["thigh.R"] == "LeftHip" and gotm["upper_arm.R"] == "LeftShoulder"
