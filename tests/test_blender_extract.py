@@ -148,24 +148,41 @@ def _pipeline_complete():
 
 @pytest.mark.slow
 @pytest.mark.skipif(not _pipeline_complete(), reason="core.integrate not written yet")
-def test_extract_on_a_synthetic_walk(ctx, tmp_path):
+def test_import_extract_bind_export_on_a_synthetic_walk(ctx, tmp_path):
+    """The whole user path: import the folder, Extract (bound mesh), export BVH and FBX."""
+    from scipy.spatial import cKDTree
     pkg = batch.package()
     synthetic = import_module(pkg.__name__ + ".core.synthetic")
     evaluate = import_module(pkg.__name__ + ".core.evaluate")
-    summary = synthetic.write_capture(tmp_path / "walk", synthetic.walk(frames=24))
+    capture_mod = import_module(pkg.__name__ + ".core.capture")
+    summary = synthetic.write_capture(tmp_path / "walk", synthetic.walk(frames=16))
+    height = summary.height
+    assert bpy.ops.reebrig.import_sequence(directory=str(tmp_path / "walk" / "meshes")) == {
+        "FINISHED"}
     s = ctx.scene.reebrig
-    s.source = str(tmp_path / "walk" / "meshes")
+    assert s.collection is not None
     assert bpy.ops.reebrig.extract() == {"FINISHED"}
     arm = s.armature
     writers = import_module(pkg.__name__ + ".operators.writers")
     result = writers.stored_result(arm)
     armature = import_module(pkg.__name__ + ".operators.armature")
     got = armature.joint_positions(ctx, arm, result)
-    assert np.abs(got - result.positions).max() < 0.005 * summary.height
+    assert np.abs(got - result.positions).max() < 0.005 * height
     truth = evaluate.read_ground_truth(tmp_path / "walk" / "ground_truth.json")
     score = evaluate.score_sequence(result, truth)
     assert score.mean("all")["e_dist"] < 0.1
-    bvh = tmp_path / "walk.bvh"
+    # The bound rest mesh follows the capture on every frame.
+    mesh = [c for c in arm.children if c.type == "MESH"][0]
+    capture = capture_mod.open_capture(tmp_path / "walk" / "meshes", vertex_budget=None)
+    for i, frame in enumerate(result.frames):
+        ctx.scene.frame_set(frame)
+        deformed, _ = writers.mesh_arrays(mesh, ctx.evaluated_depsgraph_get())
+        target = capture.load(i).vertices
+        dist = 0.5 * (cKDTree(target).query(deformed)[0].mean()
+                      + cKDTree(deformed).query(target)[0].mean())
+        assert dist < 0.02 * height, (frame, dist / height)
     ctx.view_layer.objects.active = arm
+    bvh, fbx = tmp_path / "walk.bvh", tmp_path / "walk.fbx"
     assert bpy.ops.reebrig.export_bvh(filepath=str(bvh)) == {"FINISHED"}
-    assert bvh.stat().st_size > 0
+    assert bpy.ops.reebrig.export_fbx(filepath=str(fbx), naming="mixamo") == {"FINISHED"}
+    assert bvh.read_text().startswith("HIERARCHY") and fbx.stat().st_size > 10000

@@ -113,7 +113,7 @@ bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",
                                          enable_on_install=True)
 import importlib
 synthetic = importlib.import_module("bl_ext.user_default.reebrig.core.synthetic")
-summary = synthetic.write_capture(work + "/walk", synthetic.walk(frames=20))
+summary = synthetic.write_capture(work + "/walk", synthetic.walk(frames=14))
 bpy.context.scene.reebrig.source = work + "/walk/meshes"
 status = bpy.ops.reebrig.extract()
 arm = bpy.context.scene.reebrig.armature
