@@ -459,8 +459,10 @@ def _frame_job(job):
         for cam in job["cameras"]:
             mask = render_silhouette(cam, mesh.vertices, mesh.faces)
             write_silhouette_png(Path(job["mv_dir"]) / cam.name / f"{job['frame']:04d}.png", mask)
+    pairs = body.contact_pairs(pose)
     return dict(frame=job["frame"], vertices=len(mesh.vertices), faces=len(mesh.faces),
-                watertight=bool(mesh.is_watertight), contact=body.contact(pose))
+                watertight=bool(mesh.is_watertight), contact=bool(pairs),
+                pairs=[list(p) for p in pairs], euler=int(mesh.euler_number))
 
 
 def _pool(jobs):
@@ -500,6 +502,10 @@ def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: 
         Worker processes (1: in this process).
     progress : callable, optional
         ``progress(done, total)`` after each frame.
+
+    Besides the contract's fields, each ground-truth frame records ``contact_pairs`` (the
+    segment pairs in contact, e.g. ``["hand.L", "pelvis"]``) and ``mesh_euler`` (the Euler
+    number of its mesh: 2 for a sphere-like surface, lower once a touch closes a handle).
 
     Returns
     -------
@@ -557,6 +563,7 @@ def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: 
         frames_doc.append({"frame": int(f),
                            "positions": np.round(pose[:len(SCORED)], 6).tolist(),
                            "contact": bool(r["contact"]),
+                           "contact_pairs": r["pairs"], "mesh_euler": r["euler"],
                            "extremities": {k: np.round(v, 6).tolist() for k, v in ext.items()}})
     params = {"height": H, "voxel": body.voxel, "blend": body.blend, "fps": motion.fps,
               "stride": motion.parameters.get("stride", 1), "cameras": int(cameras),
@@ -613,6 +620,8 @@ class GroundTruth:
     extremities : dict name -> (F, 3) float array
     parameters : dict
     source : str
+    contact_pairs : list of list of (str, str)
+        Per frame, the body-segment pairs in contact (empty when the file has none).
     """
 
     height: float
@@ -624,6 +633,7 @@ class GroundTruth:
     extremities: dict
     parameters: dict
     source: str
+    contact_pairs: list = field(default_factory=list)
 
     def parent_indices(self) -> list:
         return [-1 if p is None else self.joint_names.index(p) for p in self.parents]
@@ -678,7 +688,7 @@ def read_ground_truth(path) -> GroundTruth:
     frames = doc.get("frames")
     if not isinstance(frames, list) or not frames:
         fail("frames must be a non-empty list")
-    numbers, positions, contact = [], [], []
+    numbers, positions, contact, pairs = [], [], [], []
     ext = {k: [] for k in EXTREMITIES}
     for i, fr in enumerate(frames):
         where = f"frames[{i}]"
@@ -696,6 +706,12 @@ def read_ground_truth(path) -> GroundTruth:
         if not isinstance(c, bool):
             fail(f"{where}.contact must be true or false, found {c!r}")
         contact.append(c)
+        cp = fr.get("contact_pairs", [])
+        if not isinstance(cp, list) or not all(
+                isinstance(q, list) and len(q) == 2 and all(isinstance(x, str) for x in q)
+                for q in cp):
+            fail(f"{where}.contact_pairs must be a list of [segment, segment] pairs")
+        pairs.append([tuple(q) for q in cp])
         e = fr.get("extremities")
         if not isinstance(e, dict):
             fail(f"{where}.extremities must be an object")
@@ -709,7 +725,7 @@ def read_ground_truth(path) -> GroundTruth:
     return GroundTruth(height=float(height), joint_names=names, parents=parents, frames=numbers,
                        positions=np.array(positions), contact=np.array(contact, dtype=bool),
                        extremities={k: np.array(v) for k, v in ext.items()},
-                       parameters=params, source=str(path))
+                       parameters=params, source=str(path), contact_pairs=pairs)
 
 
 def _array(value, shape, where, fail):

@@ -175,6 +175,9 @@ def test_write_capture_and_round_trip(tmp_path):
     np.testing.assert_allclose(gt.positions, m.positions[:, :22], atol=2e-6)
     body = B.Body(1.75)
     assert gt.contact.tolist() == [body.contact(p) for p in m.positions]
+    assert gt.contact_pairs == [[tuple(q) for q in body.contact_pairs(p)] for p in m.positions]
+    raw = json.loads((tmp_path / "cap" / "ground_truth.json").read_text())
+    assert [f["mesh_euler"] for f in raw["frames"]] == [2, 2, 2]
     np.testing.assert_allclose(gt.extremities["hand.L"], m.positions[:, B.J["hand.L_end"]],
                                atol=2e-6)
     p = gt.parameters
@@ -194,6 +197,7 @@ def test_two_workers_write_the_same_capture(tmp_path):
     ga = json.loads((tmp_path / "a" / "ground_truth.json").read_text())
     gb = json.loads((tmp_path / "b" / "ground_truth.json").read_text())
     assert ga["frames"] == gb["frames"] and ga["parameters"]["voxel"] == 0.02
+    assert any(f["contact_pairs"] for f in ga["frames"]) == bool(a.contact_frames)
 
 
 def test_multiview_silhouettes(tmp_path):
@@ -244,6 +248,7 @@ def _good_doc():
     (lambda d: d["frames"][0]["extremities"].pop("hand.L"), "has no 'hand.L'"),
     (lambda d: d["frames"].append(dict(d["frames"][0])), "frames[1].frame 1 does not increase"),
     (lambda d: d.update(frames=[]), "frames must be a non-empty list"),
+    (lambda d: d["frames"][0].update(contact_pairs=[["hand.L"]]), "contact_pairs must be"),
 ])
 def test_read_ground_truth_validation(tmp_path, edit, problem):
     path = tmp_path / "gt.json"
