@@ -27,7 +27,13 @@ class REEBRIG_PT_capture(_ReebRigPanel, bpy.types.Panel):
         row.enabled = s.use_frame_range
         row.prop(s, "frame_start")
         row.prop(s, "frame_end")
-        layout.operator("reebrig.import_sequence", icon="IMPORT")
+        col = layout.column(align=True)
+        col.operator("reebrig.import_sequence", icon="IMPORT")
+        # The multi-view operators are optional modules of the extension.
+        if hasattr(bpy.types, "REEBRIG_OT_import_multiview"):
+            col.operator("reebrig.import_multiview", icon="CAMERA_DATA")
+        if hasattr(bpy.types, "REEBRIG_OT_render_silhouettes"):
+            col.operator("reebrig.render_silhouettes", icon="RENDER_STILL")
 
 
 class REEBRIG_PT_structure(_ReebRigPanel, bpy.types.Panel):

@@ -6,7 +6,6 @@ import pytest
 pytestmark = pytest.mark.blender
 bpy = pytest.importorskip("bpy")
 
-import batch  # noqa: E402
 from core import bvh_export  # noqa: E402
 from test_blender_armature import HEIGHT, walking_result  # noqa: E402
 

@@ -4,7 +4,6 @@ The end-to-end run on a synthetic capture is at the bottom; it runs once the who
 (core.integrate) exists.
 """
 
-import importlib.util
 from importlib import import_module
 
 import numpy as np

@@ -48,3 +48,61 @@ def test_core_and_package_import_without_bpy(tmp_path):
                          text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+def test_panels_draw_without_errors():
+    """Each sidebar panel's draw() runs on a scene with and without a result."""
+    pkg = batch.package()
+    pkg.register()
+    try:
+        from importlib import import_module
+        sidebar = import_module(pkg.__name__ + ".panels.sidebar")
+
+        class Layout:
+            """Records what a panel draws (bpy's UILayout exists only in a window)."""
+
+            def __init__(self, log):
+                self.log = log
+                self.use_property_split = False
+                self.enabled = True
+
+            def prop(self, data, name, **kw):
+                assert name in data.bl_rna.properties, name
+                self.log.append(("prop", name))
+
+            def operator(self, idname, **kw):
+                module, op = idname.split(".")
+                assert hasattr(getattr(bpy.ops, module), op), idname
+                self.log.append(("operator", idname))
+
+            def label(self, text="", **kw):
+                self.log.append(("label", text))
+
+            def row(self, **kw):
+                return self
+
+            def column(self, **kw):
+                return self
+
+        def draw(panel_cls):
+            log = []
+            panel = type("P", (), {"layout": Layout(log)})()
+            panel_cls.draw(panel, bpy.context)
+            return log
+
+        logs = {cls.__name__: draw(cls) for cls in sidebar.CLASSES}
+        assert ("operator", "reebrig.extract") in logs["REEBRIG_PT_structure"]
+        assert ("label", "No result yet: press Extract") in logs["REEBRIG_PT_result"]
+        arm = bpy.data.objects.new("A", bpy.data.armatures.new("A"))
+        bpy.context.scene.collection.objects.link(arm)
+        arm["reebrig_frame_range"] = [1, 40]
+        arm["reebrig_joint_names"] = ["hips", "spine"]
+        arm["reebrig_intervals"] = "1-30, 31-40 (incoherent)"
+        arm["reebrig_incoherent_frames"] = 10
+        bpy.context.scene.reebrig.armature = arm
+        log = draw(sidebar.REEBRIG_PT_result)
+        assert ("label", "10 frame(s) topologically incoherent") in log
+        assert ("label", "Joints: 2") in log
+        bpy.data.objects.remove(arm)
+    finally:
+        pkg.unregister()
