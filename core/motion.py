@@ -35,6 +35,7 @@ rotation of that bone (for leaf tips, of the bone ending there).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
@@ -46,7 +47,7 @@ from scipy.spatial.transform import Rotation
 from .errors import InputError
 
 __all__ = ["MotionFit", "fit_motion", "forward_kinematics", "bone_lengths", "fill_directions",
-           "smooth_zero_phase", "bone_rotations", "topological_order", "target_noise"]
+           "smooth_zero_phase", "bone_rotations", "topological_order"]
 
 _EPS = 1e-12
 
@@ -232,33 +233,12 @@ def _weighted_median(values, weights):
     return np.where(tot > 0, out, np.nan)
 
 
-def target_noise(targets, weights) -> np.ndarray:
-    """Per-joint white-noise deviation (per coordinate) of observed paths, from third differences.
-
-    Only runs of four consecutive observed frames count. Returns (J,) (0 where there is none).
-    """
-    T = np.asarray(targets, dtype=float)
-    ok = np.asarray(weights) > 0
-    if T.shape[0] < 4:
-        return np.zeros(T.shape[1])
-    d3 = np.linalg.norm(np.diff(np.where(ok[..., None], T, 0.0), n=3, axis=0), axis=-1)
-    run = ok[3:] & ok[2:-1] & ok[1:-2] & ok[:-3]
-    d3 = np.where(run, d3, np.nan)
-    with np.errstate(all="ignore"):
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(d3, axis=0)
-    return np.nan_to_num(med / (1.538 * np.sqrt(20.0)))
-
-
-def bone_lengths(parents, targets, weights, noise=None) -> np.ndarray:
+def bone_lengths(parents, targets, weights) -> np.ndarray:
     """Robust segment lengths: weighted median of the observed lengths over confident frames.
 
-    A segment's weight in a frame is the smaller of its two end joints' weights. Noise on the
-    ends makes observed lengths too long on average (``E|v + n|^2 = |v|^2 + 3 s_a^2 + 3 s_b^2``);
-    with ``noise`` (per-joint deviations, e.g. :func:`target_noise`) the squared median is
-    corrected by that amount (never below half the uncorrected length).
+    A segment's weight in a frame is the smaller of its two end joints' weights. (Noise on the
+    ends makes observed lengths too long, ``E|v + n|^2 = |v|^2 + 3 s_a^2 + 3 s_b^2``:
+    :func:`fit_motion` passes zero-phase smoothed targets.)
 
     Parameters
     ----------
@@ -288,10 +268,6 @@ def bone_lengths(parents, targets, weights, noise=None) -> np.ndarray:
     if np.any(bad):
         raise InputError(f"weights: joint {int(nr[np.flatnonzero(bad)[0]])} is never observed "
                          "together with its parent")
-    if noise is not None:
-        s2 = np.asarray(noise, dtype=float) ** 2
-        corr = 3.0 * (s2[nr] + s2[parents[nr]])
-        med = np.sqrt(np.maximum(med ** 2 - corr, (0.5 * med) ** 2))
     L[nr] = med
     return L
 
@@ -845,7 +821,7 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
         Weight of the gap-filled directions relative to the mean confidence; decides only what
         the observations leave free (e.g. a missing elbow between an observed shoulder and wrist).
     robust : float or None
-        Cauchy re-weighting scale in multiples of the median residual (None: plain least
+        Cauchy re-weighting scale in multiples of the frame's median residual (None: plain least
         squares).
     iterations : int
         Levenberg-Marquardt iterations per solve.
@@ -945,8 +921,12 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
             conf = W > 0
             if not np.any(conf):
                 break
-            c = robust * max(float(np.median(e[conf])), 1e-3 * max(L.max(), _EPS))
-            Wfit = W / (1.0 + (e / c) ** 2)
+            # scale per frame (noise may differ between frames: only a frame's outliers count)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)     # frames with no observation
+                med = np.nanmedian(np.where(conf, e, np.nan), axis=1)
+            c = robust * np.maximum(np.nan_to_num(med), 1e-3 * max(L.max(), _EPS))
+            Wfit = W / (1.0 + (e / c[:, None]) ** 2)
             # outliers must not steer the prior either: refill their directions from neighbours
             trust = np.zeros((F, J), bool)
             good = Wfit > 0.1 * W

@@ -526,7 +526,9 @@ def _name_human(adj, X, P, up, roles, facing):
                                        up), up))
         a_left, cue = bool(np.sum(fwd * n) > 0), "given"
     else:
-        fwd, a_left, cue = estimate_facing(P, up, legs[0][1:], legs[1][1:],
+        # the lateral axis from the hip joints (the legs' first joints) when there are any
+        lat = [lg[1:2] if len(lg) > 2 else lg[1:] for lg in legs]
+        fwd, a_left, cue = estimate_facing(P, up, lat[0], lat[1],
                                            feet=[(lg[-2], lg[-1]) for lg in legs], root=hips,
                                            length=leg_arc)
     if not a_left:

@@ -153,6 +153,18 @@ def test_clean_motion_left_nearly_untouched(clip):
     assert np.abs(exact.positions - truth).max() < 1e-6
 
 
+def test_noise_in_part_of_the_sequence_only(clip):
+    names, parents, truth = clip
+    rng = np.random.default_rng(4)
+    noisy = truth.copy()
+    noisy[45:] += rng.normal(0.0, 0.015, noisy[45:].shape)
+    fit = motion.fit_motion(parents, noisy)
+    err = np.linalg.norm(fit.positions - truth, axis=-1)
+    raw = np.linalg.norm(noisy - truth, axis=-1)
+    assert err[:40].mean() < 0.004                  # clean part nearly untouched
+    assert err[50:].mean() < 0.7 * raw[50:].mean()  # noisy part denoised
+
+
 def test_missing_joints_filled_plausibly(clip):
     names, parents, truth = clip
     rng = np.random.default_rng(2)

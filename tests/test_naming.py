@@ -252,3 +252,20 @@ def test_cmu_walk_labels_follow_the_body_not_the_file():
     skm = naming.name_joints(parents, M[0], M)
     gotm = {n: names[skm.source[i]] for i, n in enumerate(skm.names) if skm.source[i] >= 0}
     assert gotm["thigh.R"] == "LeftHip" and gotm["upper_arm.R"] == "LeftShoulder"
+
+
+@pytest.mark.parametrize("turn", [0.0, np.pi / 2, np.pi])
+def test_synthetic_walk_named_as_its_ground_truth(turn):
+    from core import body, synthetic
+    m = synthetic.walk(frames=40)
+    c, s = np.cos(turn), np.sin(turn)
+    P = m.positions @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+    parents = [-1 if p is None else body.JOINTS.index(p) for p in body.FK_PARENTS]
+    sk = naming.name_joints(parents, P[0], P)
+    assert not sk.inserted.any()
+    expect = {n: n for n in body.JOINTS}
+    expect["chest"] = "spine.001"
+    got = {body.JOINTS[sk.source[i]]: n for i, n in enumerate(sk.names)}
+    assert got == expect
+    assert sk.height == pytest.approx(m.height, rel=0.05)
+    assert np.allclose(sk.facing, [s, -c, 0], atol=0.05)      # walks towards -Y, turned
