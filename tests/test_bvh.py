@@ -91,10 +91,14 @@ def test_y_up_to_z_up():
     np.testing.assert_allclose(R @ [0, 0, 1], [0, -1, 0], atol=1e-12)
 
 
-def _common_bvh(prefix="", knee="LeftLeg"):
+def _common_bvh(prefix="", knee="LeftLeg", toes=True):
     """A small skeleton in the common naming (LeftShoulder = clavicle), 3 frames."""
 
     def leg(side, sx):
+        toe = (f"""JOINT {prefix}{side}ToeBase
+        {{ OFFSET 0 -6 12 CHANNELS 3 Zrotation Xrotation Yrotation
+          End Site {{ OFFSET 0 0 6 }}
+        }}""" if toes else "End Site { OFFSET 0 -6 12 }")
         return f"""
   JOINT {prefix}{side}UpLeg
   {{ OFFSET {sx * 10} -5 0 CHANNELS 3 Zrotation Xrotation Yrotation
@@ -102,10 +106,7 @@ def _common_bvh(prefix="", knee="LeftLeg"):
     {{ OFFSET 0 -42 0 CHANNELS 3 Zrotation Xrotation Yrotation
       JOINT {prefix}{side}Foot
       {{ OFFSET 0 -42 0 CHANNELS 3 Zrotation Xrotation Yrotation
-        JOINT {prefix}{side}ToeBase
-        {{ OFFSET 0 -6 12 CHANNELS 3 Zrotation Xrotation Yrotation
-          End Site {{ OFFSET 0 0 6 }}
-        }}
+        {toe}
       }}
     }}
   }}"""
@@ -150,7 +151,7 @@ MOTION
 Frames: 3
 Frame Time: 0.0333333
 """
-    n = 6 + 3 * 21
+    n = 6 + 3 * (21 if toes else 19)
     rows = []
     for f in range(3):
         v = np.zeros(n)
@@ -185,6 +186,18 @@ def test_common_naming_maps(tmp_path, prefix):
     # BVH root moving +Z (forward) moves the body to -Y; mean root XY centred
     assert mo.positions[2, J["hips"], 1] < mo.positions[0, J["hips"], 1]
     np.testing.assert_allclose(mo.positions[:, J["hips"], :2].mean(axis=0), 0.0, atol=1e-9)
+
+
+def test_feet_without_toe_joints(tmp_path):
+    path = tmp_path / "notoes.bvh"
+    path.write_text(_common_bvh(toes=False))
+    b = bvh.read_bvh(path)
+    m = bvh.map_limbs(b)
+    assert b.names[m.index["toe.L"]] == "LeftFoot_end" and "toe.L_end" in m.extend
+    p = m.positions(bvh.rest_positions(b))
+    # the toe tip continues the foot past the ball by 40 % of the ankle-ball offset
+    np.testing.assert_allclose(p[J["toe.L_end"]] - p[J["toe.L"]],
+                               0.4 * (p[J["toe.L"]] - p[J["foot.L"]]), atol=1e-12)
 
 
 def test_unmappable_skeleton_fails_clearly(tmp_path):
