@@ -7,13 +7,16 @@ node has a trajectory. This module
 1. takes the node velocities over the interval and the cross-correlation ``r(i, j)`` of
    neighbouring nodes (Eq. 5, mean-removed velocity 3-vectors, Eq. 6 means, dot products
    normalised by the two norms);
-2. merges neighbours into rigid segments, Kruskal-style: model edges in order of rigidity
-   evidence (the rigid-fit residual of the nodes around the edge, i.e. how constant the
-   inter-node distances are, and ``1 - r``), a merge being accepted when the neighbours'
-   correlation is high enough and the merged node set still moves rigidly (best rigid
-   transform per frame, RMS residual below a tolerance). Real rigid segments keep their node
-   distances constant, which adjacent-node velocity correlation alone cannot tell apart from a
-   joint (velocities are continuous across a joint);
+2. groups the nodes into rigid segments. Every model edge is ranked by the rigidity of the
+   nodes around it (the RMS residual of their best per-frame rigid transform, i.e. how constant
+   their distances stay) and by ``1 - r``. Real rigid segments keep their node distances
+   constant; adjacent-node velocity correlation alone cannot tell them from a joint (velocities
+   are continuous across a joint, so neighbours correlate highly everywhere). The default is
+   top-down: a segment is cut at the edge, among the least rigid ones, that best separates two
+   rigid motions, as long as one part is not explained by the union's motion; adjacent segments
+   whose union is rigid are merged back; repeated. The paper's bottom-up merging of correlated
+   neighbours (Kruskal-style, with the same rigidity test per merge) is ``method="merge"``.
+   Each boundary is then slid along its chain to where the two rigid fits are best;
 3. places a joint where two segments meet and refines its position as the point that moves
    rigidly with both segments over the interval (least-squares functional joint centre,
    O'Brien et al. 2000 / SCoRE, Ehrig et al. 2006), kept near the pERG path between the
@@ -54,19 +57,10 @@ class ClusterParams:
     Attributes
     ----------
     method : str
-        ``"profile"`` (default): cut the tree where the bend energy of a symmetric window
-        (one rigid body versus two, see ``bend_tol``) peaks. ``"split"``: top-down, a segment is cut where two rigid motions meet while one
+        ``"split"``: top-down, a segment is cut where two rigid motions meet while one
         part is not explained by the union's motion. ``"merge"``: the paper's bottom-up merging
         of correlated neighbours, Kruskal-style, with the same rigidity test per merge (it can
         creep across joints that move little: nodes join one by one).
-    bend_tol : float
-        ``"profile"``: RMS residual per node that one rigid body must leave unexplained in an
-        edge's window (against two bodies) for the edge to be a joint.
-    bend_ratio : float
-        ``"profile"``: the bend energy must also exceed this many times its median over the
-        edges (the noise's contribution).
-    max_cut_correlation : float
-        ``"profile"``: edges whose velocity correlation (Eq. 5) exceeds this are never cut.
     split_candidates : int
         Edges tried per split: the least rigid windows first.
     split_rounds : int
@@ -76,25 +70,25 @@ class ClusterParams:
         Largest RMS residual, over each of the two parts of a merge (or a split), of the best
         per-frame rigid transform of their union.
     noise_factor : float
-        The tolerances are raised to at least this many times the median rigid-fit residual of
-X
+        The tolerances are raised to at least this many times the lower-quartile rigid-fit
+        residual of the edges' windows (the capture and deformation noise); 0 keeps them fixed.
     node_tol : float
         Largest RMS residual (over the frames) of any single node of a merged segment.
     min_correlation : float
-        Neighbours whose velocity correlation ``r(i, j)`` (Eq. 5) is below this are never merged.
+        ``"merge"``: neighbours whose velocity correlation ``r(i, j)`` (Eq. 5) is below this are
+        never merged.
     smooth : float
         Gaussian smoothing (in frames) of the node trajectories before anything else: the
         velocities of Eq. 5 (differences amplify capture noise), the rigid fits and the joint
         trajectories; 0 for none.
     window_hops : int
-        Half-width, in hops, of the node window whose rigidity ranks an edge for merging.
+        Half-width, in hops, of the node window whose rigidity ranks an edge (edges with the
+        least rigid windows are tried first as cuts, last as merges); also how far a boundary
+        may slide when it is refined.
     min_segment_nodes : int
         Segments with fewer nodes are absorbed by their most rigid neighbour.
     min_segment_length : float
         Segments whose extent is shorter are absorbed likewise.
-    push_margin : float
-        A node at a segment's proximal end moves to the parent segment when the parent's motion
-        carries it (RMS) within ``rigid_tol`` and within this much of the child's own.
     joint_prior : float
         Weight of the prior "the joint is at the boundary of the two segments on the pERG path"
         relative to the functional (motion) term, per frame.
@@ -105,11 +99,6 @@ X
     """
 
     method: str = "split"
-    bend_tol: float = 1.0
-    bend_ratio: float = 3.0
-    bend_scales: tuple = (3, 6, 10)
-    noise_floor: float = 0.002
-    max_cut_correlation: float = 1.0
     split_candidates: int = 40
     split_rounds: int = 3
     rigid_tol: float = 0.015
@@ -120,7 +109,6 @@ X
     window_hops: int = 3
     min_segment_nodes: int = 3
     min_segment_length: float = 0.05
-    push_margin: float = 0.005
     joint_prior: float = 0.01
     joint_max_offset: float = 0.03
     reference: int = 0
@@ -376,12 +364,6 @@ def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), ret
         return (_rms(res[:, :k]) <= p.rigid_tol and _rms(res[:, k:]) <= p.rigid_tol
                 and np.sqrt((res ** 2).mean(0)).max() <= p.node_tol)
 
-    if p.method == "profile":
-        labels, score = _profile_cuts(ref, x, tedges, r, p)
-        _, labels = np.unique(_absorb_small(labels, ref, x, tedges, p), return_inverse=True)
-        if return_info:
-            return labels, {"edges": tedges, "correlation": r, "cost": cost, "bend": score}
-        return labels
     if p.method == "split":
         labels = _split(ref, x, tedges, cost, p)
         _, labels = np.unique(_absorb_small(labels, ref, x, tedges, p), return_inverse=True)
@@ -413,74 +395,6 @@ def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), ret
     if return_info:
         return labels, {"edges": tedges, "correlation": r, "cost": cost}
     return labels
-
-
-def _side(adj_list, start, block, hops):
-    """Nodes within ``hops`` of ``start`` in the tree without passing through ``block``."""
-    seen = {start}
-    frontier = [start]
-    for _ in range(hops):
-        nxt = []
-        for a in frontier:
-            for b in adj_list[a]:
-                if b != block and b not in seen:
-                    seen.add(b)
-                    nxt.append(b)
-        frontier = nxt
-    return np.fromiter(seen, int)
-
-
-def _profile_cuts(ref, x, tedges, r, p):
-    """Cut the model tree where two rigid motions meet: a bend profile along the tree.
-
-    For every edge (u, v) the nodes within ``window_hops`` of u on its side and of v on its
-    side are fitted once as one rigid body and once as two; the bend energy is the mean squared
-    residual the single body leaves unexplained (``(SSE_1 - SSE_2) / (n F)``). Windows are
-    symmetric about the edge, so a joint is located where the energy peaks and no node-by-node
-    growth can creep across it. Edges whose energy exceeds ``bend_tol^2`` (and ``bend_ratio``
-    times the median, the noise's own contribution) and is the largest within
-    ``window_hops - 1`` edges are cut.
-    """
-    n = len(ref)
-    adj_list = [[] for _ in range(n)]
-    for a, b in tedges:
-        adj_list[a].append(b)
-        adj_list[b].append(a)
-    f = x.shape[0]
-    score = np.zeros(len(tedges))
-    floor = f * p.noise_floor ** 2
-    for e, (u, v) in enumerate(tedges):
-        for hops in p.bend_scales:
-            left = _side(adj_list, u, v, hops)
-            right = _side(adj_list, v, u, hops)
-            if len(left) < 3 or len(right) < 3:
-                continue
-            both = np.r_[left, right]
-            sse2 = _sse(ref, x, left) + _sse(ref, x, right)
-            gain = _sse(ref, x, both) - sse2
-            score[e] = max(score[e], gain / (sse2 + len(both) * floor))
-    thr = max(p.bend_tol, p.bend_ratio * float(np.median(score)))
-    # non-maximum suppression over the edges' line graph
-    lg = nx.Graph()
-    lg.add_nodes_from(range(len(tedges)))
-    by_node = [[] for _ in range(n)]
-    for e, (a, b) in enumerate(tedges):
-        by_node[a].append(e)
-        by_node[b].append(e)
-    for edges_at in by_node:
-        for i in range(len(edges_at)):
-            for j in range(i + 1, len(edges_at)):
-                lg.add_edge(edges_at[i], edges_at[j])
-    cut = []
-    for e in np.nonzero(score > thr)[0]:
-        near = nx.single_source_shortest_path_length(lg, int(e), cutoff=max(1, p.window_hops - 1))
-        if all(score[e] >= score[o] for o in near if o != e) and r[e] <= p.max_cut_correlation:
-            cut.append(e)
-    keep = np.ones(len(tedges), bool)
-    keep[cut] = False
-    adj = sp.coo_matrix((np.ones(int(keep.sum())), (tedges[keep, 0], tedges[keep, 1])), shape=(n, n))
-    _, labels = connected_components(adj, directed=False)
-    return labels, score
 
 
 def _sse(ref, x, nodes):
@@ -834,13 +748,6 @@ def _core_nodes(segments, labels, tedges, p):
     return out
 
 
-def _carried_rms(rest, x, seg, v):
-    """RMS distance of node ``v`` from its rest position carried by segment ``seg``'s motion."""
-    r, t, _ = rigid_fit(rest[seg], x[:, seg])
-    moved = np.einsum("fij,j->fi", r, rest[v]) + t
-    return float(np.sqrt(((moved - x[:, v]) ** 2).sum(1).mean()))
-
-
 def _refine_boundaries(labels, sub, centre, rest, x, p):
     """Slide each segment boundary along its chain to the place that best splits the motions.
 
@@ -892,34 +799,6 @@ def _refine_boundaries(labels, sub, centre, rest, x, p):
         _, k, pp, cc = max(ok, key=lambda o: o[1])
         labels[pp] = su
         labels[cc] = sv
-    _, labels = np.unique(labels, return_inverse=True)
-    return labels
-
-
-def _push_ambiguous_to_parent(labels, sub, centre, rest, x, p):
-    """Move nodes at a segment's proximal end that also follow the parent's motion to the parent.
-
-    Nodes near a joint, or on a hinge's axis, fit both segments; giving them to the parent puts
-    the boundary (the joint's prior) where the child really starts to move differently.
-    """
-    labels = labels.copy()
-    for u, v in nx.bfs_edges(sub, centre):
-        su, sv = labels[u], labels[v]
-        if su == sv:
-            continue
-        for _ in range(p.window_hops):
-            child = np.nonzero(labels == sv)[0]
-            nxt = [w for w in sub.neighbors(v) if labels[w] == sv]
-            if len(child) <= p.min_segment_nodes or len(nxt) != 1:
-                break
-            par = np.nonzero(labels == su)[0]
-            rest_child = child[child != v]
-            res_p = _carried_rms(rest, x, par, v)
-            res_c = _carried_rms(rest, x, rest_child, v)
-            if res_p > p.rigid_tol or res_p > res_c + p.push_margin:
-                break
-            labels[v] = su
-            v = nxt[0]
     _, labels = np.unique(labels, return_inverse=True)
     return labels
 
