@@ -9,7 +9,8 @@ This module turns per-frame joint observations (the structure's nodes fitted to 
 pERG, with a confidence per joint, 0 where a joint could not be observed) into such a skeleton:
 
 1. **Bone lengths**: the weighted median over confident frames of each bone's observed length
-   (robust to mis-fitted frames).
+   (robust to mis-fitted frames), measured on zero-phase smoothed targets (noise makes observed
+   lengths too long).
 2. **Gap filling**: a bone direction not observed in a frame is slerped in time between its
    nearest observed frames (held at the ends); a missing root is interpolated linearly.
 3. **Per-frame fit**: the root position and unit bone directions minimise
@@ -18,12 +19,15 @@ pERG, with a confidence per joint, 0 where a joint could not be observed) into s
    decides what the observations leave free) and ``q_s`` sample points along every bone that must
    stay inside the body (``sd`` its signed distance, negative inside; the paper blames its own
    errors on edges leaving the mesh, sec. 3.2). Levenberg-Marquardt on the tangent spaces of the
-   directions, vectorised over frames, with Cauchy re-weighting of outlying observations.
-4. **Zero-phase smoothing**: root path and bone vectors are split by a Savitzky-Golay filter
+   directions, vectorised over frames, with Cauchy re-weighting of outlying observations (scale:
+   the frame's median residual). The body term enters in the last solve only, a few frames at a
+   time, so each frame's distance field is built once and released.
+4. **Zero-phase smoothing**: the fitted joint paths are split by a Savitzky-Golay filter
    (symmetric, so no lag) into a smooth part and a residual; the residual is soft-thresholded at
    ``smoothing`` times the local noise level estimated from third differences (a white-noise
    estimator that stays near zero on clean motion). Clean data keeps its residual and is left
-   practically untouched; noisy data loses the noise.
+   practically untouched; noisy data loses the noise. The skeleton is then refitted to the
+   smoothed paths (and to the body).
 5. **Output**: positions that are exactly the forward kinematics of that skeleton, and per-bone
    world rotations relative to the rest pose as sign-continuous quaternions ``(w, x, y, z)``.
 
@@ -82,8 +86,8 @@ class MotionFit:
     rest_frame : int
         Index (0-based, into the frame axis) of the rest pose.
     noise : (J,) array
-        Median estimated noise level (standard deviation per coordinate) of each joint's
-        root path / bone vector before smoothing.
+        Median estimated white-noise level (standard deviation per coordinate) of each joint's
+        fitted path before smoothing (the fit itself already removes part of the targets' noise).
     outside : (F,) array
         Largest signed distance outside the body of the bone sample points after the fit (0 when
         every sample is inside; NaN when no ``inside`` test was given).

@@ -327,3 +327,18 @@ def test_forward_kinematics_single_pose_and_fill():
     out = motion.fill_directions(dirs, known)
     angles = np.arctan2(out[:, 0, 1], out[:, 0, 0])
     assert np.allclose(angles, np.linspace(0, np.pi / 2, 5))
+
+
+def test_rotations_take_their_roll_from_twist_vectors():
+    parents = np.array([-1, 0])
+    F = 50
+    ang = np.linspace(0, 3 * np.pi, F)                 # the bone rolls about itself
+    pos = np.zeros((F, 2, 3))
+    pos[:, 1] = (0, 0, 1.0)
+    twist = np.zeros((F, 2, 3))
+    twist[:, 0] = np.stack([np.cos(ang), np.sin(ang), 0 * ang], -1)
+    q = motion.bone_rotations(parents, pos, pos[0], 0, twist=twist)
+    R = Rotation.from_quat(q[:, 0], scalar_first=True)
+    assert np.allclose(R.apply([1.0, 0, 0]), twist[:, 0], atol=1e-9)
+    assert np.allclose(R.apply([0, 0, 1.0]), [0, 0, 1.0], atol=1e-9)
+    assert np.all(np.sum(q[1:, 0] * q[:-1, 0], -1) > 0)    # continuous through 3 half-turns
