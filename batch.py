@@ -59,6 +59,21 @@ def script_argv(argv: list[str]) -> list[str]:
     return argv[1:]
 
 
+def core_module(name: str):
+    """A ``core`` module for the pipeline side of the batch run.
+
+    From a source tree this is the top-level ``core`` package (the folder of this file on
+    ``sys.path``), so the per-frame worker processes, which re-import by name, can unpickle its
+    objects; inside an installed extension it is the extension's own ``core``.
+    """
+    from importlib import import_module
+    if __package__:
+        return import_module(f"{__package__}.core.{name}")
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    return import_module(f"core.{name}")
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit status 2
         raise UsageError(message)
@@ -191,7 +206,7 @@ def demo_source(pkg, output_dir: Path, out=None, jobs=None):
     Returns the mesh folder and the ground-truth file.
     """
     from importlib import import_module
-    synthetic = import_module(f"{pkg.__name__}.core.synthetic")
+    synthetic = core_module("synthetic")
     output_dir.mkdir(parents=True, exist_ok=True)
     summary = synthetic.demo_capture(output_dir / "capture", jobs=jobs or 1)
     print(f"demo capture: {summary}", file=out, flush=True)
@@ -205,7 +220,9 @@ def run(args, out=None, err=None) -> int:
     err = err or sys.stderr
     pkg = package()
     from importlib import import_module
-    errors = import_module(f"{pkg.__name__}.core.errors")
+    # Errors may come from the top-level core (pipeline) or the package's (scene writers).
+    user_errors = (core_module("errors").ReebRigError,
+                   import_module(f"{pkg.__name__}.core.errors").ReebRigError)
     outputs = Outputs()
     try:
         if args.demo:
@@ -222,7 +239,7 @@ def run(args, out=None, err=None) -> int:
             for option, name in (("json", "result.json"), ("bvh", "result.bvh")):
                 if getattr(args, option) is None:
                     setattr(args, option, str(out_dir / name))
-        pipeline = import_module(f"{pkg.__name__}.core.pipeline")
+        pipeline = core_module("pipeline")
         if kind == "meshes" and str(source).lower().endswith(".abc"):
             source = alembic_capture(pkg, source, frames)
         options = pipeline.PipelineOptions(
@@ -237,7 +254,7 @@ def run(args, out=None, err=None) -> int:
               f"{sum(1 for i in result.intervals if i.get('coherent'))} coherent interval(s)",
               file=out)
         if ground_truth is not None:
-            evaluate = import_module(f"{pkg.__name__}.core.evaluate")
+            evaluate = core_module("evaluate")
             score = evaluate.score_sequence(result, evaluate.read_ground_truth(ground_truth))
             print(score.report(), file=out)
         return 0
@@ -245,7 +262,7 @@ def run(args, out=None, err=None) -> int:
         outputs.discard()
         print(f"batch.py: {exc}", file=err)
         return 2
-    except errors.ReebRigError as exc:
+    except user_errors as exc:
         outputs.discard()
         print(f"batch.py: {exc}", file=err)
         return exc.exit_status
@@ -280,9 +297,9 @@ def write_outputs(pkg, output, args, outputs: Outputs) -> None:
     from importlib import import_module
     result = output.result
     if args.json:
-        import_module(f"{pkg.__name__}.core.result").write_result(result, outputs.temp(args.json))
+        core_module("result").write_result(result, outputs.temp(args.json))
     if args.bvh:
-        import_module(f"{pkg.__name__}.core.bvh_export").write_bvh(
+        core_module("bvh_export").write_bvh(
             result, outputs.temp(args.bvh), fps=args.fps, naming=args.naming)
     if args.blend or args.fbx or args.render:
         import bpy

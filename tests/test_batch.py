@@ -52,11 +52,10 @@ def test_usage_errors_exit_2_with_one_line(argv0, tmp_path):
 def fake_pipeline(monkeypatch):
     """The package's pipeline replaced by one returning a real result (no shape stages)."""
     pytest.importorskip("bpy")
-    from importlib import import_module
     from test_blender_armature import walking_result
     pkg = batch.package()
-    pipeline = import_module(pkg.__name__ + ".core.pipeline")
-    result_mod = import_module(pkg.__name__ + ".core.result")
+    pipeline = batch.core_module("pipeline")
+    result_mod = batch.core_module("result")
     base = walking_result(n_frames=15, seed=8)
     result = result_mod.KinematicResult(base.frames, base.joint_names, base.parents,
                                         base.positions, base.intervals)
@@ -94,8 +93,7 @@ def test_success_writes_all_outputs(fake_pipeline, tmp_path, capsys):
 
 def test_structure_error_exits_3_without_files(fake_pipeline, tmp_path, capsys):
     pkg, _, state = fake_pipeline
-    from importlib import import_module
-    errors = import_module(pkg.__name__ + ".core.errors")
+    errors = batch.core_module("errors")
     state["raise"] = errors.StructureError("capture: no coherent interval (40 frames with 4 "
                                            "ends, 20 with 5)")
     out = tmp_path / "r.json"
@@ -108,8 +106,7 @@ def test_structure_error_exits_3_without_files(fake_pipeline, tmp_path, capsys):
 def test_failure_while_writing_leaves_no_partial_file(fake_pipeline, tmp_path, monkeypatch,
                                                       capsys):
     pkg, _, _ = fake_pipeline
-    from importlib import import_module
-    bvh_export = import_module(pkg.__name__ + ".core.bvh_export")
+    bvh_export = batch.core_module("bvh_export")
 
     def broken(result, path, **kw):
         Path(path).write_text("HIERARCHY\nROOT half")
@@ -122,3 +119,25 @@ def test_failure_while_writing_leaves_no_partial_file(fake_pipeline, tmp_path, m
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "batch.py: internal error: RuntimeError: disk full"
     assert list(tmp_path.iterdir()) == []
+
+
+def test_real_capture_without_structure_exits_3(tmp_path):
+    """Spheres have no limbs: no coherent interval, exit 3, the counts named, no output."""
+    import trimesh
+    caps = tmp_path / "balls"
+    caps.mkdir()
+    for f in range(1, 7):
+        ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+        ball.apply_translation([0.05 * f, 0, 1])
+        ball.export(caps / f"ball_{f:02d}.ply")
+    out = tmp_path / "out"
+    out.mkdir()
+    done = _run("--meshes", str(caps), "--json", str(out / "r.json"), "--bvh",
+                str(out / "r.bvh"), "--jobs", "2", "--progress", "json", timeout=300)
+    assert done.returncode == 3, done.stderr[-2000:]
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.startswith("batch.py: ") and "coherent" in last and "frames" in last
+    assert "Traceback" not in done.stderr
+    progress = [json.loads(line) for line in done.stderr.strip().splitlines()[:-1]]
+    assert progress and all(0.0 <= p["fraction"] <= 1.0 for p in progress)
+    assert list(out.iterdir()) == []
