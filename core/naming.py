@@ -279,22 +279,30 @@ def complete_branch(X, chain, kind, height, side=""):
     entries = []      # (sort key = distance from tip in metres, name, u, v, t, found)
     for i, mk in zip(interior, match):
         entries.append([total - arc[i], tpl[mk][0] if mk >= 0 else None, chain[i], chain[i], 0.0])
+    # missing template joints, grouped by their bracketing anchors
+    groups = {}
     for k, (name, d_t, _, optional) in enumerate(tpl):
         if k in matched or optional:
             continue
-        # bracketing anchors: a on the attachment side (template distance > d_t), b tip side
+        # a on the attachment side (template distance > d_t), b on the tip side
         a = max((an for an in anchors if an[1] > d_t), key=lambda an: an[0])
         b = min((an for an in anchors if an[1] < d_t and an[0] > a[0]), key=lambda an: an[0])
+        groups.setdefault((a, b), []).append((name, d_t))
+    for (a, b), missing in groups.items():
         ia, ib = a[0], b[0]
         span = arc[ib] - arc[ia]
         tpl_span = (a[1] - b[1]) * height
-        scale = span / tpl_span if ia > 0 and tpl_span > 0 else 1.0
-        delta = min((d_t - b[1]) * height * scale, 0.95 * span)    # from b towards a
-        s = arc[ib] - delta                                           # arc position on chain
-        e = int(np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(chain) - 2))
-        seg = arc[e + 1] - arc[e]
-        tt = float(np.clip((s - arc[e]) / seg, 0.0, 1.0)) if seg > 0 else 0.0
-        entries.append([total - s, name, chain[e], chain[e + 1], tt])
+        deltas = np.array([(d_t - b[1]) * height for _, d_t in missing])   # from b towards a
+        if ia > 0 and tpl_span > 0:
+            deltas *= span / tpl_span            # between two found joints: proportional
+        elif deltas.max() > 0.9 * span:
+            deltas *= 0.9 * span / deltas.max()  # the attachment is nearer than the template's
+        for (name, _), delta in zip(missing, deltas):
+            pos = arc[ib] - delta                                         # arc position on chain
+            e = int(np.clip(np.searchsorted(arc, pos, side="right") - 1, 0, len(chain) - 2))
+            seg = arc[e + 1] - arc[e]
+            tt = float(np.clip((pos - arc[e]) / seg, 0.0, 1.0)) if seg > 0 else 0.0
+            entries.append([total - pos, name, chain[e], chain[e + 1], tt])
     entries.sort(key=lambda en: -en[0])
     out = []
     prev_name, count = None, 0
