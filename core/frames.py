@@ -48,8 +48,9 @@ class ShapeParams:
     ----------
     vertex_budget : int
         Frames above this many vertices are decimated first.
-    n_base : int
-        Base vertices of the integral geodesic (Hilaga et al.).
+    n_base : int or None
+        Base vertices of the integral geodesic (Hilaga et al.); None: by mesh size
+        (:func:`core.geodesic.base_count`, 32 for frames of 9.4k vertices and more).
     resolution : int
         Finest Reeb-graph resolution R (2**R intervals of mu).
     base_level : int
@@ -63,7 +64,7 @@ class ShapeParams:
     """
 
     vertex_budget: int = 20000
-    n_base: int = 48
+    n_base: int | None = None
     resolution: int = 5
     base_level: int = 3
     prune_area: float = 0.002

@@ -23,7 +23,7 @@ import trimesh
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-__all__ = ["edge_graph", "vertex_areas", "farthest_point_bases", "integral_geodesic",
+__all__ = ["base_count", "edge_graph", "vertex_areas", "farthest_point_bases", "integral_geodesic",
            "integral_geodesic_reference", "normalise"]
 
 
@@ -96,7 +96,17 @@ def _start_vertex(mesh: trimesh.Trimesh, areas: np.ndarray) -> int:
     return int(np.argmax(((verts - centre) ** 2).sum(1)))
 
 
-def integral_geodesic(mesh: trimesh.Trimesh, n_base: int = 48, normalised: bool = True,
+def base_count(n_vertices: int, n_base: int | None = None) -> int:
+    """Number of base vertices: ``n_base`` if given, else 300000 // N clipped to [32, 128].
+
+    The cost is n_base shortest-path runs over N vertices; small meshes get more bases (the
+    approximation error shrinks with the Voronoi cell size) for the same time as large ones."""
+    if n_base is not None:
+        return int(n_base)
+    return int(np.clip(300_000 // max(int(n_vertices), 1), 32, 128))
+
+
+def integral_geodesic(mesh: trimesh.Trimesh, n_base: int | None = None, normalised: bool = True,
                       return_bases: bool = False):
     """Area-weighted integral geodesic function (Eq. 1) from base vertices, Hilaga et al.'s way.
 
@@ -104,8 +114,9 @@ def integral_geodesic(mesh: trimesh.Trimesh, n_base: int = 48, normalised: bool 
     ----------
     mesh : trimesh.Trimesh
         One connected surface.
-    n_base : int
-        Number of base vertices (geodesic farthest-point sampling from a deterministic start).
+    n_base : int, optional
+        Number of base vertices (geodesic farthest-point sampling from a deterministic start);
+        default :func:`base_count` of the vertex count (32 from about 9.4k vertices up).
     normalised : bool
         Return mu scaled to [0, 1] (the Reeb graph's function); otherwise the area-weighted mean
         geodesic distance in mesh units.
@@ -119,7 +130,8 @@ def integral_geodesic(mesh: trimesh.Trimesh, n_base: int = 48, normalised: bool 
     """
     areas = vertex_areas(mesh)
     graph = edge_graph(mesh)
-    bases, dist = farthest_point_bases(graph, _start_vertex(mesh, areas), n_base)
+    bases, dist = farthest_point_bases(graph, _start_vertex(mesh, areas),
+                                       base_count(len(mesh.vertices), n_base))
     # Voronoi cells of the base vertices: each vertex's area goes to its nearest base vertex.
     cell = np.argmin(dist, axis=0)
     cell_area = np.bincount(cell, weights=areas, minlength=len(bases))

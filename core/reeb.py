@@ -121,30 +121,54 @@ class Level:
         return g
 
 
-@dataclass
 class MultiResolutionSummary:
-    """What later stages keep of the multiresolution Reeb graph: one small graph per level.
+    """What later stages keep of the multiresolution Reeb graph: compact per-level arrays.
 
-    ``graphs[r]`` has nodes keyed ``(r, i)`` with attributes ``area`` (share of surface area),
-    ``mu`` (lo, hi), ``centroid`` (surface centroid), ``pos`` (inside point on the region's axis),
-    ``radius`` (mean distance of the region's vertices to ``pos``), ``level`` and ``parent``
-    (key at r - 1 or None); edges carry ``loops``.
+    ``graphs[r]`` (built on access) is the level-r Reeb graph with nodes keyed ``(r, i)`` and
+    attributes ``area`` (share of surface area), ``mu`` (lo, hi), ``centroid`` (surface
+    centroid), ``pos`` (inside point on the region's axis), ``radius`` (mean distance of the
+    region's vertices to ``pos``), ``level`` and ``parent`` (key at r - 1 or None); edges carry
+    ``loops``. ``levels[r]`` holds the same as arrays (``area, mu, centroid, pos, radius, parent,
+    edges, loops``).
     """
 
-    graphs: list
+    def __init__(self, levels: list):
+        self.levels = levels
 
     @property
     def resolution(self) -> int:
         """The finest resolution R."""
-        return len(self.graphs) - 1
+        return len(self.levels) - 1
+
+    def graph(self, r: int) -> nx.Graph:
+        """The level-r Reeb graph with its node attributes."""
+        lv = self.levels[r]
+        g = nx.Graph()
+        for i in range(len(lv["area"])):
+            attrs = dict(level=r, area=float(lv["area"][i]),
+                         mu=(float(lv["mu"][i, 0]), float(lv["mu"][i, 1])),
+                         centroid=lv["centroid"][i].astype(float),
+                         parent=(r - 1, int(lv["parent"][i])) if r > 0 else None)
+            if lv.get("pos") is not None:
+                attrs["pos"] = lv["pos"][i].astype(float)
+                attrs["radius"] = float(lv["radius"][i])
+            g.add_node((r, i), **attrs)
+        for (a, b), m in zip(lv["edges"], lv["loops"]):
+            g.add_edge((r, int(a)), (r, int(b)), loops=int(m))
+        return g
+
+    @property
+    def graphs(self) -> list:
+        """Every level's graph (see :meth:`graph`)."""
+        return [self.graph(r) for r in range(len(self.levels))]
 
     def children(self, key) -> list:
         """Keys of the nodes one level finer whose parent is ``key``."""
-        r = key[0]
-        if r + 1 >= len(self.graphs):
+        r, i = key
+        if r + 1 >= len(self.levels):
             return []
-        g = self.graphs[r + 1]
-        return [n for n, p in g.nodes(data="parent") if p == key]
+        par = self.levels[r + 1]["parent"]
+        return [(r + 1, int(j)) for j in np.flatnonzero(par == i)]
 
 
 class MultiResolutionReeb:
@@ -434,23 +458,19 @@ class MultiResolutionReeb:
         return s / np.maximum(c, 1)
 
     def summary(self) -> MultiResolutionSummary:
-        """Per-level networkx graphs with the node attributes of :class:`MultiResolutionSummary`."""
-        graphs = []
+        """Compact per-level arrays (see :class:`MultiResolutionSummary`)."""
+        levels = []
         for lvl in self.levels:
-            g = lvl.graph()
-            g = nx.relabel_nodes(g, {i: (lvl.r, i) for i in g.nodes})
-            for i in range(lvl.n_regions):
-                node = g.nodes[(lvl.r, i)]
-                node["level"] = lvl.r
-                node["area"] = float(lvl.area[i])
-                node["mu"] = (float(lvl.mu[i, 0]), float(lvl.mu[i, 1]))
-                node["centroid"] = lvl.centroid[i].copy()
-                node["parent"] = (lvl.r - 1, int(lvl.parent[i])) if lvl.r > 0 else None
-                if lvl.pos is not None:
-                    node["pos"] = lvl.pos[i].copy()
-                    node["radius"] = float(lvl.radius[i])
-            graphs.append(g)
-        return MultiResolutionSummary(graphs)
+            keys = sorted(lvl.edges)
+            levels.append(dict(
+                area=lvl.area.astype(np.float32), mu=lvl.mu.astype(np.float32),
+                centroid=lvl.centroid.astype(np.float32),
+                pos=None if lvl.pos is None else lvl.pos.astype(np.float32),
+                radius=None if lvl.radius is None else lvl.radius.astype(np.float32),
+                parent=lvl.parent.astype(np.int32),
+                edges=np.array(keys, dtype=np.int32).reshape(-1, 2),
+                loops=np.array([lvl.edges[k] for k in keys], dtype=np.int32)))
+        return MultiResolutionSummary(levels)
 
 
 def build_mrg(mesh: trimesh.Trimesh, mu: np.ndarray, resolution: int = 5,

@@ -65,7 +65,7 @@ def test_structure_fields(walk):
     for n, d in s.perg.nodes(data=True):
         assert s.occupancy.signed_distance(d["pos"][None])[0] < 0
         if d["parent"] is not None:
-            assert d["parent"] in s.mrg.graphs[d["level"] - 1]
+            assert d["parent"] in s.mrg.graph(d["level"] - 1)
     assert set(s.timings) >= {"load", "geodesic", "reeb", "occupancy", "perg"}
 
 

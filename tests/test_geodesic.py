@@ -75,7 +75,7 @@ def test_bases_deterministic_and_spread(body_mesh):
 
 def test_more_bases_is_more_accurate(body_mesh):
     ref = geodesic.integral_geodesic_reference(body_mesh)
-    err = [np.abs(geodesic.integral_geodesic(body_mesh, n_base=n) - ref).max() for n in (8, 96)]
+    err = [np.abs(geodesic.integral_geodesic(body_mesh, n_base=n) - ref).max() for n in (8, 128)]
     assert err[1] < err[0]
 
 
