@@ -51,7 +51,7 @@ from scipy.spatial.transform import Rotation
 from .errors import InputError
 
 __all__ = ["MotionFit", "fit_motion", "forward_kinematics", "bone_lengths", "fill_directions",
-           "smooth_zero_phase", "bone_rotations", "topological_order"]
+           "smooth_zero_phase", "bone_rotations", "local_rotations", "topological_order"]
 
 _EPS = 1e-12
 
@@ -787,6 +787,42 @@ def bone_rotations(parents, positions, rest_positions, rest_frame=0, twist=None)
             qj = -qj
         q[:, j] = qj
     return q
+
+
+def local_rotations(parents, rotations, bone_matrices=None) -> np.ndarray:
+    """Parent-relative rotations from the world rotations of :func:`bone_rotations`.
+
+    ``q_local[j] = q[parent(j)]^-1 * q[j]`` (the root keeps its own), sign-continuous. With
+    ``bone_matrices`` (J, 3, 3), each bone's rest orientation in world axes (Blender's
+    ``bone.matrix_local`` rotation part), the result is expressed in the bone's own axes,
+    ``B^-1 q_local B``, which is what a pose bone's ``rotation_quaternion`` holds.
+
+    Parameters
+    ----------
+    parents : (J,) ints
+    rotations : (F, J, 4) array
+        World rotations relative to the rest pose, ``(w, x, y, z)``.
+    bone_matrices : (J, 3, 3) array, optional
+
+    Returns
+    -------
+    (F, J, 4) array
+        Quaternions ``(w, x, y, z)``.
+    """
+    parents = np.asarray(parents, dtype=int)
+    q = np.asarray(rotations, dtype=float)
+    F, J = q.shape[:2]
+    out = np.empty_like(q)
+    for j in range(J):
+        Rj = Rotation.from_quat(q[:, j], scalar_first=True)
+        p = parents[j]
+        loc = Rj if p < 0 else Rotation.from_quat(q[:, p], scalar_first=True).inv() * Rj
+        if bone_matrices is not None:
+            B = Rotation.from_matrix(np.asarray(bone_matrices, dtype=float)[j])
+            loc = B.inv() * loc * B
+        qj = _continuous(loc.as_quat(scalar_first=True))
+        out[:, j] = qj
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

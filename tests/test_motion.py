@@ -342,3 +342,25 @@ def test_rotations_take_their_roll_from_twist_vectors():
     assert np.allclose(R.apply([1.0, 0, 0]), twist[:, 0], atol=1e-9)
     assert np.allclose(R.apply([0, 0, 1.0]), [0, 0, 1.0], atol=1e-9)
     assert np.all(np.sum(q[1:, 0] * q[:-1, 0], -1) > 0)    # continuous through 3 half-turns
+
+
+def test_local_rotations_compose_to_the_world_ones(noisy_fit, clip):
+    names, parents, truth = clip
+    _, fit, _ = noisy_fit
+    ql = motion.local_rotations(parents, fit.rotations)
+    assert np.all(np.sum(ql[1:] * ql[:-1], -1) > 0)
+    for j in range(len(parents)):
+        p = parents[j]
+        Rw = Rotation.from_quat(fit.rotations[:, j], scalar_first=True)
+        Rl = Rotation.from_quat(ql[:, j], scalar_first=True)
+        if p >= 0:
+            Rl = Rotation.from_quat(fit.rotations[:, p], scalar_first=True) * Rl
+        assert np.allclose(Rl.as_matrix(), Rw.as_matrix(), atol=1e-9)
+    # in a bone's own axes: B^-1 q B
+    B = Rotation.random(len(parents), random_state=0).as_matrix()
+    qb = motion.local_rotations(parents, fit.rotations, B)
+    j = 3
+    Rl = Rotation.from_quat(ql[:, j], scalar_first=True)
+    Rb = Rotation.from_quat(qb[:, j], scalar_first=True)
+    Bj = Rotation.from_matrix(B[j])
+    assert np.allclose((Bj * Rb * Bj.inv()).as_matrix(), Rl.as_matrix(), atol=1e-9)
