@@ -20,8 +20,8 @@ labels the tree:
   height estimated from the axial and leg paths, by a monotone dynamic-programming alignment
   (match cost the distance difference, fixed costs for extra and missing joints). Template
   joints that motion could not find (e.g. a wrist that never bends) are inserted along the
-  branch at the template's distance from the next found joint (scaled by the found segment), so a
-  human always has the 22 scored joints of DESIGN.md. Segment proportions follow Winter's
+  branch at the template's distance from the next found joint towards the tip (squeezed in when
+  the found segment is shorter), so a human always has the 22 scored joints of DESIGN.md. Segment proportions follow Winter's
   anthropometric table, as in ``core.body``: thigh 0.245 H, shin 0.246 H, upper arm 0.186 H,
   forearm 0.146 H, hand 0.108 H, head 0.12 H, neck 0.05 H.
 - **Auto** (other bodies): the root is the junction nearest to all ends, the junctions' subtree
@@ -185,6 +185,12 @@ def _unit(v):
 # template alignment and completion
 
 
+def _window(d):
+    """Largest deviation (in H) at which a found joint may take a template joint at distance d
+    from the tip: a joint a few centimetres from a hand's tip is no wrist."""
+    return max(0.6 * d, 0.06)
+
+
 def align_to_template(dists, template, extra_cost=_EXTRA_COST):
     """Monotone alignment of a branch's interior joints to its template joints.
 
@@ -196,7 +202,8 @@ def align_to_template(dists, template, extra_cost=_EXTRA_COST):
     template : list of (name, distance, missing_cost, optional)
         Interior template joints in the same order (attachment side first).
     extra_cost : float
-        Cost of leaving a found joint unmatched.
+        Cost of leaving a found joint unmatched. A found joint may take a template joint only
+        within ``max(0.6 d, 0.06)`` of its distance ``d`` from the tip.
 
     Returns
     -------
@@ -213,8 +220,9 @@ def align_to_template(dists, template, extra_cost=_EXTRA_COST):
                 continue
             best, arg = np.inf, 0
             if i > 0 and k > 0:
-                c = D[i - 1, k - 1] + abs(dists[i - 1] - template[k - 1][1])
-                if c < best:
+                dev = abs(dists[i - 1] - template[k - 1][1])
+                c = D[i - 1, k - 1] + dev
+                if dev <= _window(template[k - 1][1]) and c < best:
                     best, arg = c, 1
             if i > 0:
                 c = D[i - 1, k] + extra_cost
@@ -291,12 +299,12 @@ def complete_branch(X, chain, kind, height, side=""):
     for (a, b), missing in groups.items():
         ia, ib = a[0], b[0]
         span = arc[ib] - arc[ia]
-        tpl_span = (a[1] - b[1]) * height
+        # the template's distance from the found joint on the tip side (tip-anchored, in this
+        # body's height); squeezed in proportionally when the attachment side is nearer
         deltas = np.array([(d_t - b[1]) * height for _, d_t in missing])   # from b towards a
-        if ia > 0 and tpl_span > 0:
-            deltas *= span / tpl_span            # between two found joints: proportional
-        elif deltas.max() > 0.9 * span:
-            deltas *= 0.9 * span / deltas.max()  # the attachment is nearer than the template's
+        limit = (0.9 if ia == 0 else 0.8) * span
+        if deltas.max() > limit:
+            deltas *= limit / deltas.max()
         for (name, _), delta in zip(missing, deltas):
             pos = arc[ib] - delta                                         # arc position on chain
             e = int(np.clip(np.searchsorted(arc, pos, side="right") - 1, 0, len(chain) - 2))

@@ -269,3 +269,35 @@ def test_synthetic_walk_named_as_its_ground_truth(turn):
     assert got == expect
     assert sk.height == pytest.approx(m.height, rel=0.05)
     assert np.allclose(sk.facing, [s, -c, 0], atol=0.05)      # walks towards -Y, turned
+
+
+def test_inserted_joints_measured_from_the_tip_side():
+    # the structure's trunk junction (arms attached) sits low, near the hips: the neck, head and
+    # chest are placed from the head top by the template, not stretched along the trunk
+    X, parents, truth = figure(drop=("spine.001", "neck", "head"), seed=7)
+    X[truth.index("spine")] = (0.0, 0.0, 0.58)
+    sk = naming.name_joints(parents, X)
+    out = _by_name(sk, sk.positions(X))
+    for n in ("spine.001", "neck", "head"):
+        assert sk.inserted[sk.index(n)]
+        assert abs(out[n][2] - _FIGURE[n][0][2]) < 0.015, n
+
+
+def test_a_joint_at_the_fingertips_is_no_wrist():
+    X, parents, truth = figure(drop=("hand.R",), seed=8)
+    tip, fore = truth.index("hand.R_end"), truth.index("forearm.R")
+    # a spurious node 3 cm before the tip, spliced between the forearm and the tip
+    towards = (X[fore] - X[tip]) / np.linalg.norm(X[fore] - X[tip])
+    X = np.vstack([X, X[tip] + 0.03 * towards])
+    new = len(X) - 1
+    if parents[tip] == fore:
+        parents = np.append(parents, fore)
+        parents[tip] = new
+    else:                                            # the tree is rooted on the hand's side
+        parents = np.append(parents, tip)
+        parents[fore] = new
+    sk = naming.name_joints(parents, X)
+    out = _by_name(sk, sk.positions(X))
+    assert sk.inserted[sk.index("hand.R")]
+    assert np.linalg.norm(out["hand.R"] - np.array(_FIGURE["hand.R"][0])) < 0.01
+    assert sk.source[sk.index("hand.R.001")] == new
