@@ -707,7 +707,8 @@ def bone_rotations(parents, positions, rest_positions, rest_frame=0, twist=None)
     current one. The roll about the bone comes from the other children when some lie off the
     bone's axis (least squares); otherwise the bone turns by the shortest arc from its rest
     direction carried along by the parent bone (the twist follows the parent; a root with one
-    child is transported from frame to frame). With ``twist`` (unit vectors perpendicular to each bone) the roll is taken from it.
+    child is transported from frame to frame). With ``twist`` (unit vectors perpendicular to
+    each bone) the roll is taken from it.
 
     Parameters
     ----------
@@ -738,7 +739,6 @@ def bone_rotations(parents, positions, rest_positions, rest_frame=0, twist=None)
             continue
         src = R0[kids] - R0[j]
         dst = P[:, kids] - P[:, j:j + 1]
-        first = kids[0]
         if twist is not None:
             tw = np.asarray(twist, dtype=float)[:, j]
             a0 = _normalize(src[0])
@@ -811,7 +811,7 @@ def local_rotations(parents, rotations, bone_matrices=None) -> np.ndarray:
     """
     parents = np.asarray(parents, dtype=int)
     q = np.asarray(rotations, dtype=float)
-    F, J = q.shape[:2]
+    J = q.shape[1]
     out = np.empty_like(q)
     for j in range(J):
         Rj = Rotation.from_quat(q[:, j], scalar_first=True)

@@ -4,26 +4,30 @@ The paper's integrated kinematic structure (sec. 2.4) is an unnamed tree of join
 of sec. 2.5 moves it over the whole sequence. An animator retargets through names, so this module
 labels the tree:
 
-- **Human** (five ends): the two ends lowest over the motion are the feet; of the three others
-  the head is the one with the clearly shortest branch from where the three meet (else the one
-  that rides highest and keeps its distance to the pelvis best); the two left are the hands. ``hips`` (the root) is where the paths between the feet and the head meet;
-  the axial path ``hips -> head top`` carries the spine chain (``spine``, ``spine.001``, ...),
-  ``neck``, ``head`` and ``head_end``; legs are ``thigh, shin, foot, toe`` + ``toe_end``, arms
-  ``(shoulder), upper_arm, forearm, hand`` + ``hand_end``, with ``.L`` on the body's left.
+- **Human** (five ends; short twigs such as thumbs are set aside first): the two ends lowest
+  over the motion are the feet; of the three others the head is the one with the clearly
+  shortest branch from where the three meet (else the one that rides highest and keeps its
+  distance to the pelvis best); the two left are the hands. ``hips`` (the root) is where the
+  paths between the feet and the head meet; the axial path ``hips -> head top`` carries the
+  spine chain (``spine``, ``spine.001``, ...), ``neck``, ``head`` and ``head_end``; legs are
+  ``thigh, shin, foot, toe`` + ``toe_end``, arms ``(shoulder), upper_arm, forearm, hand`` +
+  ``hand_end``, with ``.L`` on the body's left.
 - **Left and right** come from the facing direction, estimated from the motion and decided once
   for the sequence: the feet point forward (the last leg segment's horizontal direction), else
   the direction of travel of the pelvis, else Blender's convention (facing -Y). The lateral axis
-  comes from the two legs (and the arms from the shoulders) frame by frame, so a body that turns
-  around keeps its labels.
+  comes from the two hip joints (and the arms' from the shoulders) frame by frame, so a body
+  that turns around keeps its labels.
 - **Template completion**: each branch's joints are aligned to a human template by their path
   distance from the branch's tip (the extremity, the best-located point), in units of the body
   height estimated from the axial and leg paths, by a monotone dynamic-programming alignment
-  (match cost the distance difference, fixed costs for extra and missing joints). Template
-  joints that motion could not find (e.g. a wrist that never bends) are inserted along the
-  branch at the template's distance from the next found joint towards the tip (squeezed in when
-  the found segment is shorter), so a human always has the 22 scored joints of DESIGN.md. Segment proportions follow Winter's
-  anthropometric table, as in ``core.body``: thigh 0.245 H, shin 0.246 H, upper arm 0.186 H,
-  forearm 0.146 H, hand 0.108 H, head 0.12 H, neck 0.05 H.
+  (match cost the distance difference, fixed costs for extra and missing joints, a window
+  around each template joint). Template joints that motion could not find (e.g. a wrist that
+  never bends) are inserted along the branch at the template's distance from the next found
+  joint towards the tip (squeezed in when the found segment is shorter), so a human always has
+  the 22 scored joints of DESIGN.md. Segment proportions follow Winter's anthropometric table,
+  as in ``core.body``: thigh 0.245 H, shin 0.246 H, upper arm 0.186 H, forearm 0.146 H, hand
+  0.108 H, head 0.12 H, neck 0.05 H. Found joints are never moved or dropped; those the
+  template has no place for keep numbered names (``forearm.L.001``).
 - **Auto** (other bodies): the root is the junction nearest to all ends, the junctions' subtree
   is the spine chain, every branch is a ``limb_N`` chain (``limb_N``, ``limb_N.001``, ...,
   ``limb_N_end``); limbs that mirror each other across the sagittal plane share ``N`` with
@@ -36,7 +40,6 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Optional
 
 import numpy as np
 
@@ -315,7 +318,7 @@ def complete_branch(X, chain, kind, height, side=""):
     out = []
     prev_name, count = None, 0
     used = {en[1] for en in entries if en[1] is not None}
-    for dist, name, u, v, tt in entries:
+    for _, name, u, v, tt in entries:
         if name is None:
             if prev_name is None:
                 # extra joints before the first template joint (near the trunk)
@@ -561,7 +564,6 @@ def _name_human(adj, X, P, up, roles, facing):
     out_names, out_u, out_v, out_t, out_par = ["hips"], [hips], [hips], [0.0], [-1]
     at = {hips: 0}                    # input joint -> output index (found joints)
     branches = {}
-    covered = {hips}
     # nodes outside every branch (shared arm nodes before the fork): after the axial chain
     pending_other = sorted(shared)
     for gname, kind, chain, side in groups:
@@ -582,7 +584,6 @@ def _name_human(adj, X, P, up, roles, facing):
                 at[u] = parent
             idx.append(parent)
         branches[gname] = idx
-        covered.update(chain)
     # side branches pruned from the five main ones (e.g. a thumb): named after their joint
     rest_nodes = [n for n in range(len(adj)) if n not in at]
     for n in _side_order(adj, rest_nodes, at):
