@@ -14,7 +14,8 @@ labels the tree:
   ``hand_end``, with ``.L`` on the body's left.
 - **Left and right** come from the facing direction, estimated from the motion and decided once
   for the sequence: the feet point forward (the last leg segment's horizontal direction), else
-  the direction of travel of the pelvis, else Blender's convention (facing -Y). The lateral axis
+  the knees bend forward and the elbows backward, else the direction of travel of the pelvis,
+  else Blender's convention (facing -Y). The lateral axis
   comes from the two hip joints (and the arms' from the shoulders) frame by frame, so a body
   that turns around keeps its labels.
 - **Template completion**: each branch's joints are aligned to a human template by their path
@@ -354,7 +355,18 @@ def _rename_axial(out):
 # facing
 
 
-def estimate_facing(P, up, lateral_a, lateral_b, feet=(), root=None, length=1.0):
+def _bend(P, chain, up):
+    """Horizontal offset (F, 3) of a chain's most bent interior joint from its end-to-end line."""
+    a, b = P[:, chain[0]], P[:, chain[-1]]
+    u = _unit(b - a)
+    inner = P[:, chain[1:-1]] - a[:, None]
+    dev = inner - np.sum(inner * u[:, None], -1, keepdims=True) * u[:, None]
+    k = int(np.argmax(np.linalg.norm(dev, axis=-1).mean(0)))
+    return _horizontal(dev[:, k], up)
+
+
+def estimate_facing(P, up, lateral_a, lateral_b, feet=(), root=None, length=1.0, knees=(),
+                    elbows=()):
     """Per-frame forward directions and the cue that decided their sign.
 
     Parameters
@@ -366,9 +378,13 @@ def estimate_facing(P, up, lateral_a, lateral_b, feet=(), root=None, length=1.0)
         Joints of the two sides (e.g. the two legs); ``a`` is on the left iff the returned
         ``a_is_left`` is True.
     feet : list of (int, int)
-        (joint before the tip, tip) per leg: their horizontal direction points forward.
+        (joint before the tip, tip) per leg: their horizontal direction points forward (used
+        only where that segment lies rather flat, i.e. is a foot).
     root : int, optional
-        Joint whose travel decides when the feet do not.
+        Joint whose travel decides when neither feet nor knees do.
+    knees, elbows : lists of joint chains
+        Leg chains (hip to tip) whose bend points forward and arm chains (shoulder to tip) whose
+        bend points backward: they decide when the feet do not.
     length : float
         Body scale (for the strength thresholds).
 
@@ -378,19 +394,35 @@ def estimate_facing(P, up, lateral_a, lateral_b, feet=(), root=None, length=1.0)
         Unit horizontal forward direction per frame.
     a_is_left : bool
     cue : str
-        ``"feet"``, ``"travel"`` or ``"default"``.
+        ``"feet"``, ``"knees"``, ``"travel"`` or ``"default"``.
     """
     up = _unit(np.asarray(up, dtype=float))
     lat = _horizontal(P[:, lateral_a].mean(1) - P[:, lateral_b].mean(1), up)
     n = _unit(np.cross(lat, up))                              # forward iff a is left
     F = len(P)
     sign, cue = 0.0, "default"
+    # a foot is the last segment only when it lies rather flat (not a shin ending at the ankle)
+    feet = [(prev, tip) for prev, tip in feet
+            if np.mean(np.linalg.norm(_horizontal(P[:, tip] - P[:, prev], up), axis=-1)
+                       / np.maximum(np.linalg.norm(P[:, tip] - P[:, prev], axis=-1), 1e-12)) > 0.5]
     if feet:
         fv = sum(_horizontal(P[:, tip] - P[:, prev], up) for prev, tip in feet)
         mag = np.linalg.norm(fv, axis=-1)
         e = float(np.sum(fv * n))
         if mag.mean() > 0.05 * length and abs(e) > 0.3 * mag.sum():
             sign, cue = np.sign(e), "feet"
+    if sign == 0:
+        bv = np.zeros((F, 3))
+        for ch in knees:
+            if len(ch) >= 3:
+                bv += _bend(P, ch, up)
+        for ch in elbows:
+            if len(ch) >= 3:
+                bv -= _bend(P, ch, up)
+        mag = np.linalg.norm(bv, axis=-1)
+        e = float(np.sum(bv * n))
+        if mag.mean() > 0.03 * length and abs(e) > 0.3 * mag.sum():
+            sign, cue = np.sign(e), "knees"
     if sign == 0 and root is not None and F > 1:
         vel = _horizontal(np.gradient(P[:, root], axis=0), up)
         mag = np.linalg.norm(vel, axis=-1)
@@ -549,7 +581,9 @@ def _name_human(adj, X, P, up, roles, facing):
         lat = [lg[1:2] if len(lg) > 2 else lg[1:] for lg in legs]
         fwd, a_left, cue = estimate_facing(P, up, lat[0], lat[1],
                                            feet=[(lg[-2], lg[-1]) for lg in legs], root=hips,
-                                           length=leg_arc)
+                                           length=leg_arc,
+                                           knees=[lg[1:] if len(lg) > 3 else lg for lg in legs],
+                                           elbows=[a[1:] if len(a) > 3 else a for a in arms])
     if not a_left:
         legs = legs[::-1]
     left_f = np.cross(up, fwd)

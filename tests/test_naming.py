@@ -301,3 +301,15 @@ def test_a_joint_at_the_fingertips_is_no_wrist():
     assert sk.inserted[sk.index("hand.R")]
     assert np.linalg.norm(out["hand.R"] - np.array(_FIGURE["hand.R"][0])) < 0.01
     assert sk.source[sk.index("hand.R.001")] == new
+
+
+def test_facing_from_bent_knees_when_feet_and_travel_say_nothing():
+    # legs end at the ankles, the body stands still, knees bent towards +Y: it faces +Y
+    X, parents, truth = figure(drop=("toe.L", "toe.L_end", "toe.R", "toe.R_end"), seed=9)
+    for side in ("L", "R"):
+        X[truth.index(f"shin.{side}"), 1] = 0.06
+    sk = naming.name_joints(parents, X)
+    assert sk.facing_cue == "knees"
+    assert np.allclose(sk.facing, [0, 1, 0], atol=1e-6)
+    out = _by_name(sk, sk.positions(X))
+    assert out["thigh.L"][0] < 0 and out["hand.L"][0] < 0
