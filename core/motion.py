@@ -911,6 +911,11 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
     order = topological_order(parents)
     root_j = int(order[0])
     nr = np.flatnonzero(parents >= 0)
+    if rest_frame is None:
+        rest_frame = int(np.argmax(W.sum(1)))
+    rest_frame = int(rest_frame)
+    if not 0 <= rest_frame < F:
+        raise InputError(f"rest_frame: {rest_frame} is not in 0..{F - 1}")
 
     # 1. lengths
     # lengths from zero-phase smoothed observations: noise biases observed lengths upwards
@@ -934,12 +939,16 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
     dirs0[known] = _normalize(seg[known])
     dirs0 = fill_directions(dirs0, known)
     root_known = W[:, root_j] > 0
-    if not np.any(root_known):
-        # place the root from any observed joint and the filled directions
-        root_known_any = np.any(W > 0, axis=1)
-        if not np.any(root_known_any):
-            raise InputError("weights: no joint is observed in any frame")
-    root0 = _fill_linear(T[:, root_j], root_known) if np.any(root_known) else np.zeros((F, 3))
+    seen = np.any(W > 0, axis=1)
+    if not np.any(seen):
+        raise InputError("weights: no joint is observed in any frame")
+    if np.any(root_known):
+        root0 = _fill_linear(T[:, root_j], root_known)
+    else:
+        # the root that best places the observed joints along the filled directions
+        fk0 = forward_kinematics(parents, np.zeros((F, 3)), dirs0, L)
+        ws = np.maximum(W.sum(1, keepdims=True), _EPS)
+        root0 = _fill_linear(np.sum(W[..., None] * (T - fk0), axis=1) / ws, seen)
 
     # 3. per-frame fit (without the body: its distance fields are costly, they come last)
     if inside_step is None:
@@ -1001,11 +1010,6 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
 
     # 5. outputs
     pos = forward_kinematics(parents, r, d, L)
-    if rest_frame is None:
-        rest_frame = int(np.argmax(W.sum(1)))
-    rest_frame = int(rest_frame)
-    if not 0 <= rest_frame < F:
-        raise InputError(f"rest_frame: {rest_frame} is not in 0..{F - 1}")
     rest = pos[rest_frame].copy()
     rots = bone_rotations(parents, pos, rest, rest_frame, twist)
     err = np.linalg.norm(pos - T, axis=-1)
