@@ -62,6 +62,101 @@ class IntervalModel:
             out[:, j] = np.einsum("fij,j->fi", R, piece.rest[j]) + t
         return out
 
+    def path_insertions(self) -> dict:
+        """For each joint the naming inserted between two found joints, the same fraction of
+        the way along the model's node path between them: ``k -> (node_a, node_b, w)``.
+
+        The straight line between two found joints cuts corners the body does not (a leg
+        whose knee and ankle never bend: hips -> toe tip); the node path follows the limb.
+        """
+        import networkx as nx
+        piece, named = self.piece, self.named
+        graph = nx.Graph()
+        graph.add_edges_from(map(tuple, piece.edges))
+        rest_nodes = self.tracks[piece.reference]
+        out = {}
+        limbs = {k for name, members in named.branches.items()
+                 if not name.startswith("axial") for k in members}
+        for k in np.nonzero(named.inserted)[0]:
+            if k not in limbs:
+                continue
+            a, b = int(piece.node[named.u[k]]), int(piece.node[named.v[k]])
+            if a == b or a not in graph or b not in graph or not nx.has_path(graph, a, b):
+                continue
+            path = nx.shortest_path(graph, a, b)
+            arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(rest_nodes[path], axis=0),
+                                                      axis=1))]
+            s = float(named.t[k]) * arc[-1]
+            e = int(np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(path) - 2))
+            span = arc[e + 1] - arc[e]
+            w = float(np.clip((s - arc[e]) / span, 0.0, 1.0)) if span > 0 else 0.0
+            out[int(k)] = (path[e], path[e + 1], w)
+        return out
+
+    def named_joints(self, nodes: np.ndarray) -> np.ndarray:
+        """Named joint positions (F, K, 3) for model node positions (F, N, 3)."""
+        joints = self.named.positions(self.joints_from_nodes(nodes))
+        for k, (a, b, w) in self.insertions.items():
+            joints[:, k] = (1.0 - w) * nodes[:, a] + w * nodes[:, b]
+        if self.named.mode == "human":
+            place_hips_on_thighs(self.named, joints, nodes, self.thigh_guides)
+        return joints
+
+    def prepare_named(self) -> None:
+        """Precompute the node-path insertions and the thigh guides of the named skeleton."""
+        import networkx as nx
+        self.insertions = self.path_insertions()
+        self.thigh_guides = {}
+        graph = nx.Graph()
+        graph.add_edges_from(map(tuple, self.piece.edges))
+        rest = self.named_joints_rest()
+        rest_nodes = self.tracks[self.piece.reference]
+        for side in (".L", ".R"):
+            names = self.named.names
+            if "shin" + side not in names or "thigh" + side not in names:
+                continue
+            knee = rest[names.index("shin" + side)]
+            hip = rest[names.index("thigh" + side)]
+            # model nodes of this leg: nearest to the knee, then the path up to the hip
+            a = int(np.argmin(np.linalg.norm(rest_nodes - knee, axis=1)))
+            b = int(np.argmin(np.linalg.norm(rest_nodes - hip, axis=1)))
+            if a == b or not nx.has_path(graph, a, b):
+                continue
+            path = nx.shortest_path(graph, a, b)
+            arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(rest_nodes[path], axis=0),
+                                                      axis=1))]
+            # well below the crotch, whose coarse region joins the legs with one long edge
+            ankle = rest[names.index("foot" + side)]
+            reach = min(0.6 * arc[-1], 0.6 * np.linalg.norm(ankle - knee))
+            self.thigh_guides[side] = path[max(1, int(np.searchsorted(arc, reach, "right")) - 1)]
+
+    def named_joints_rest(self) -> np.ndarray:
+        joints = self.named.positions(self.piece.rest[None])[0]
+        rest_nodes = self.tracks[self.piece.reference]
+        for k, (a, b, w) in self.insertions.items():
+            joints[k] = (1.0 - w) * rest_nodes[a] + w * rest_nodes[b]
+        return joints
+
+    insertions: dict = None
+    thigh_guides: dict = None
+
+
+def place_hips_on_thighs(named, joints: np.ndarray, nodes: np.ndarray, guides: dict) -> None:
+    """Put each hip joint (``thigh.L/R``) on its thigh's axis, a shin's length above the knee.
+
+    The legs' pERG branches meet the trunk at the crotch, below and inside the hip joints, so
+    neither motion nor the path places the hip; the thigh's axis does (the femur runs from the
+    knee to the hip), and thigh and shin are about equally long (Winter: 0.245 H and 0.246 H).
+    """
+    names = named.names
+    for side, guide in guides.items():
+        hip, knee, ankle = (names.index(n + side) for n in ("thigh", "shin", "foot"))
+        # the thigh's direction from its lower part (near the crotch the legs merge)
+        direction = nodes[:, guide] - joints[:, knee]
+        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
+        shin_length = np.median(np.linalg.norm(joints[:, ankle] - joints[:, knee], axis=1))
+        joints[:, hip] = joints[:, knee] + shin_length * direction
+
 
 def graph_arrays(perg):
     """Node positions (N, 3) and edges (E, 2) of a pERG, nodes in sorted key order."""
@@ -92,6 +187,41 @@ def interval_model(structures, indices, cluster_params=None, deform_params=None,
     piece = clustering.piecewise_structure(tracks, model_edges, params)
     return IntervalModel(interval=None, indices=np.asarray(indices), model_pos=model_pos,
                          model_edges=model_edges, tracks=tracks, piece=piece)
+
+
+def extend_ends_to_surface(model: IntervalModel, structures, reach: float = 0.3) -> None:
+    """Move each end joint out along its branch's last stretch to the body's surface.
+
+    A pERG end node is the centroid of the tip region, a few centimetres inside the extremity;
+    the extremity itself (head top, hand tip, toe tip) is where the branch's axis leaves the
+    body. The crossing is found on the frame's occupancy (signed distance, interpolated).
+    """
+    piece = model.piece
+    occupancies = [structures[i].occupancy for i in model.indices]
+    step = 0.5 * occupancies[0].pitch
+    reach_steps = step * np.arange(1, int(reach / step) + 1)
+    for j, kind in enumerate(piece.kind):
+        if kind != "end":
+            continue
+        nodes = piece.branch_nodes[piece.branch[j]]
+        if len(nodes) < 2:
+            continue
+        back = nodes[max(0, len(nodes) - 4)]
+        tangent = model.tracks[:, nodes[-1]] - model.tracks[:, back]
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+        for f, occupancy in enumerate(occupancies):
+            start = piece.positions[f, j]
+            samples = start + reach_steps[:, None] * tangent[f]
+            sd = occupancy.signed_distance(np.vstack([start, samples]))
+            outside = np.nonzero(sd[1:] > 0)[0]
+            if len(outside) == 0 or sd[0] > 0:
+                continue
+            k = outside[0]
+            s0 = reach_steps[k - 1] if k > 0 else 0.0
+            d0, d1 = sd[k], sd[k + 1]
+            crossing = s0 + (reach_steps[k] - s0) * (-d0) / max(d1 - d0, 1e-12)
+            piece.positions[f, j] = start + crossing * tangent[f]
+        piece.rest[j] = piece.positions[piece.reference, j]
 
 
 def _distance_order(n_frames: int, solved: np.ndarray) -> list:
@@ -129,8 +259,10 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
         indices = [i for i, f in enumerate(frames) if iv.start <= f <= iv.end]
         model = interval_model(structures, indices, cluster_params, deform_params)
         model.interval = iv
+        extend_ends_to_surface(model, structures)
         model.named = naming.name_joints(model.piece.parents, model.piece.rest,
                                          model.piece.positions, mode=mode)
+        model.prepare_named()
         models.append(model)
         yield progress("structure", k + 1, len(coherent_runs),
                        f"piecewise structure of frames {iv.start}-{iv.end}: "
@@ -149,7 +281,7 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
 
     def place(model_index, frame_indices, nodes, weight):
         model = models[model_index]
-        joints = model.named.positions(model.joints_from_nodes(nodes))
+        joints = model.named_joints(nodes)
         for k2, name in enumerate(model.named.names):
             j = index_of.get(name)
             if j is not None:
