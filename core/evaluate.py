@@ -20,15 +20,14 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError, ReebRigError
-from .result import KinematicResult, load_json, read_result
-
-GROUND_TRUTH_FORMAT = "reebrig-ground-truth"
+from .result import KinematicResult, read_result
+from .synthetic import GroundTruth, read_ground_truth
 
 
 @dataclass
@@ -37,23 +36,6 @@ class FrameScore:
     e_dist: float
     chamfer: float
     n_joints: int
-
-
-@dataclass
-class GroundTruth:
-    """The ``ground_truth.json`` contract: scored joints per frame, contact flags, extremities."""
-
-    height: float
-    joint_names: list
-    parents: list
-    frames: list
-    positions: np.ndarray            # (F, J, 3)
-    contact: np.ndarray              # (F,) bool
-    extremities: list = field(default_factory=list)   # per frame: name -> (3,)
-    parameters: dict = field(default_factory=dict)
-
-    def frame_index(self, frame: int) -> int:
-        return self.frames.index(int(frame))
 
 
 def score_frame(structure: np.ndarray, truth: np.ndarray, height: float) -> FrameScore:
@@ -130,58 +112,6 @@ def score_sequence(result: KinematicResult, truth: GroundTruth) -> SequenceScore
 
 def _in_coherent_interval(intervals, frame) -> bool:
     return any(i["coherent"] and i["start"] <= frame <= i["end"] for i in intervals)
-
-
-def ground_truth_from_dict(data: dict, source: str = "ground truth") -> GroundTruth:
-    """Validate the ``ground_truth.json`` contract (DESIGN.md) and build a GroundTruth."""
-
-    def fail(problem: str):
-        raise InputError(f"{source}: {problem}")
-
-    if data.get("format") != GROUND_TRUTH_FORMAT:
-        fail(f"'format' is {data.get('format')!r}, expected {GROUND_TRUTH_FORMAT!r}")
-    for key in ("height", "joints", "frames"):
-        if key not in data:
-            fail(f"missing '{key}'")
-    height = data["height"]
-    if not isinstance(height, (int, float)) or not height > 0:
-        fail(f"'height' must be a positive number, got {height!r}")
-    joints = data["joints"]
-    if not isinstance(joints, list) or not joints or not all(
-            isinstance(j, dict) and isinstance(j.get("name"), str) for j in joints):
-        fail("'joints' must be a non-empty list of objects with a 'name'")
-    names = [j["name"] for j in joints]
-    index = {n: i for i, n in enumerate(names)}
-    parents = []
-    for j in joints:
-        if j.get("parent") is not None and j["parent"] not in index:
-            fail(f"joint {j['name']!r} has unknown parent {j['parent']!r}")
-        parents.append(index.get(j.get("parent"), -1))
-    frames, positions, contact, extremities = [], [], [], []
-    for k, entry in enumerate(data["frames"]):
-        if not isinstance(entry, dict) or not isinstance(entry.get("frame"), int):
-            fail(f"frame entry {k} needs an integer 'frame'")
-        pos = np.asarray(entry.get("positions", []), dtype=float)
-        if pos.shape != (len(names), 3):
-            fail(f"frame {entry['frame']}: positions have shape {pos.shape}, "
-                 f"expected ({len(names)}, 3)")
-        frames.append(entry["frame"])
-        positions.append(pos)
-        contact.append(bool(entry.get("contact", False)))
-        extremities.append({k2: np.asarray(v, float)
-                            for k2, v in (entry.get("extremities") or {}).items()})
-    if not frames:
-        fail("no frames")
-    if len(set(frames)) != len(frames):
-        fail("a frame number appears twice")
-    return GroundTruth(height=float(height), joint_names=names, parents=parents, frames=frames,
-                       positions=np.stack(positions), contact=np.array(contact, bool),
-                       extremities=extremities, parameters=data.get("parameters", {}) or {})
-
-
-def read_ground_truth(path) -> GroundTruth:
-    """Read and validate a ``ground_truth.json`` file."""
-    return ground_truth_from_dict(load_json(path, "ground-truth file"), source=str(path))
 
 
 def main(argv=None) -> int:

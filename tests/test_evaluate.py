@@ -37,9 +37,11 @@ def t_pose() -> np.ndarray:
 
 
 def truth(frames, positions, contact=None) -> evaluate.GroundTruth:
-    return evaluate.GroundTruth(height=H, joint_names=NAMES, parents=PARENTS, frames=frames,
-                                positions=positions,
-                                contact=np.array(contact or [False] * len(frames)))
+    return evaluate.GroundTruth(height=H, joint_names=NAMES,
+                                parents=[NAMES[p] if p >= 0 else None for p in PARENTS],
+                                frames=frames, positions=positions,
+                                contact=np.array(contact or [False] * len(frames)),
+                                extremities={}, parameters={}, source="test")
 
 
 def test_perfect_structure_scores_one_and_zero():
@@ -100,7 +102,10 @@ def _gt_dict(frames):
             "joints": [{"name": n, "parent": NAMES[p] if p >= 0 else None}
                        for n, p in zip(NAMES, PARENTS)],
             "frames": [{"frame": f, "positions": t_pose().tolist(), "contact": False,
-                        "extremities": {}} for f in frames]}
+                        "extremities": {k: t_pose()[NAMES.index(j)].tolist() for k, j in (
+                            ("head", "head_end"), ("hand.L", "hand.L_end"),
+                            ("hand.R", "hand.R_end"), ("foot.L", "toe.L"),
+                            ("foot.R", "toe.R"))}} for f in frames]}
 
 
 def test_ground_truth_validation_names_the_problem(tmp_path):
@@ -108,7 +113,7 @@ def test_ground_truth_validation_names_the_problem(tmp_path):
     bad["frames"][0]["positions"] = bad["frames"][0]["positions"][:5]
     path = tmp_path / "ground_truth.json"
     path.write_text(json.dumps(bad))
-    with pytest.raises(InputError, match=r"ground_truth.json: frame 1: positions have shape"):
+    with pytest.raises(InputError, match=r"ground_truth.json: frames\[0\].positions has shape"):
         evaluate.read_ground_truth(path)
     path.write_text("{not json")
     with pytest.raises(InputError, match="not valid JSON"):
