@@ -289,7 +289,8 @@ def alembic_capture(pkg, path: str, frames):
     sequence = import_module(f"{pkg.__name__}.operators.sequence")
     bpy.ops.wm.read_factory_settings(use_empty=True)
     collection = sequence.import_sequence(bpy.context, path)
-    return sequence.capture_from_scene(bpy.context, collection, frames=frames)
+    return sequence.capture_from_scene(bpy.context, collection, frames=frames,
+                                       capture_module=core_module("capture"))
 
 
 def write_outputs(pkg, output, args, outputs: Outputs) -> None:

@@ -6,28 +6,79 @@ window redraws, the progress bar and status text follow each stage and frame, an
 once the pipeline has finished, so an error or a cancel leaves it as it was.
 """
 
+import sys
+from importlib import import_module
+from pathlib import Path
+
 import bpy
 
-from ..core.errors import ReebRigError
+from ..core import errors as _errors
+
+
+def pipeline_module():
+    """``core.pipeline`` imported as a top-level package when that is safe.
+
+    The per-frame stage runs in worker processes (spawn), which re-import pickled objects by
+    module name; they can import a top-level ``core`` from the extension's folder but not this
+    package's dynamic name (``bl_ext.<repo>.reebrig``). If another top-level ``core`` is
+    already loaded, the package's own copy is used (the workers then fall back to one process).
+    """
+    root = Path(__file__).resolve().parent.parent
+    loaded = sys.modules.get("core")
+    if loaded is not None and Path(getattr(loaded, "__file__", "")).resolve().parent != \
+            root / "core":
+        return import_module(f"{__package__.rpartition('.')[0]}.core.pipeline")
+    if loaded is None:
+        spec_path = root / "core" / "__init__.py"
+        if str(root) not in sys.path:
+            sys.path.insert(0, str(root))
+        import importlib.util
+        found = importlib.util.find_spec("core")
+        if found is None or Path(found.origin).resolve() != spec_path:
+            return import_module(f"{__package__.rpartition('.')[0]}.core.pipeline")
+    return import_module("core.pipeline")
+
+
+def user_errors() -> tuple:
+    """Error classes shown as one-line reports (the package's and the top-level core's)."""
+    classes = [_errors.ReebRigError]
+    top = sys.modules.get("core.errors")
+    if top is not None and top.ReebRigError is not _errors.ReebRigError:
+        classes.append(top.ReebRigError)
+    return tuple(classes)
+
+
+ReebRigError = _errors.ReebRigError
 
 
 def pipeline_options(context):
     """PipelineOptions from the scene's ReebRig settings (the sidebar)."""
-    from ..core.pipeline import PipelineOptions
-    from ..core.errors import InputError
+    pipeline = pipeline_module()
+    PipelineOptions = pipeline.PipelineOptions
+    InputError = _errors.InputError
     s = context.scene.reebrig
-    source = s.source
+    source, up, scale = s.source, s.up, s.scale
     if s.collection is not None and s.kind == "meshes":
-        from .sequence import capture_from_scene
-        frames = (s.frame_start, s.frame_end) if s.use_frame_range else None
-        source = capture_from_scene(context, s.collection, frames=frames)
+        from .sequence import SOURCE_KEY, capture_from_scene
+        folder = s.collection.get(SOURCE_KEY)
+        if folder and Path(folder).is_dir():
+            # The pipeline reads the files itself (lazily, in its worker processes).
+            source = folder
+            up = s.collection.get("reebrig_up", "Z")
+            scale = float(s.collection.get("reebrig_scale", 1.0))
+        else:
+            frames = (s.frame_start, s.frame_end) if s.use_frame_range else None
+            capture = import_module(pipeline.__name__.rpartition(".")[0] + ".capture")
+            source = capture_from_scene(context, s.collection, frames=frames,
+                                        capture_module=capture)
+            up, scale = "Z", 1.0
     elif not source:
         raise InputError("Source: choose a mesh-sequence folder, an .abc file or a "
                          "multi-view folder (ReebRig tab > Capture)")
     return PipelineOptions(
         source=source, kind=s.kind,
         frames=(s.frame_start, s.frame_end) if s.use_frame_range else None,
-        topology=s.topology, ends=s.ends or None, up=s.up, scale=s.scale,
+        topology=s.topology, ends=s.ends or None, up=up, scale=scale,
         fps=context.scene.render.fps / context.scene.render.fps_base,
         jobs=s.jobs or None, cache=bpy.path.abspath(s.cache) if s.cache else None,
         rest_frame=s.rest_frame if s.rest_frame >= 0 else None)
@@ -65,11 +116,10 @@ class REEBRIG_OT_extract(bpy.types.Operator):
         return getattr(context.scene, "reebrig", None) is not None
 
     def execute(self, context):
-        from ..core.pipeline import run_pipeline
         try:
-            output = run_pipeline(pipeline_options(context))
+            output = pipeline_module().run_pipeline(pipeline_options(context))
             objects = apply_output(context, output)
-        except ReebRigError as exc:
+        except user_errors() as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         self.report({"INFO"}, f"{objects['armature'].name}: {output.result.n_joints} joints on "
@@ -79,10 +129,9 @@ class REEBRIG_OT_extract(bpy.types.Operator):
     def invoke(self, context, event):
         if context.window is None or bpy.app.background:
             return self.execute(context)
-        from ..core.pipeline import iter_pipeline
         try:
-            self._generator = iter_pipeline(pipeline_options(context))
-        except ReebRigError as exc:
+            self._generator = pipeline_module().iter_pipeline(pipeline_options(context))
+        except user_errors() as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         wm = context.window_manager
@@ -104,11 +153,11 @@ class REEBRIG_OT_extract(bpy.types.Operator):
             self._finish(context)
             try:
                 apply_output(context, stop.value)
-            except ReebRigError as exc:
+            except user_errors() as exc:
                 self.report({"ERROR"}, str(exc))
                 return {"CANCELLED"}
             return {"FINISHED"}
-        except ReebRigError as exc:
+        except user_errors() as exc:
             self._finish(context)
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

@@ -182,18 +182,21 @@ def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frame
     return collection
 
 
-def capture_from_scene(context, collection, frames=None):
+def capture_from_scene(context, collection, frames=None, capture_module=None):
     """A capture for the pipeline from an imported sequence.
 
     A folder import is re-read from its files (``open_capture``); other sequences (Alembic,
     hand-made) are evaluated frame by frame into a ``core.capture.MeshArraysCapture``.
+    ``capture_module`` is the ``core.capture`` to build it with (default: this package's).
     """
+    if capture_module is None:
+        from ..core import capture as capture_module
     source = collection.get(SOURCE_KEY)
     if source and Path(source).is_dir():
-        from ..core.capture import open_capture
-        return open_capture(source, up=collection.get("reebrig_up", "Z"),
-                            scale=float(collection.get("reebrig_scale", 1.0)), frames=frames)
-    from ..core.capture import MeshArraysCapture
+        return capture_module.open_capture(
+            source, up=collection.get("reebrig_up", "Z"),
+            scale=float(collection.get("reebrig_scale", 1.0)), frames=frames)
+    MeshArraysCapture = capture_module.MeshArraysCapture
     scene = context.scene
     meshes = [o for o in collection.all_objects if o.type == "MESH"]
     if not meshes:

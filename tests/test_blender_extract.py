@@ -74,8 +74,10 @@ def fake(monkeypatch, tmp_path):
             if on_progress:
                 on_progress(p)
 
-    monkeypatch.setattr(pipeline, "iter_pipeline", iter_pipeline)
-    monkeypatch.setattr(pipeline, "run_pipeline", run_pipeline)
+    # The operator runs the top-level core.pipeline (worker processes can import it).
+    for module in (pipeline, import_module("core.pipeline")):
+        monkeypatch.setattr(module, "iter_pipeline", iter_pipeline)
+        monkeypatch.setattr(module, "run_pipeline", run_pipeline)
     (tmp_path / "cap").mkdir()
     return result, state, errors, str(tmp_path / "cap")
 
