@@ -364,7 +364,7 @@ def _noise_level(x, window):
     return med / (1.538 * np.sqrt(20.0))
 
 
-def smooth_zero_phase(x, smoothing=3.0, window=9, polyorder=2, noise_window=31):
+def smooth_zero_phase(x, smoothing=2.0, window=7, polyorder=2, noise_window=31):
     """Zero-phase denoising of (F, K, 3) signals that leaves clean data (nearly) untouched.
 
     The Savitzky-Golay filter (symmetric, hence no lag) splits the signal into a smooth part and
