@@ -4,13 +4,17 @@
 moving synthetic body. The silhouettes are rendered into the DESIGN.md capture contract in a
 temporary directory; then for each effective resolution the script times, per frame, the
 reading of the 15 PNGs, the coarse-to-fine carving and the surface (marching cubes, largest
-component), and reports the hull's accuracy: the symmetric chamfer distance between the hull
-surface and the true surface, over the body height H.
+component, smoothed and decimated to the vertex budget as ``MultiViewCapture.load`` does), and
+reports the hull's accuracy: the symmetric chamfer distance between the hull surface and the
+true surface, over the body height H (also for the unsmoothed surface of the exact hull).
+With ``--end-to-end`` it also runs the whole pipeline on the multi-view capture and on the
+same capture's meshes and prints R_detection / E_dist of both (Eq. 7-9).
 
 The body comes from ``core.synthetic`` when that module offers a walk, else from a union of
 capsules swinging its limbs (``--capsules`` forces it).
 
     .venv/bin/python bench/bench_visual_hull.py [--frames 8] [--resolutions 128 256]
+                                                [--end-to-end]
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from core.cameras import ring_rig, ring_volume, write_cameras_json  # noqa: E402
 from core.multiview import MultiViewCapture  # noqa: E402
 from core.silhouette import render_silhouette, write_silhouette_png  # noqa: E402
 from core.surface import mesh_from_field  # noqa: E402
-from core.visual_hull import carve, cone_volume, hull_mesh  # noqa: E402
+from core.visual_hull import carve, cone_volume, decimate_hull, hull_mesh  # noqa: E402
 
 
 def capsule_walk(n_frames: int, height: float = 1.75, pitch: float = 0.006):
@@ -133,6 +137,9 @@ def main(argv=None):
     ap.add_argument("--resolutions", type=int, nargs="+", default=[128, 256])
     ap.add_argument("--capsules", action="store_true", help="use the capsule body")
     ap.add_argument("--repeat", type=int, default=2, help="timing passes (best kept)")
+    ap.add_argument("--end-to-end", action="store_true",
+                    help="also run the pipeline on multi-view and mesh input and score both")
+    ap.add_argument("--jobs", type=int, default=1, help="pipeline workers for --end-to-end")
     args = ap.parse_args(argv)
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -154,7 +161,9 @@ def main(argv=None):
                     b = time.perf_counter()
                     hull = cap.carve(i, masks)
                     c = time.perf_counter()
-                    surf = hull_mesh(hull)
+                    surf = hull_mesh(hull, smooth=cap.smooth)
+                    if cap.vertex_budget:
+                        surf = decimate_hull(surf, cap.vertex_budget)
                     d = time.perf_counter()
                     t_read += b - a
                     t_carve += c - b
@@ -167,13 +176,15 @@ def main(argv=None):
             cpu = (time.process_time() - cpu0) / (args.repeat * len(cap.frames))
             r, cv, s = best
             ch = [chamfer(surf, m) for (_, surf), m in zip(hulls, meshes)]
+            ch0 = [chamfer(hull_mesh(h), m)[0] for (h, _), m in zip(hulls, meshes)]
             vols = [surf.volume / m.volume for (_, surf), m in zip(hulls, meshes)]
             print(f"{res}^3 effective (pitch {hulls[0][0].pitch * 1000:.1f} mm): "
                   f"{r + cv + s:.3f} s/frame = read {r:.3f} + carve {cv:.3f} + surface {s:.3f} "
                   f"(CPU {cpu:.3f} s/frame); "
                   f"chamfer/H {np.mean([c[0] for c in ch]) / H:.4f} "
                   f"(hull->true {np.mean([c[1] for c in ch]) / H:.4f}, "
-                  f"true->hull {np.mean([c[2] for c in ch]) / H:.4f}); "
+                  f"true->hull {np.mean([c[2] for c in ch]) / H:.4f}; unsmoothed "
+                  f"{np.mean(ch0) / H:.4f}); "
                   f"volume hull/true {np.mean(vols):.3f}; "
                   f"{np.mean([len(sf.faces) for _, sf in hulls]):.0f} faces")
         # With the per-frame silhouette-cone region (tight=True) instead of the whole volume.
@@ -190,6 +201,27 @@ def main(argv=None):
         print(f"{res}^3 carving restricted to the silhouette cones (tight=True): "
               f"{(b - a) / len(masks):.3f} s/frame, of which the cones' LP "
               f"{(c - b) / len(masks):.3f} s/frame")
+        if args.end_to_end and (root.parent / "ground_truth.json").is_file():
+            end_to_end(root, args.resolutions, args.jobs)
+
+
+def end_to_end(mv_dir: Path, resolutions, jobs):
+    """Whole pipeline on the multi-view capture (each resolution) and on its meshes."""
+    from core.evaluate import read_ground_truth, score_sequence
+    from core.pipeline import PipelineOptions, run_pipeline
+
+    truth = read_ground_truth(mv_dir.parent / "ground_truth.json")
+    runs = [("meshes", mv_dir.parent / "meshes", {})]
+    runs += [(f"multiview {r}^3", mv_dir, {"multiview": {"resolution": r}}) for r in resolutions]
+    for label, source, extra in runs:
+        kind = "meshes" if label == "meshes" else "multiview"
+        t0 = time.perf_counter()
+        out = run_pipeline(PipelineOptions(source=str(source), kind=kind, jobs=jobs,
+                                           extra=extra))
+        m = score_sequence(out.result, truth).mean("all")
+        print(f"end to end, {label:<15}: R_detection {m['r_detection']:.3f}, E_dist "
+              f"{m['e_dist']:.4f}, joint chamfer {m['chamfer']:.4f}, {m['joints']:.0f} joints "
+              f"({time.perf_counter() - t0:.1f} s for {m['frames']} frames)")
 
 if __name__ == "__main__":
     main()

@@ -112,13 +112,17 @@ class MultiViewCapture:
     vertex_budget : int or None
         Surfaces with more vertices are decimated to it (as mesh captures are; see
         ``core.visual_hull.decimate_hull``); None keeps the marching-cubes surface.
+    smooth : float
+        Gaussian blur (standard deviation in voxels) of the occupancy before marching cubes:
+        0.7 removes the voxel staircase at the lowest chamfer distance to the true surface in
+        bench_visual_hull.py (0: the exact hull's surface).
     """
 
     def __init__(self, path, threshold: float = 127, backgrounds=None,
                  background_threshold: float = 30, resolution: int = 128, coarse: int = 16,
                  volume=None, frames=None, up: str = "Z", scale: float = 1.0,
                  tight: bool = False, cameras=None, folders=None,
-                 vertex_budget: int | None = 20000):
+                 vertex_budget: int | None = 20000, smooth: float = 0.7):
         path = Path(path)
         if path.name == "cameras.json" and path.is_file():
             path = path.parent
@@ -141,6 +145,7 @@ class MultiViewCapture:
         self.coarse = int(coarse)
         self.tight = bool(tight)
         self.vertex_budget = None if vertex_budget is None else int(vertex_budget)
+        self.smooth = float(smooth)
         up = str(up).upper()
         if up not in ("Z", "Y"):
             raise InputError(f"--up: expected Z or Y, got {up!r}")
@@ -244,7 +249,7 @@ class MultiViewCapture:
         h.update(self._cameras_digest.encode())
         h.update(repr((self.threshold, self.background_threshold, self.resolution,
                        self.coarse, self.volume.round(9).tolist(), self.up, self.scale,
-                       self.vertex_budget, "hull-v1")).encode())
+                       self.vertex_budget, self.smooth, "hull-v1")).encode())
         paths = self.image_paths(i)
         if self.backgrounds:
             paths = paths + [self.backgrounds[c.name] for c in self.cameras]
@@ -296,7 +301,7 @@ class MultiViewCapture:
     def load(self, i: int):
         """The visual-hull surface of frame index ``i``: a watertight ``trimesh.Trimesh``,
         Z-up, scaled by ``scale``, within the vertex budget."""
-        mesh = hull_mesh(self.carve(i), source=self.name(i))
+        mesh = hull_mesh(self.carve(i), source=self.name(i), smooth=self.smooth)
         if self.vertex_budget is not None:
             mesh = decimate_hull(mesh, self.vertex_budget)
         if self.up == "Y":

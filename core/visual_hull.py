@@ -331,7 +331,7 @@ def _assemble(interior, origin, pitch, volume, start_idx, stop_idx) -> VoxelHull
                      grid=np.ascontiguousarray(grid), volume=volume)
 
 
-def hull_mesh(hull: VoxelHull, source: str = "visual hull"):
+def hull_mesh(hull: VoxelHull, source: str = "visual hull", smooth: float = 0.0):
     """The hull's surface (paper step 2): marching cubes at level 0.5 of the occupancy grid,
     largest connected component kept.
 
@@ -339,19 +339,27 @@ def hull_mesh(hull: VoxelHull, source: str = "visual hull"):
     inside_is_low=False)`` (watertight, outward normals, world coordinates), with the component
     search done by ``scipy.sparse.csgraph`` on the vertex graph, which is several times faster
     than ``trimesh.Trimesh.split`` at these sizes.
+
+    ``smooth`` > 0 blurs the occupancy with a Gaussian of that many voxels (standard deviation)
+    before marching cubes, which removes the voxel staircase (the surface then lies at
+    sub-voxel positions; a sigma of about one voxel keeps limbs a few voxels thick).
     """
     import trimesh
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from skimage import measure
 
-    grid = np.pad(np.asarray(hull.grid, dtype=np.float32), 1)
-    if not grid.any():
+    pad = 1 + int(math.ceil(3 * smooth)) if smooth > 0 else 1
+    grid = np.pad(np.asarray(hull.grid, dtype=np.float32), pad)
+    if smooth > 0:
+        from scipy.ndimage import gaussian_filter
+        grid = gaussian_filter(grid, sigma=float(smooth), mode="constant", truncate=3.0)
+    if not (grid > 0.5).any():
         raise InputError(f"{source}: the visual hull is empty (the silhouettes share no "
                          "volume; check the cameras)")
     verts, faces, _, _ = measure.marching_cubes(grid, level=0.5, spacing=(hull.pitch,) * 3,
                                                 allow_degenerate=False)
-    verts = verts + (np.asarray(hull.origin, dtype=float) - hull.pitch)
+    verts = verts + (np.asarray(hull.origin, dtype=float) - pad * hull.pitch)
     faces = faces[:, ::-1].astype(np.int64)  # scikit-image faces point inward for "inside high"
     n = len(verts)
     e = np.concatenate([faces[:, :2], faces[:, 1:]])

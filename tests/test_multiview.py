@@ -207,3 +207,25 @@ def test_vertex_budget(tmp_path):
     assert len(full.vertices) > 8000 and len(small.vertices) <= 5000
     assert small.is_watertight
     assert abs(small.volume - full.volume) < 0.002 * full.volume
+
+
+@pytest.mark.slow
+def test_end_to_end_multiview_matches_mesh_input(tmp_path):
+    """Issue 5: from 15-view synthetic silhouettes (320 x 320), the whole pipeline gives
+    E_dist within 0.01 of the mesh-input result on the same capture and R_detection within
+    0.05 (a 12-frame walk keeps the test short)."""
+    from core import synthetic
+    from core.evaluate import read_ground_truth, score_sequence
+    from core.pipeline import PipelineOptions, run_pipeline
+
+    synthetic.write_capture(tmp_path, synthetic.walk(frames=12), cameras=15, image_size=320)
+    truth = read_ground_truth(tmp_path / "ground_truth.json")
+    scores = {}
+    for kind, source in (("meshes", tmp_path / "meshes"), ("multiview", tmp_path / "multiview")):
+        out = run_pipeline(PipelineOptions(source=str(source), kind=kind, jobs=1))
+        scores[kind] = score_sequence(out.result, truth).mean("all")
+    mesh, mv = scores["meshes"], scores["multiview"]
+    assert mv["frames"] == mesh["frames"] == 12
+    assert mesh["r_detection"] > 0.6  # the comparison means something
+    assert abs(mv["e_dist"] - mesh["e_dist"]) <= 0.01, scores
+    assert abs(mv["r_detection"] - mesh["r_detection"]) <= 0.05, scores

@@ -168,3 +168,20 @@ def test_empty_hull_and_mismatched_masks():
         hull_mesh(hull)
     with pytest.raises(InputError, match="silhouette is 10x64"):
         carve(cams, [np.zeros((64, 10), bool)] * 4, ring_volume(), resolution=16)
+
+
+def test_smoothed_surface_removes_the_staircase():
+    r, c = 0.5, np.array([0.0, 0.0, 0.9])
+    cams = ring_rig(8)
+    hull = carve(cams, _masks(cams, _sphere(r, c)), ring_volume(), resolution=64)
+    exact, smooth = hull_mesh(hull), hull_mesh(hull, smooth=0.7)
+    assert smooth.is_watertight and smooth.volume > 0
+
+    def normal_error(m):
+        radial = m.triangles_center - c
+        radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+        return np.degrees(np.arccos(np.clip((m.face_normals * radial).sum(1), -1, 1))).mean()
+
+    assert normal_error(smooth) < 0.6 * normal_error(exact)
+    assert abs(smooth.volume - exact.volume) < 0.03 * exact.volume
+    np.testing.assert_allclose(smooth.vertices.mean(0), exact.vertices.mean(0), atol=hull.pitch / 4)
