@@ -266,7 +266,11 @@ def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | No
     for obj in objects.values():
         obj.select_set(True)
     view_layer.objects.active = arm
+    scene = context.scene
+    keep_range = (scene.frame_start, scene.frame_end)
     try:
+        if "reebrig_frame_range" in arm:  # bake exactly the result's frames
+            scene.frame_start, scene.frame_end = (int(v) for v in arm["reebrig_frame_range"])
         for bone, name in zip(list(arm.data.bones), new):
             bone.name = name
         status = bpy.ops.export_scene.fbx(
@@ -282,6 +286,7 @@ def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | No
     finally:
         for bone, name in zip(list(arm.data.bones), old):
             bone.name = name
+        scene.frame_start, scene.frame_end = keep_range
 
 
 def write_blend(path: str) -> None:

@@ -144,11 +144,22 @@ def test_fbx_export_with_preset_reimports(ctx, tmp_path):
     assert path.stat().st_size > 1000
     assert "thigh.L" in arm.data.bones  # names restored after the export
     before = set(bpy.data.objects)
-    bpy.ops.import_scene.fbx(filepath=str(path))
+    # Blender's FBX importer shifts keys by one frame unless anim_offset is 0 (the file holds
+    # absolute times, frame / fps, as other tools read them).
+    bpy.ops.import_scene.fbx(filepath=str(path), anim_offset=0.0)
     imported = [o for o in set(bpy.data.objects) - before if o.type == "ARMATURE"]
     assert len(imported) == 1
     bones = imported[0].data.bones
     assert "thigh_l" in bones and "pelvis" in bones and "thigh.L" not in bones
+    # Baked keys put every bone's head (every non-tip joint) back on every frame.
+    pose = bvh_export.solve_pose(result)
+    imported[0]["reebrig_bone_names"] = bvh_export.preset_names(pose.bone_names, "unreal")
+    got = armature.joint_positions(ctx, imported[0], result)
+    heads = [int(j) for j in pose.head_joint]
+    assert np.abs(got[:, heads] - result.positions[:, heads]).max() < 0.005 * HEIGHT
+    from bpy_extras import anim_utils
+    bag = anim_utils.animdata_get_channelbag_for_assigned_slot(imported[0].animation_data)
+    assert {len(c.keyframe_points) for c in bag.fcurves} == {result.n_frames}
     assert not any(b.name.endswith("_end") and b.name not in ("head_end",) and
                    b.name.startswith(("thigh", "calf")) for b in bones)  # no leaf bones added
     # BVH through the operator too.
