@@ -87,15 +87,20 @@ def pipeline_options(context):
 def apply_output(context, output):
     """Create the armature (and bound mesh) of a finished run; undo it all on failure."""
     from .writers import scene_from_output
-    before = set(bpy.data.objects)
-    s = context.scene.reebrig
+    kinds = ("objects", "armatures", "meshes", "actions", "texts")
+    before = {kind: set(getattr(bpy.data, kind)) for kind in kinds}
+    scene = context.scene
+    keep = (scene.frame_start, scene.frame_end, scene.render.fps, scene.render.fps_base)
+    s = scene.reebrig
     try:
-        objects = scene_from_output(output, fps=context.scene.render.fps /
-                                    context.scene.render.fps_base, context=context,
-                                    bind=s.bind_mesh)
+        objects = scene_from_output(output, fps=scene.render.fps / scene.render.fps_base,
+                                    context=context, bind=s.bind_mesh)
     except BaseException:
-        for obj in set(bpy.data.objects) - before:
-            bpy.data.objects.remove(obj)
+        for kind in kinds:  # objects first, then the data they used
+            collection = getattr(bpy.data, kind)
+            for item in set(collection) - before[kind]:
+                collection.remove(item)
+        (scene.frame_start, scene.frame_end, scene.render.fps, scene.render.fps_base) = keep
         raise
     s.armature = objects["armature"]
     return objects

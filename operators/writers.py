@@ -214,11 +214,12 @@ def scene_from_output(output, fps: float = 30.0, context=None, name: str = "Reeb
     scene = context.scene
     set_scene_fps(scene, fps)
     scene.frame_start, scene.frame_end = int(min(result.frames)), int(max(result.frames))
-    arm = build_armature(context, result, name=name)
+    mesh = getattr(output, "rest_mesh", None)
+    floor = float(np.asarray(mesh.vertices)[:, 2].min()) if mesh is not None else None
+    arm = build_armature(context, result, name=name, floor=floor)
     store_result(arm, result)
     store_graphs(arm, structure_graphs(getattr(output, "structures", None)))
     objects = {"armature": arm}
-    mesh = getattr(output, "rest_mesh", None)
     if bind and mesh is not None:
         mesh_obj = bpy.data.objects.new(f"{name}Mesh",
                                         mesh_from_arrays(f"{name}Mesh", mesh.vertices, mesh.faces))

@@ -134,6 +134,22 @@ def test_extract_error_leaves_scene_unchanged(ctx, fake, kind):
     assert ctx.scene.reebrig.armature is None
 
 
+def test_failure_while_building_the_rig_removes_everything(ctx, fake, monkeypatch):
+    _, _, errors, source = fake
+    ctx.scene.reebrig.source = source
+    writers = import_module(batch.package().__name__ + ".operators.writers")
+
+    def broken(*args, **kwargs):
+        raise errors.InputError("Body: weights have shape (3, 2), expected (5, 2)")
+
+    monkeypatch.setattr(writers, "bind_mesh", broken)
+    before = _snapshot() + (sorted(a.name for a in bpy.data.actions),)
+    with pytest.raises(RuntimeError, match="weights have shape"):
+        bpy.ops.reebrig.extract()
+    assert _snapshot() + (sorted(a.name for a in bpy.data.actions),) == before
+    assert ctx.scene.reebrig.armature is None
+
+
 def test_extract_without_source_names_the_option(ctx):
     before = _snapshot()
     with pytest.raises(RuntimeError, match="Source"):
