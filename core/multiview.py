@@ -112,6 +112,9 @@ class MultiViewCapture:
     vertex_budget : int or None
         Surfaces with more vertices are decimated to it (as mesh captures are; see
         ``core.visual_hull.decimate_hull``); None keeps the marching-cubes surface.
+    pitch : float, optional
+        Voxel size (world units) instead of ``resolution``: the same detail whatever the
+        volume's size (e.g. a long walk).
     smooth : float
         Gaussian blur (standard deviation in voxels) of the occupancy before marching cubes:
         0.7 removes the voxel staircase at the lowest chamfer distance to the true surface in
@@ -122,7 +125,8 @@ class MultiViewCapture:
                  background_threshold: float = 30, resolution: int = 128, coarse: int = 16,
                  volume=None, frames=None, up: str = "Z", scale: float = 1.0,
                  tight: bool = False, cameras=None, folders=None,
-                 vertex_budget: int | None = 20000, smooth: float = 0.7):
+                 vertex_budget: int | None = 20000, smooth: float = 0.7,
+                 pitch: float | None = None):
         path = Path(path)
         if path.name == "cameras.json" and path.is_file():
             path = path.parent
@@ -146,6 +150,9 @@ class MultiViewCapture:
         self.tight = bool(tight)
         self.vertex_budget = None if vertex_budget is None else int(vertex_budget)
         self.smooth = float(smooth)
+        self.pitch = None if pitch is None else float(pitch)
+        if self.pitch is not None and not self.pitch > 0:
+            raise InputError(f"pitch: must be positive, got {pitch!r}")
         up = str(up).upper()
         if up not in ("Z", "Y"):
             raise InputError(f"--up: expected Z or Y, got {up!r}")
@@ -249,7 +256,7 @@ class MultiViewCapture:
         h.update(self._cameras_digest.encode())
         h.update(repr((self.threshold, self.background_threshold, self.resolution,
                        self.coarse, self.volume.round(9).tolist(), self.up, self.scale,
-                       self.vertex_budget, self.smooth, "hull-v1")).encode())
+                       self.vertex_budget, self.smooth, self.pitch, "hull-v1")).encode())
         paths = self.image_paths(i)
         if self.backgrounds:
             paths = paths + [self.backgrounds[c.name] for c in self.cameras]
@@ -296,7 +303,7 @@ class MultiViewCapture:
             except InputError:
                 region = None  # let carving report the empty hull
         return carve(self.cameras, masks, self.volume, resolution=self.resolution,
-                     coarse=self.coarse, region=region)
+                     coarse=self.coarse, region=region, pitch=self.pitch)
 
     def load(self, i: int):
         """The visual-hull surface of frame index ``i``: a watertight ``trimesh.Trimesh``,

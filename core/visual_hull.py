@@ -126,20 +126,25 @@ def cone_volume(cameras, masks=None, margin: float = 0.0) -> np.ndarray:
     return box + np.array([[-margin], [margin]])
 
 
-def grid_for_volume(volume, resolution: int):
+def grid_for_volume(volume, resolution: int, pitch: float | None = None):
     """The fine voxel grid of a volume: ``(origin, pitch, dims)`` with ``resolution`` voxels
-    along the volume's longest side and voxel centres at ``origin + pitch * index``."""
+    along the volume's longest side (or the given ``pitch``) and voxel centres at
+    ``origin + pitch * index``."""
     volume = np.asarray(volume, dtype=float).reshape(2, 3)
     extent = volume[1] - volume[0]
     if np.any(extent <= 0):
         raise InputError("volume: max must exceed min on every axis")
-    pitch = float(extent.max()) / int(resolution)
+    if pitch is None:
+        pitch = float(extent.max()) / int(resolution)
+    elif not pitch > 0:
+        raise InputError(f"pitch: must be positive, got {pitch!r}")
+    pitch = float(pitch)
     dims = np.maximum(1, np.ceil(extent / pitch - 1e-9)).astype(np.int64)
     return volume[0] + 0.5 * pitch, pitch, dims
 
 
 def carve(cameras, masks, volume=None, resolution: int = 128, coarse: int = 16,
-          region=None) -> VoxelHull:
+          region=None, pitch: float | None = None) -> VoxelHull:
     """Carve the visual hull of silhouettes on a voxel grid, coarse to fine.
 
     Parameters
@@ -155,6 +160,8 @@ def carve(cameras, masks, volume=None, resolution: int = 128, coarse: int = 16,
     coarse : int
         Cells along the longest side at the first (coarsest) level; each level halves the cell
         size until it is one voxel.
+    pitch : float, optional
+        Voxel size in world units, instead of ``resolution`` (which it then overrides).
     region : (2, 3) array-like, optional
         Carve only this part of the grid (e.g. the bounding box of the silhouette cones, which
         every frame's hull lies in); the grid's origin and pitch still come from ``volume``.
@@ -169,7 +176,8 @@ def carve(cameras, masks, volume=None, resolution: int = 128, coarse: int = 16,
     if volume is None:
         volume = cone_volume(cameras)
     volume = np.asarray(volume, dtype=float).reshape(2, 3)
-    origin, pitch, dims = grid_for_volume(volume, resolution)
+    origin, pitch, dims = grid_for_volume(volume, resolution, pitch)
+    resolution = int(dims.max())
     start_idx = np.zeros(3, dtype=np.int64)
     stop_idx = dims.copy()
     if region is not None:

@@ -52,6 +52,9 @@ def test_reads_frames_lazily_and_carves_each(tmp_path):
     assert len({cap.fingerprint(i) for i in range(3)}) == 3
     assert cap.fingerprint(0) == MultiViewCapture(tmp_path, resolution=64).fingerprint(0)
     assert cap.fingerprint(0) != MultiViewCapture(tmp_path, resolution=96).fingerprint(0)
+    fine = MultiViewCapture(tmp_path, pitch=0.02)
+    assert fine.carve(0).pitch == pytest.approx(0.02)
+    assert fine.fingerprint(0) != cap.fingerprint(0)
     # Picklable for a process pool, and the copy works.
     copy = pickle.loads(pickle.dumps(cap))
     assert len(pickle.dumps(cap)) < 20000

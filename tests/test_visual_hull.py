@@ -139,6 +139,12 @@ def test_region_and_coarse_levels_do_not_change_the_result():
     b = carve(cams, masks, volume, resolution=96, coarse=24, region=cone_volume(cams, masks))
     np.testing.assert_allclose(a.origin, b.origin)
     np.testing.assert_array_equal(a.grid, b.grid)
+    # A pitch instead of a resolution: the same grid when they agree.
+    c = carve(cams, masks, volume, pitch=2.1 / 96)
+    assert c.pitch == pytest.approx(a.pitch)
+    np.testing.assert_array_equal(a.grid, c.grid)
+    with pytest.raises(InputError, match="pitch"):
+        carve(cams, masks, volume, pitch=0.0)
 
 
 def test_cone_volume():
