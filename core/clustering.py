@@ -101,7 +101,7 @@ class ClusterParams:
     method: str = "split"
     split_candidates: int = 40
     split_rounds: int = 3
-    rigid_tol: float = 0.015
+    rigid_tol: float = 0.012
     noise_factor: float = 2.0
     node_tol: float = 0.03
     min_correlation: float = 0.2

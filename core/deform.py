@@ -40,6 +40,7 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
+from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from scipy.sparse.csgraph import dijkstra
 
@@ -86,9 +87,13 @@ class DeformParams:
         reached ``sigma_end``).
     end_gain : float
         Pull of the model's end nodes to the target's end nodes (only with ``target_edges``).
+    anchor_branches : bool
+        Also pull the model's branch nodes (degree >= 3) to the target's, one to one.
     project_below : float
         Projection into the body starts once sigma is below this many ``sigma_end`` (coarse
         steps may cross the outside; projecting them would trap nodes on the wrong limb).
+    project_every : int
+        Project every this many steps (and after the last one).
     inside_margin : float
         Nodes are kept this many median edge lengths inside the body (when a signed distance is
         given).
@@ -105,10 +110,12 @@ class DeformParams:
     sigma_end: float = 1.0
     sigma_decay: float = 0.85
     max_iter: int = 150
-    tol: float = 2e-3
+    tol: float = 1e-2
     inside_margin: float = 0.0
     end_gain: float = 0.5
+    anchor_branches: bool = False
     project_below: float = 3.0
+    project_every: int = 4
 
 
 def _check_positions(a, name: str, n: int | None = None) -> np.ndarray:
@@ -219,16 +226,16 @@ def _project_points(kind, fn, pts, anchors, margin, eps):
     pts = pts.copy()
     idx = np.nonzero(out)[0]
     if kind == "sd":
-        for _ in range(3):  # Newton steps along the numerical gradient of the signed distance
+        offsets = np.concatenate([np.eye(3), -np.eye(3)]) * eps
+        for _ in range(2):  # Newton steps along the numerical gradient of the signed distance
             p = pts[idx]
-            g = np.zeros_like(p)
-            for ax in range(3):
-                e = np.zeros(3)
-                e[ax] = eps
-                g[:, ax] = (np.asarray(fn(p + e), float) - np.asarray(fn(p - e), float)) / (2 * eps)
+            k = len(p)
+            probe = np.asarray(fn(np.concatenate([p, (p[None] + offsets[:, None]).reshape(-1, 3)])),
+                               float)
+            s, sh = probe[:k], probe[k:].reshape(6, k)
+            g = ((sh[:3] - sh[3:]) / (2 * eps)).T
             gn = np.linalg.norm(g, axis=1, keepdims=True)
             ok = gn[:, 0] > 1e-9
-            s = np.asarray(fn(p), float)
             step = (s + margin)[:, None] * g / np.maximum(gn, 1e-9)
             p[ok] -= step[ok]
             pts[idx] = p
@@ -236,15 +243,11 @@ def _project_points(kind, fn, pts, anchors, margin, eps):
             idx = idx[s > -margin]
             if len(idx) == 0:
                 return pts
-        _, out, _ = _outside("sd", fn, pts[idx], margin)
-        idx = idx[out]
-        if len(idx) == 0:
-            return pts
     # containment only (or gradient failed): bisect towards the nearest anchor (inside points)
     _, nn = cKDTree(anchors).query(pts[idx])
     lo = anchors[nn].copy()          # inside end
     hi = pts[idx].copy()             # outside end
-    for _ in range(10):
+    for _ in range(7):
         mid = 0.5 * (lo + hi)
         _, o, _ = _outside(kind, fn, mid, margin)
         lo[~o] = mid[~o]
@@ -332,6 +335,7 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
         The target pERG's edges. When given, the model's end nodes (degree 1) are also pulled to
         the nearest end node of the target (``params.end_gain``): in a coherent interval both
         graphs have the same ends, and anchoring them stops the chains sliding along themselves.
+        Ends are matched one to one (``scipy.optimize.linear_sum_assignment``) at every step.
 
     Returns
     -------
@@ -375,17 +379,23 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
         te = np.asarray(target_edges, int).reshape(-1, 2)
         tdeg = np.bincount(te.ravel(), minlength=len(target))
         mdeg = np.bincount(edges.ravel(), minlength=n)
-        if (tdeg == 1).any() and (mdeg == 1).any():
-            m_ends, t_ends = np.nonzero(mdeg == 1)[0], target[tdeg == 1]
+        anchors = [(np.nonzero(mdeg == 1)[0], target[tdeg == 1])]
+        if p.anchor_branches:
+            anchors.append((np.nonzero(mdeg >= 3)[0], target[tdeg >= 3]))
+        anchors = [(m, t) for m, t in anchors if len(m) and len(t)]
+        if anchors:
+            m_ends, t_ends = [a[0] for a in anchors], [a[1] for a in anchors]
     v = np.zeros_like(x)
     norm_inside = inside
     it = 0
     upd = np.inf
     for it in range(1, p.max_iter + 1):
         f_ext = p.external_gain * external_force(x, target, sigma, tree)
-        if m_ends is not None:
-            d_end = t_ends[cKDTree(t_ends).query(x[m_ends])[1]] - x[m_ends]
-            f_ext[m_ends] += p.end_gain * d_end
+        if m_ends is not None:          # one-to-one end matching (feet close together)
+            for m_a, t_a in zip(m_ends, t_ends):
+                cost = np.linalg.norm(x[m_a][:, None] - t_a[None], axis=2)
+                rows, cols = linear_sum_assignment(cost)
+                f_ext[m_a[rows]] += p.end_gain * (t_a[cols] - x[m_a[rows]])
         d = x[j] - x[i]
         u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
         b = np.zeros_like(x)          # b_i = sum_j k l_ij u_ij  (F_int = -L x - b)
@@ -393,7 +403,8 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
         np.add.at(b, j, -kl[:, None] * u)
         rhs = (p.mass / h ** 2) * (x + h * v) + (p.damping / h) * x + f_ext - b
         x_new = solver.solve(rhs)
-        if norm_inside is not None and sigma <= p.project_below * sigma_end * 1.0001:
+        fine = sigma <= p.project_below * sigma_end * 1.0001
+        if norm_inside is not None and fine and it % p.project_every == 0:
             x_new = project_inside(x_new, edges, norm_inside, target, p.inside_margin * scale,
                                    eps=0.5 * scale)
         v = (x_new - x) / h
@@ -402,6 +413,8 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
         if sigma <= sigma_end * 1.0001 and upd < p.tol * scale:
             break
         sigma = max(sigma * p.sigma_decay, sigma_end)
+    if norm_inside is not None:
+        x = project_inside(x, edges, norm_inside, target, p.inside_margin * scale, eps=0.5 * scale)
     if return_info:
         return x, {"iterations": it, "last_update": upd}
     return x
