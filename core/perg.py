@@ -30,7 +30,7 @@ from scipy import ndimage
 
 from .reeb import MultiResolutionReeb
 
-__all__ = ["Occupancy", "occupancy_from_mesh", "build_perg", "segment_inside"]
+__all__ = ["Occupancy", "occupancy_from_mesh", "build_perg", "segment_inside", "segments_inside"]
 
 
 class Occupancy:
@@ -195,6 +195,22 @@ def occupancy_from_mesh(mesh: trimesh.Trimesh, pitch: float, margin: int = 2) ->
     return Occupancy(lo, pitch, grid)
 
 
+def segments_inside(occ: Occupancy, a, b, step: float | None = None, tol: float = 0.0):
+    """Vectorised :func:`segment_inside` for (M, 3) arrays of segment ends -> (M,) bool."""
+    a = np.asarray(a, dtype=float).reshape(-1, 3)
+    b = np.asarray(b, dtype=float).reshape(-1, 3)
+    if len(a) == 0:
+        return np.zeros(0, dtype=bool)
+    step = step or occ.pitch * 0.5
+    n = np.maximum(2, np.ceil(np.linalg.norm(b - a, axis=1) / step).astype(int) + 1)
+    owner = np.repeat(np.arange(len(a)), n)
+    first = np.cumsum(n) - n
+    t = (np.arange(int(n.sum())) - np.repeat(first, n)) / np.repeat(n - 1, n)
+    pts = a[owner] + t[:, None] * (b - a)[owner]
+    bad = occ.signed_distance(pts) >= tol
+    return np.bincount(owner, weights=bad, minlength=len(a)) == 0
+
+
 def segment_inside(occ: Occupancy, a, b, step: float | None = None, tol: float = 0.0) -> bool:
     """True when sampled points of the segment a-b all have signed distance below ``tol``."""
     a = np.asarray(a, dtype=float)
@@ -230,15 +246,22 @@ class _Hierarchy:
     def _positions(self, lvl):
         loops = self.mrg.region_loops(lvl)
         pos = lvl.centroid.copy()
+        tips = []
         for i, li in enumerate(loops):
             if len(li) >= 2:
                 pos[i] = lvl.loop_centroid[li].mean(0)
             elif len(li) == 1:
-                lc = lvl.loop_centroid[li[0]]
-                cands = np.stack([lvl.centroid[i], 0.5 * (lvl.centroid[i] + lc), lc])
-                sd = self.occ.signed_distance(cands)
-                inside = np.flatnonzero(sd < -self.margin)
-                pos[i] = cands[inside[0]] if len(inside) else cands[np.argmin(sd)]
+                tips.append((i, li[0]))
+        if tips:
+            # Tip regions: the first inside point of surface centroid, midpoint, loop centroid.
+            ti = np.array([t[0] for t in tips])
+            lc = lvl.loop_centroid[[t[1] for t in tips]]
+            c = lvl.centroid[ti]
+            cands = np.stack([c, 0.5 * (c + lc), lc], 1)  # (T, 3, 3)
+            sd = self.occ.signed_distance(cands.reshape(-1, 3)).reshape(-1, 3)
+            inside = sd < -self.margin
+            pick = np.where(inside.any(1), np.argmax(inside, 1), np.argmin(sd, 1))
+            pos[ti] = cands[np.arange(len(ti)), pick]
         lvl.pos = pos
         lvl.radius = self.mrg.region_radius(lvl, pos)
         lvl.n_loops_of = np.array([len(li) for li in loops])
@@ -267,14 +290,6 @@ def _quotient(h: _Hierarchy, cut: dict) -> nx.Graph:
 def _descendants_fine(h: _Hierarchy, key):
     r, i = key
     return np.flatnonzero(h.anc[r] == i)
-
-
-def _node_outside(h: _Hierarchy, key) -> bool:
-    return bool(h.occ.signed_distance(h.pos(key)[None])[0] >= -h.margin)
-
-
-def _edge_outside(h: _Hierarchy, a, b) -> bool:
-    return not segment_inside(h.occ, h.pos(a), h.pos(b), tol=-0.25 * h.margin)
 
 
 def _is_subdivision(g: nx.Graph, node, children, h: _Hierarchy, cut: dict) -> bool:
@@ -372,10 +387,14 @@ def _route_inside(perg: nx.Graph, occ: Occupancy, margin: float, n_fine: int, R:
 
     Waypoints are keyed (R, n_fine + k), have ``via=True``, no area and the interpolated mu."""
     extra = 0
-    for a, b, d in sorted(perg.edges(data=True)):
-        pa, pb = perg.nodes[a]["pos"], perg.nodes[b]["pos"]
-        if segment_inside(occ, pa, pb, tol=-0.25 * margin):
+    edges = sorted(perg.edges(data=True))
+    ok = segments_inside(occ, np.array([perg.nodes[a]["pos"] for a, _, _ in edges]).reshape(-1, 3),
+                         np.array([perg.nodes[b]["pos"] for _, b, _ in edges]).reshape(-1, 3),
+                         tol=-0.25 * margin)
+    for (a, b, d), good in zip(edges, ok):
+        if good:
             continue
+        pa, pb = perg.nodes[a]["pos"], perg.nodes[b]["pos"]
         pts = _inside_path(occ, pa, pb, margin)
         if pts is None or len(pts) <= 2:
             continue
@@ -430,13 +449,25 @@ def build_perg(mrg: MultiResolutionReeb, occ: Occupancy, base_level: int = 3,
     while pending and rounds < 4 * (R + 1):
         rounds += 1
         replaced = False
+        # Inside tests of this round's nodes and edges, all at once.
+        keys = sorted(g.nodes)
+        sd = occ.signed_distance(np.array([h.pos(k) for k in keys]))
+        node_out = dict(zip(keys, sd >= -margin))
+        elist = sorted(g.edges)
+        ok = segments_inside(occ, np.array([h.pos(a) for a, _ in elist]).reshape(-1, 3),
+                             np.array([h.pos(b) for _, b in elist]).reshape(-1, 3),
+                             tol=-0.25 * margin)
+        edge_out = {}
+        for (a, b), good in zip(elist, ok):
+            if not good:
+                edge_out[a] = edge_out[b] = True
         for node in pending:
             if node not in g or node[0] >= R:
                 continue
             children = h.children.get(node, [])
             if not children:
                 continue
-            must = _node_outside(h, node) or any(_edge_outside(h, node, m) for m in g.neighbors(node))
+            must = bool(node_out.get(node, False)) or edge_out.get(node, False)
             if must or (refine_limbs and _is_subdivision(g, node, children, h, cut)):
                 for c in children:
                     for f in _descendants_fine(h, c):
@@ -445,7 +476,9 @@ def build_perg(mrg: MultiResolutionReeb, occ: Occupancy, base_level: int = 3,
         g = _quotient(h, cut)
         pending = sorted(n for n in g.nodes if n[0] < R) if replaced else []
     # Nodes still outside at the finest level: push them inside along the distance gradient.
-    for node in g.nodes:
+    keys = sorted(g.nodes)
+    sd = occ.signed_distance(np.array([h.pos(k) for k in keys]))
+    for node in (k for k, d in zip(keys, sd) if d >= -margin):
         lvl = mrg.levels[node[0]]
         p = lvl.pos[node[1]].copy()
         for _ in range(8):

@@ -367,31 +367,32 @@ class MultiResolutionReeb:
 
     # ------------------------------------------------------------------ pruning
     def _prune(self, lvl: Level):
-        """Merge tip branches holding less than ``prune_area`` of the area into their branch point."""
+        """Merge small tip branches into their branch point, the smallest (by mu span) first, so
+        of two small branches at one junction (heel and toes) the larger one stays."""
         g = lvl.graph()
         mapping = np.arange(lvl.n_regions)
-        changed = True
-        while changed:
-            changed = False
+        while True:
+            best = None
             for leaf in sorted(n for n in g.nodes if g.degree(n) == 1):
-                if leaf not in g or g.degree(leaf) != 1:
-                    continue
                 chain = [leaf]
                 prev, cur = leaf, next(iter(g.neighbors(leaf)))
                 while g.degree(cur) == 2 and sum(d["loops"] for _, _, d in g.edges(cur, data=True)) == 2:
                     chain.append(cur)
                     prev, cur = cur, next(n for n in g.neighbors(cur) if n != prev)
-                if g.degree(cur) < 3:
-                    continue  # the whole graph is a path: nothing to prune
-                if g[chain[-1]][cur]["loops"] != 1:
+                if g.degree(cur) < 3 or g[chain[-1]][cur]["loops"] != 1:
+                    continue  # a path (nothing to prune) or part of a loop
+                span = float(lvl.mu[chain, 1].max() - lvl.mu[chain, 0].min())
+                area = float(lvl.area[chain].sum())
+                if area >= self.prune_area and span >= self.prune_mu:
                     continue
-                span = lvl.mu[chain, 1].max() - lvl.mu[chain, 0].min()
-                if lvl.area[chain].sum() >= self.prune_area and span >= self.prune_mu:
-                    continue
-                for c in chain:
-                    mapping[mapping == c] = cur
-                    g.remove_node(c)
-                changed = True
+                if best is None or (span, area) < best[0]:
+                    best = ((span, area), chain, cur)
+            if best is None:
+                break
+            _, chain, cur = best
+            for c in chain:
+                mapping[mapping == c] = cur
+                g.remove_node(c)
         if np.all(mapping == np.arange(lvl.n_regions)):
             return
         self._relabel(lvl, mapping)

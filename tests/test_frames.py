@@ -20,7 +20,7 @@ def _run(capture, **kw):
 @pytest.fixture(scope="module")
 def walk(tmp_path_factory):
     out = tmp_path_factory.mktemp("walk")
-    synthetic.write_capture(out, synthetic.walk(frames=20), jobs=1)
+    synthetic.write_capture(out, synthetic.walk(frames=16), jobs=1)
     capture = open_capture(out / "meshes")
     cache = str(out / "cache")
     structures = _run(capture, jobs=2, cache=cache)
@@ -148,3 +148,32 @@ def test_structures_pickle_small(walk):
     back = pickle.loads(data)
     assert back.topology.signature == s.topology.signature
     assert np.array_equal(back.occupancy.grid, s.occupancy.grid)
+
+
+def test_pool_failure_falls_back_to_one_process(walk, monkeypatch):
+    import core.frames as frames_mod
+
+    def broken(*a, **k):
+        raise OSError("no processes here")
+
+    monkeypatch.setattr(frames_mod, "ProcessPoolExecutor", broken)
+    capture, structures, _, _ = walk
+    sub = MeshArraysCapture(capture.frames[:2], [capture.load(i).vertices for i in range(2)],
+                            [capture.load(i).faces for i in range(2)])
+    out = _run(sub, jobs=2)
+    assert [s.topology.signature for s in out] == [s.topology.signature for s in structures[:2]]
+
+
+def test_bad_frame_in_pool_is_one_line_input_error(tmp_path):
+    import trimesh
+
+    from core.errors import InputError
+
+    d = tmp_path / "seq"
+    d.mkdir()
+    for i in (1, 2):
+        trimesh.creation.capsule(height=0.5 + 0.1 * i, radius=0.1).export(d / f"f{i}.ply")
+    (d / "f3.ply").write_bytes(b"ply\nformat nonsense\n")
+    with pytest.raises(InputError) as e:
+        _run(open_capture(d), jobs=2)
+    assert "f3.ply" in str(e.value) and "\n" not in str(e.value)

@@ -87,7 +87,7 @@ def test_tube_is_a_path():
 
 def test_prunes_small_bump():
     tube = trimesh.creation.capsule(height=1.0, radius=0.1, count=[32, 32])
-    bump = trimesh.creation.icosphere(3, radius=0.04).apply_translation([0.1, 0, 0.0])
+    bump = trimesh.creation.icosphere(3, radius=0.04).apply_translation([0.1, 0, 0.25])
     mesh = trimesh.boolean.union([tube, bump], engine="manifold") \
         if "manifold" in trimesh.boolean.engines_available else None
     if mesh is None:
@@ -96,7 +96,7 @@ def test_prunes_small_bump():
         ax = [np.arange(-0.2, 0.2, pitch), np.arange(-0.2, 0.2, pitch), np.arange(-0.7, 0.7, pitch)]
         p = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
         d1 = np.linalg.norm(p - np.c_[0 * p[:, 0], 0 * p[:, 0], np.clip(p[:, 2], -0.5, 0.5)], axis=1) - 0.1
-        d2 = np.linalg.norm(p - [0.1, 0, 0], axis=1) - 0.04
+        d2 = np.linalg.norm(p - [0.1, 0, 0.25], axis=1) - 0.04
         mesh = mesh_from_field(np.minimum(d1, d2).reshape([len(a) for a in ax]), [a[0] for a in ax], pitch)
     mu = geodesic.integral_geodesic(mesh)
     raw = reeb.build_mrg(mesh, mu, resolution=5, prune_area=0, prune_mu=0)
