@@ -185,7 +185,10 @@ def test_bound_capture_mesh_follows_a_synthetic_walk(ctx, tmp_path):
     armature = _mod("operators.armature")
     summary = synthetic.write_capture(tmp_path / "walk", synthetic.walk(frames=10), jobs=1)
     truth = evaluate.read_ground_truth(tmp_path / "walk" / "ground_truth.json")
-    result = KinematicResult(truth.frames, truth.joint_names, truth.parents, truth.positions)
+    names = list(truth.joint_names)
+    parents = [p if isinstance(p, int) else (-1 if p is None else names.index(p))
+               for p in truth.parents]
+    result = KinematicResult(truth.frames, names, parents, truth.positions)
     arm = armature.build_armature(ctx, result, name="Walker")
     capture = open_capture(tmp_path / "walk" / "meshes", vertex_budget=None)
     rest = capture.load(0)
