@@ -1,6 +1,8 @@
 """Visual hull: coarse-to-fine carving equals brute force, the sphere's hull lies between the
 sphere and the analytic cone intersection, re-projected hull silhouettes match the input."""
 
+import functools
+
 import numpy as np
 import pytest
 import trimesh
@@ -22,8 +24,10 @@ def _masks(cams, mesh):
     return [render_silhouette(c, mesh.vertices, mesh.faces) for c in cams]
 
 
+@functools.lru_cache(maxsize=1)
 def _capsule_body():
-    """A T-pose-like union of capsules (torso, head, arms, legs): non-convex, with gaps."""
+    """A T-pose-like union of capsules (torso, head, arms, legs): non-convex, with gaps.
+    (Cached: callers must not modify it.)"""
     segs = np.array([
         [[0, 0, 0.95], [0, 0, 1.45]], [[0, 0, 1.6], [0, 0, 1.7]],            # torso, head
         [[-0.2, 0, 1.4], [-0.75, 0, 1.35]], [[0.2, 0, 1.4], [0.75, 0, 1.35]],  # arms
