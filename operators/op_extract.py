@@ -157,10 +157,13 @@ class REEBRIG_OT_extract(bpy.types.Operator):
         except StopIteration as stop:
             self._finish(context)
             try:
-                apply_output(context, stop.value)
+                objects = apply_output(context, stop.value)
             except user_errors() as exc:
                 self.report({"ERROR"}, str(exc))
                 return {"CANCELLED"}
+            result = stop.value.result
+            self.report({"INFO"}, f"{objects['armature'].name}: {result.n_joints} joints on "
+                        f"{result.n_frames} frames")
             return {"FINISHED"}
         except user_errors() as exc:
             self._finish(context)

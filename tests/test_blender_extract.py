@@ -203,3 +203,86 @@ def test_import_extract_bind_export_on_a_synthetic_walk(ctx, tmp_path):
     assert bpy.ops.reebrig.export_bvh(filepath=str(bvh)) == {"FINISHED"}
     assert bpy.ops.reebrig.export_fbx(filepath=str(fbx), naming="mixamo") == {"FINISHED"}
     assert bvh.read_text().startswith("HIERARCHY") and fbx.stat().st_size > 10000
+
+
+class _FakeWindowManager:
+    def __init__(self):
+        self.progress, self.ended, self.timers_removed = [], 0, []
+
+    def progress_update(self, value):
+        self.progress.append(value)
+
+    def progress_end(self):
+        self.ended += 1
+
+    def event_timer_remove(self, timer):
+        self.timers_removed.append(timer)
+
+
+class _FakeWorkspace:
+    def __init__(self):
+        self.status = []
+
+    def status_text_set(self, text):
+        self.status.append(text)
+
+
+def _modal_harness(generator):
+    """The modal operator's methods driven with stand-ins for the window (there is none in
+    background mode, where Blender never calls modal())."""
+    from types import SimpleNamespace
+    op_mod = import_module(batch.package().__name__ + ".operators.op_extract")
+    cls = op_mod.REEBRIG_OT_extract
+    real = bpy.context
+    ctx = SimpleNamespace(window_manager=_FakeWindowManager(), workspace=_FakeWorkspace(),
+                          scene=real.scene, view_layer=real.view_layer,
+                          collection=real.collection, object=real.object)
+    reports = []
+    op = SimpleNamespace(_timer="timer", _generator=generator,
+                         report=lambda kind, text: reports.append((set(kind), text)))
+    op._finish = lambda context: cls._finish(op, context)
+    return cls, op, ctx, reports
+
+
+def test_modal_steps_show_progress_and_finish(ctx, fake):
+    from types import SimpleNamespace
+    pipeline = import_module("core.pipeline")
+    result, state, _, source = fake
+    cls, op, fctx, reports = _modal_harness(pipeline.iter_pipeline(None))
+    timer = SimpleNamespace(type="TIMER")
+    steps = [cls.modal(op, fctx, timer) for _ in range(4)]
+    assert steps == [{"RUNNING_MODAL"}] * 3 + [{"FINISHED"}]
+    assert fctx.window_manager.progress == [200, 400, 600]
+    assert "shape: frame 0" in fctx.workspace.status[0] and "Esc" in fctx.workspace.status[0]
+    assert fctx.workspace.status[-1] is None and fctx.window_manager.ended == 1
+    assert fctx.window_manager.timers_removed == ["timer"]
+    assert ctx.scene.reebrig.armature is not None
+    assert reports[-1][0] == {"INFO"} and f"{result.n_joints} joints" in reports[-1][1]
+    assert cls.modal(op, fctx, SimpleNamespace(type="MOUSEMOVE")) == {"PASS_THROUGH"}
+
+
+def test_modal_escape_cancels_and_leaves_scene_unchanged(ctx, fake):
+    from types import SimpleNamespace
+    pipeline = import_module("core.pipeline")
+    generator = pipeline.iter_pipeline(None)
+    cls, op, fctx, reports = _modal_harness(generator)
+    before = _snapshot()
+    assert cls.modal(op, fctx, SimpleNamespace(type="TIMER")) == {"RUNNING_MODAL"}
+    assert cls.modal(op, fctx, SimpleNamespace(type="ESC")) == {"CANCELLED"}
+    assert _snapshot() == before and ctx.scene.reebrig.armature is None
+    assert generator.gi_frame is None  # the pipeline generator was closed
+    assert reports and "cancelled" in reports[-1][1]
+    assert fctx.window_manager.ended == 1 and fctx.workspace.status[-1] is None
+
+
+def test_modal_error_reports_and_changes_nothing(ctx, fake):
+    from types import SimpleNamespace
+    pipeline = import_module("core.pipeline")
+    _, state, errors, _ = fake
+    state["raise"] = errors.StructureError("cap: no coherent interval")
+    cls, op, fctx, reports = _modal_harness(pipeline.iter_pipeline(None))
+    before = _snapshot()
+    results = [cls.modal(op, fctx, SimpleNamespace(type="TIMER")) for _ in range(4)]
+    assert results[-1] == {"CANCELLED"}
+    assert reports[-1] == ({"ERROR"}, "cap: no coherent interval")
+    assert _snapshot() == before
