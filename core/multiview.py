@@ -58,21 +58,18 @@ def _list_frames(folder: Path) -> dict[int, Path]:
 
 
 def _frame_filter(frames):
-    """A predicate for the ``frames`` option: None, (first, last) inclusive, "FIRST:LAST",
-    a range, or an explicit collection of frame numbers."""
-    if frames is None:
+    """A predicate for the ``frames`` option, read as ``core.capture.parse_frames`` does: None,
+    ``"FIRST:LAST"`` or a ``(first, last)`` tuple (inclusive; either end may be None), or an
+    iterable of frame numbers."""
+    from .capture import parse_frames
+
+    selection = parse_frames(frames)
+    if selection is None:
         return None
-    if isinstance(frames, str):
-        try:
-            first, last = (int(x) if x else None for x in frames.split(":"))
-        except ValueError:
-            raise InputError(f"--frames: expected FIRST:LAST, got {frames!r}") from None
-        frames = (first, last)
-    if isinstance(frames, (tuple, list)) and len(frames) == 2 and not isinstance(frames, range):
-        first, last = frames
+    if isinstance(selection, tuple):
+        first, last = selection
         return lambda n: (first is None or n >= first) and (last is None or n <= last)
-    wanted = {int(n) for n in frames}
-    return lambda n: n in wanted
+    return lambda n: n in selection
 
 
 class MultiViewCapture:
@@ -97,7 +94,8 @@ class MultiViewCapture:
         Capture volume (min, max); default ``cameras.json``'s ``volume``, else the intersection
         of the cameras' view cones.
     frames : optional
-        ``(first, last)`` inclusive, ``"FIRST:LAST"``, or a collection of frame numbers.
+        ``(first, last)`` tuple or ``"FIRST:LAST"`` (inclusive), or an iterable of frame
+        numbers (as ``core.capture.open_capture``).
     up : "Z" or "Y"
         The cameras' world up axis; Y-up worlds are turned to ReebRig's Z-up.
     scale : float

@@ -68,6 +68,8 @@ def test_frame_selection_up_scale_and_cone_volume(tmp_path):
     assert cap.frames == [2, 3]
     assert MultiViewCapture(tmp_path, frames="1:2").frames == [1, 2]
     assert MultiViewCapture(tmp_path, frames={1, 3}).frames == [1, 3]
+    assert MultiViewCapture(tmp_path, frames=[1, 3]).frames == [1, 3]  # a list is a set
+    assert MultiViewCapture(tmp_path, frames=(2, None)).frames == [2, 3]
     # Without a volume in cameras.json: the intersection of the view cones, which holds the
     # ring rig's capture volume.
     vol = ring_volume()
