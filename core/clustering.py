@@ -125,6 +125,11 @@ class PiecewiseStructure:
     Segment ``s`` hangs from joint ``segment_joint[s]``; the bone of an articulation or end joint
     runs from its parent joint to it.
 
+    The trajectories are smoothed in time (``ClusterParams.smooth``) before anything is fitted.
+    An articulation's position in a frame is the mean of its rest position carried by the
+    best rigid transforms (rest -> frame) of its two segments; an end's or the root's is carried
+    by its own segment. So every bone keeps its length up to the segments' own residuals.
+
     Attributes
     ----------
     positions : (F, J, 3) array

@@ -21,10 +21,16 @@ pERG by a Newtonian system of its nodes, integrated by backward Euler:
 * **Inside the body**: the paper's sec. 3.2 blames edges that leave the mesh for its errors, so
   after every step nodes and edge midpoints found outside the body (an optional signed distance
   or containment callable) are projected back inside.
+* **Ends** (optional, with the targets' edges): the model's end nodes are pulled, one to one,
+  to the target's end nodes. Both graphs of a coherent interval have the same ends; anchoring
+  them keeps chains from sliding along themselves, which would read as non-rigid motion in
+  the clustering.
 * **Order** (the paper's "updating initial model based on correlation of pERG"):
   :func:`deform_interval` deforms next the not-yet-deformed frame most similar to any deformed
   one, starting from that most similar deformed frame, and returns per-frame positions of the
-  model's nodes, i.e. the node correspondence over the interval.
+  model's nodes, i.e. the node correspondence over the interval. The MRG similarity is
+  pose-invariant, so :func:`pose_similarity` (chamfer distance of the node sets) is offered to
+  multiply it with: the order then follows small pose changes, as the paper intends.
 
 References
 ----------
@@ -85,6 +91,10 @@ class DeformParams:
     tol : float
         Stop when the largest node update is below ``tol`` median edge lengths (after sigma has
         reached ``sigma_end``).
+    densify : int
+        With ``target_edges``, points inserted along every target edge before the nearest
+        neighbours are taken: the model then fits the target's centre curve rather than snapping
+        to its node sampling (which shifts along the limbs from frame to frame with ``mu``).
     end_gain : float
         Pull of the model's end nodes to the target's end nodes (only with ``target_edges``).
     anchor_branches : bool
@@ -113,6 +123,7 @@ class DeformParams:
     tol: float = 1e-2
     inside_margin: float = 0.0
     end_gain: float = 0.5
+    densify: int = 3
     anchor_branches: bool = False
     project_below: float = 3.0
     project_every: int = 4
@@ -373,8 +384,16 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
     diag = float(np.linalg.norm(np.ptp(np.vstack([rest, target]), axis=0)))
     sigma = max(p.sigma_start * diag, p.sigma_end * scale)
     sigma_end = p.sigma_end * scale
-    tree = cKDTree(target)
     m_ends = t_ends = None
+    cloud = target
+    if target_edges is not None and p.densify > 0:
+        te = np.asarray(target_edges, int).reshape(-1, 2)
+        if len(te) and (te.min() < 0 or te.max() >= len(target)):
+            raise InputError("target_edges: node index out of range")
+        ts = np.arange(1, p.densify + 1) / (p.densify + 1)
+        extra = target[te[:, 0], None] + ts[None, :, None] * (target[te[:, 1]] - target[te[:, 0]])[:, None]
+        cloud = np.vstack([target, extra.reshape(-1, 3)])
+    tree = cKDTree(cloud)
     if target_edges is not None and p.end_gain > 0 and len(edges):
         te = np.asarray(target_edges, int).reshape(-1, 2)
         tdeg = np.bincount(te.ravel(), minlength=len(target))
@@ -390,7 +409,7 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
     it = 0
     upd = np.inf
     for it in range(1, p.max_iter + 1):
-        f_ext = p.external_gain * external_force(x, target, sigma, tree)
+        f_ext = p.external_gain * external_force(x, cloud, sigma, tree)
         if m_ends is not None:          # one-to-one end matching (feet close together)
             for m_a, t_a in zip(m_ends, t_ends):
                 cost = np.linalg.norm(x[m_a][:, None] - t_a[None], axis=2)

@@ -180,6 +180,15 @@ def _edge_lengths(pos, edges):
     return np.linalg.norm(pos[edges[:, 0]] - pos[edges[:, 1]], axis=1)
 
 
+def _to_curve(points, nodes, edges):
+    """Distance of each point to the polyline graph (nodes, edges)."""
+    a, b = nodes[edges[:, 0]], nodes[edges[:, 1]]
+    ab = b - a
+    t = np.clip(((points[:, None] - a) * ab).sum(-1) / (ab * ab).sum(-1), 0, 1)
+    q = a + t[..., None] * ab
+    return np.linalg.norm(points[:, None] - q, axis=2).min(axis=1)
+
+
 def test_spring_pairs_reach_two_hops():
     pairs, hops = spring_pairs(5, [(0, 1), (1, 2), (2, 3), (3, 4)], 2, return_hops=True)
     assert sorted(map(tuple, pairs.tolist())) == [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3),
@@ -211,16 +220,18 @@ def fitted():
     p1, e1 = graph_arrays(g1)
     sdf = body_sdf(j1)
     x, info = deform_graph(p0, e0, p1, inside=sdf, target_edges=e1, return_info=True)
-    return dict(p0=p0, e0=e0, p1=p1, x=x, info=info, sdf=sdf, truth=bone_points(labels, fracs, j1))
+    return dict(p0=p0, e0=e0, p1=p1, e1=e1, x=x, info=info, sdf=sdf, truth=bone_points(labels, fracs, j1))
 
 
 def test_deformation_reaches_target_and_keeps_structure(fitted):
     p0, e0, p1, x = fitted["p0"], fitted["e0"], fitted["p1"], fitted["x"]
+    e1 = fitted["e1"]
     assert len(p1) != len(p0)                       # different node counts
     assert x.shape == p0.shape                      # node count kept
     ratio = _edge_lengths(x, e0) / _edge_lengths(p0, e0)
     assert np.abs(ratio - 1).max() < 0.10           # neighbour distances within 10 %
-    assert cKDTree(p1).query(x)[0].mean() < 0.01    # on the target
+    assert _to_curve(x, p1, e1).mean() < 0.006      # on the target's centre curve
+    assert cKDTree(p1).query(x)[0].mean() < 0.015   # near its nodes
     assert cKDTree(x).query(p1)[0].mean() < 0.015   # covering the target
     err = np.linalg.norm(x - fitted["truth"], axis=1)
     assert err.mean() < 0.02 and err.max() < 0.05   # nodes land on their own body part
