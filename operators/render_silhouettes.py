@@ -112,7 +112,7 @@ def _configure(scene):
 
 def _rendered_meshes(scene, selected_only):
     objs = [o for o in scene.objects if o.type in {"MESH", "CURVE", "SURFACE", "META", "FONT"}
-            and not o.hide_render and (not selected_only or o.select_get())]
+            and (not selected_only or o.select_get())]
     if not objs:
         raise InputError("Render Silhouettes: no mesh to render"
                          + (" (nothing selected)" if selected_only else ""))
@@ -121,13 +121,17 @@ def _rendered_meshes(scene, selected_only):
 
 def _bounds(context, objs):
     depsgraph = context.evaluated_depsgraph_get()
-    pts = []
+    pts = [np.zeros((0, 3))]
     for o in objs:
+        if o.hide_render:  # e.g. keyed visibility of a mesh sequence
+            continue
         ev = o.evaluated_get(depsgraph)
         M = np.array(ev.matrix_world)
         box = np.array([tuple(c) for c in ev.bound_box])
         pts.append(box @ M[:3, :3].T + M[:3, 3])
     pts = np.concatenate(pts)
+    if not len(pts):
+        return np.full(3, np.inf), np.full(3, -np.inf)
     return pts.min(axis=0), pts.max(axis=0)
 
 
@@ -143,7 +147,8 @@ def render_silhouettes(context, directory, frames=None, selected_only: bool = Fa
     frames : (first, last), optional
         Inclusive frame range (default: the scene's).
     selected_only : bool
-        Render only the selected objects (the others are hidden from the render meanwhile).
+        Render only the selected objects (the others are hidden from the render meanwhile;
+        objects whose render visibility is keyed follow their keys).
     progress : callable, optional
         ``progress(done, total)`` after each image.
 
@@ -205,6 +210,8 @@ def render_silhouettes(context, directory, frames=None, selected_only: bool = Fa
         finally:
             for o in hidden:
                 o.hide_render = False
+    if not np.all(hi >= lo):
+        raise InputError("Render Silhouettes: no mesh is visible in the rendered frames")
     margin = 0.1 * float(np.max(hi - lo)) + 1e-3
     volume = np.stack([lo - margin, hi + margin])
     write_cameras_json(out / "cameras.json", rig, volume=volume)
