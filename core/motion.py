@@ -11,8 +11,10 @@ pERG, with a confidence per joint, 0 where a joint could not be observed) into s
 1. **Bone lengths**: the weighted median over confident frames of each bone's observed length
    (robust to mis-fitted frames), measured on zero-phase smoothed targets (noise makes observed
    lengths too long).
-2. **Gap filling**: a bone direction not observed in a frame is slerped in time between its
-   nearest observed frames (held at the ends); a missing root is interpolated linearly.
+2. **Gap filling**: observations that jump away from both temporal neighbours for one frame
+   (second-difference spikes, e.g. a mis-deformed incoherent frame) are set aside; a bone
+   direction not observed in a frame is slerped in time between its nearest observed frames
+   (held at the ends); a missing root is interpolated linearly.
 3. **Per-frame fit**: the root position and unit bone directions minimise
    ``sum_j w_j |FK_j - t_j|^2 + lambda sum_b L_b^2 |d_b - g_b|^2 + w_in sum_s max(0, sd(q_s))^2``
    where ``FK`` is the forward kinematics, ``g`` the gap-filled directions (a weak prior that only
@@ -51,7 +53,8 @@ from scipy.spatial.transform import Rotation
 from .errors import InputError
 
 __all__ = ["MotionFit", "fit_motion", "forward_kinematics", "bone_lengths", "fill_directions",
-           "smooth_zero_phase", "bone_rotations", "local_rotations", "topological_order"]
+           "smooth_zero_phase", "bone_rotations", "local_rotations", "topological_order",
+           "temporal_outliers"]
 
 _EPS = 1e-12
 
@@ -91,6 +94,8 @@ class MotionFit:
     outside : (F,) array
         Largest signed distance outside the body of the bone sample points after the fit (0 when
         every sample is inside; NaN when no ``inside`` test was given).
+    rejected : (F, J) bool array
+        Observations set aside as temporal spikes (also counted in ``filled``).
     """
 
     lengths: np.ndarray
@@ -105,6 +110,7 @@ class MotionFit:
     rest_frame: int
     noise: np.ndarray
     outside: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    rejected: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -343,6 +349,54 @@ def _fill_linear(x, known):
 
 # ---------------------------------------------------------------------------------------------
 # zero-phase smoothing
+
+
+def temporal_outliers(targets, weights, threshold=4.0, window=15, floor=0.0):
+    """Observations that jump away from both temporal neighbours for one frame (spikes).
+
+    The second difference ``x[t-1] - 2 x[t] + x[t+1]`` of a one-frame spike of size ``s`` is
+    ``2 s`` at the spike and ``s`` beside it, while steady motion keeps it at its acceleration.
+    An observation is a spike when its second difference is the largest of its three, exceeds
+    ``threshold`` times the joint's local typical one (1.4826 times the running median over
+    ``window`` frames) and ``floor``, and points against both neighbours' displacement.
+
+    Parameters
+    ----------
+    targets : (F, J, 3) array
+    weights : (F, J) array
+        Only observations with weight > 0 whose neighbours are observed are judged.
+    threshold : float
+    window : int
+        Frames of the running median.
+    floor : float
+        Smallest second difference (world units) that can be a spike.
+
+    Returns
+    -------
+    (F, J) bool array
+    """
+    T = np.asarray(targets, dtype=float)
+    ok = np.asarray(weights) > 0
+    F, J = ok.shape
+    out = np.zeros((F, J), bool)
+    if F < 5:
+        return out
+    Tz = np.where(ok[..., None], T, 0.0)
+    d2 = Tz[:-2] - 2.0 * Tz[1:-1] + Tz[2:]                       # (F-2, J, 3) at frames 1..F-2
+    valid = ok[:-2] & ok[1:-1] & ok[2:]
+    mag = np.where(valid, np.linalg.norm(d2, axis=-1), 0.0)
+    typ = 1.4826 * median_filter(np.where(valid, mag, 0.0), size=(max(3, window | 1), 1),
+                                 mode="nearest")
+    left = np.concatenate([np.zeros((1, J)), mag[:-1]])
+    right = np.concatenate([mag[1:], np.zeros((1, J))])
+    # a spike moves away from the line of its neighbours: both neighbour steps point inwards
+    a = Tz[1:-1] - Tz[:-2]
+    b = Tz[2:] - Tz[1:-1]
+    against = np.sum(a * b, axis=-1) < 0
+    spike = valid & (mag >= left) & (mag >= right) & (mag > threshold * typ) & (mag > floor) \
+        & against
+    out[1:-1] = spike
+    return out
 
 
 def _noise_level(x, window):
@@ -834,7 +888,7 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
                polyorder: int = 2, prior: float = 1e-2, robust: Optional[float] = 3.0,
                iterations: int = 8, samples=(0.25, 0.5, 0.75, 1.0), inside_weight: float = 4.0,
                inside_step: Optional[float] = None, margin: float = 0.0,
-               twist=None) -> MotionFit:
+               twist=None, despike: Optional[float] = 4.0) -> MotionFit:
     """Fit one skeleton with fixed bone lengths to every frame (module docstring, steps 1-5).
 
     Parameters
@@ -875,6 +929,10 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
         Samples are pulled to ``margin`` inside the surface.
     twist : (F, J, 3) array, optional
         Roll reference per bone for the rotations (``KinematicResult.extras['twist']``).
+    despike : float or None
+        Observations that jump away from both neighbours for one frame (second difference above
+        this many times the joint's typical one and 20% of the median bone length, see
+        :func:`temporal_outliers`) are treated as missing; None keeps them all.
 
     Returns
     -------
@@ -916,6 +974,17 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
     rest_frame = int(rest_frame)
     if not 0 <= rest_frame < F:
         raise InputError(f"rest_frame: {rest_frame} is not in 0..{F - 1}")
+
+    # 0. observations that spike away from their neighbours for one frame are not trusted
+    #    (they are filled like missing ones)
+    spikes = np.zeros((F, J), bool)
+    if despike and F >= 5:
+        pos_l = np.asarray([np.nanmedian(np.linalg.norm(
+            T[W[:, j] * W[:, p] > 0, j] - T[W[:, j] * W[:, p] > 0, p], axis=-1))
+            if np.any(W[:, j] * W[:, p] > 0) else np.nan for j, p in zip(nr, parents[nr])])
+        scale = float(np.nanmedian(pos_l)) if np.any(np.isfinite(pos_l)) else 0.0
+        spikes = temporal_outliers(T, W, despike, 15, 0.2 * scale)
+        W = np.where(spikes, 0.0, W)
 
     # 1. lengths
     # lengths from zero-phase smoothed observations: noise biases observed lengths upwards
@@ -1018,4 +1087,5 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
     res = np.where(wsum > 0, np.sqrt(np.sum(W * err ** 2, 1) / np.maximum(wsum, _EPS)), np.nan)
     return MotionFit(lengths=L, positions=pos, rotations=rots, rest_positions=rest,
                      residuals=res, root=r, directions=d, joint_residuals=jres,
-                     filled=W <= 0, rest_frame=rest_frame, noise=noise_j, outside=worst)
+                     filled=W <= 0, rest_frame=rest_frame, noise=noise_j, outside=worst,
+                     rejected=spikes)

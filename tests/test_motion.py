@@ -179,7 +179,8 @@ def test_missing_joints_filled_plausibly(clip):
     w[rng.random(w.shape) < 0.05] = 0
     noisy[w == 0] = np.nan
     fit = motion.fit_motion(parents, noisy, w)
-    assert fit.filled.sum() == (w == 0).sum()
+    assert fit.filled.sum() == (w == 0).sum() + fit.rejected.sum()
+    assert fit.rejected.sum() <= 3
     err = np.linalg.norm(fit.positions - truth, axis=-1)
     assert np.all(np.isfinite(fit.positions))
     assert err[w == 0].mean() < 0.03
@@ -204,6 +205,26 @@ def test_outliers_do_not_move_the_skeleton(clip):
     err = np.linalg.norm(fit.positions - truth, axis=-1)
     assert err[frames, joints].mean() < 0.06
     assert np.median(err) < 0.005
+
+
+def test_one_frame_limb_jumps_are_set_aside(clip, noisy_fit):
+    names, parents, truth = clip
+    _, fit, _ = noisy_fit
+    assert not fit.rejected.any()                   # plain noise is no spike
+    # a whole arm jumps 12 cm for one frame, a few times (as a mis-deformed incoherent frame)
+    arm = [names.index(n) for n in names if n.startswith(("LeftElbow", "LeftWrist", "LFingers",
+                                                         "LThumb"))]
+    bad = truth.copy()
+    frames = [12, 40, 41 + 20, 77]
+    for f in frames:
+        bad[f, arm] += (0.0, 0.12, 0.0)
+    fit = motion.fit_motion(parents, bad)
+    assert fit.rejected[frames][:, arm].mean() > 0.7
+    assert fit.rejected.sum() <= len(frames) * len(arm)
+    err = np.linalg.norm(fit.positions - truth, axis=-1)[frames][:, arm].mean()
+    kept = motion.fit_motion(parents, bad, despike=None)
+    err_kept = np.linalg.norm(kept.positions - truth, axis=-1)[frames][:, arm].mean()
+    assert err < 0.01 and err < 0.3 * err_kept
 
 
 def test_rotations_unit_continuous_and_reproduce_bones(clip, noisy_fit):
