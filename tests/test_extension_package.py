@@ -143,3 +143,5 @@ def test_installed_extension_runs_extract(linux_zip, tmp_path):
     assert info["status"] == ["FINISHED"]
     assert info["armature"] and info["bones"] >= 10
     assert info["module"].startswith("bl_ext.user_default.reebrig")
+    # The per-frame worker processes could import what they were sent (no serial fallback).
+    assert "ModuleNotFoundError" not in out.stderr, out.stderr[-2000:]
