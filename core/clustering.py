@@ -668,7 +668,8 @@ def piecewise_structure(positions, edges, params: ClusterParams = ClusterParams(
     labels = _refine_boundaries(labels, sub, centre, rest, x, params)
     n_seg = int(labels.max()) + 1
     segments = [np.nonzero(labels == s)[0] for s in range(n_seg)]
-    fits = [rigid_fit(rest[c], x[:, c]) for c in _core_nodes(segments, labels, tedges, params)]
+    cores = _core_nodes(segments, labels, tedges, params, rest)
+    fits = [rigid_fit(rest[c], x[:, c]) for c in cores]
     seg_res = np.array([_rms(fi[2]) for fi in fits])
     branch_of = np.full(n, -1)
     for b, nodes in enumerate(branch_nodes):
@@ -688,10 +689,8 @@ def piecewise_structure(positions, edges, params: ClusterParams = ClusterParams(
         if su == sv or sv in seen_seg:
             continue
         seen_seg.add(sv)
-        prior = _axis_prior(0.5 * (rest[u] + rest[v]), rest[segments[sv]])
-        local = [w for w in nx.single_source_shortest_path_length(sub, v, params.window_hops)
-                 if labels[w] in (su, sv)]
-        path = _path_polyline(sub, local, rest, v)
+        prior = _axis_prior(0.5 * (rest[u] + rest[v]), rest[cores[sv]])
+        path = rest[_path_through(sub, labels, u, v, params.window_hops)]
         c, per = functional_joint(fits[su][0], fits[su][1], fits[sv][0], fits[sv][1], prior,
                                   params.joint_prior, path, params.joint_max_offset)
         seg_joint[sv] = len(parents)
@@ -737,19 +736,30 @@ def _axis_prior(p0, child):
     return c + np.dot(p0 - c, d) * d
 
 
-def _core_nodes(segments, labels, tedges, p):
+def _core_nodes(segments, labels, tedges, p, rest):
     """Nodes of each segment away from its boundary (at least ``min_segment_nodes`` kept).
 
     Boundary nodes may belong to the neighbour; leaving them out of the rigid transforms keeps
-    one misassigned node from bending a segment's motion (and the joint fitted from it).
+    one misassigned node from bending a segment's motion (and the joint fitted from it). They
+    stay in when the rest would be much more line-like than the whole segment (a line's roll
+    about itself is free, which would spoil the relative rotation of a joint).
     """
+    def rest_of(nodes):
+        return rest[nodes]
+
     border = np.zeros(len(labels), bool)
     cut = labels[tedges[:, 0]] != labels[tedges[:, 1]]
     border[tedges[cut].ravel()] = True
     out = []
     for seg in segments:
         core = seg[~border[seg]]
-        out.append(core if len(core) >= max(3, p.min_segment_nodes) else seg)
+        ok = len(core) >= max(3, p.min_segment_nodes)
+        if ok and len(seg) > len(core):
+            # a line-like core leaves the roll about itself free; keep the border nodes then
+            sv_core = np.linalg.svd(rest_of(core) - rest_of(core).mean(0), compute_uv=False)
+            sv_all = np.linalg.svd(rest_of(seg) - rest_of(seg).mean(0), compute_uv=False)
+            ok = sv_core[1] / max(sv_core[0], 1e-12) >= 0.5 * sv_all[1] / max(sv_all[0], 1e-12)
+        out.append(core if ok else seg)
     return out
 
 
@@ -808,12 +818,12 @@ def _refine_boundaries(labels, sub, centre, rest, x, p):
     return labels
 
 
-def _path_polyline(sub, nodes, rest, a):
-    """Rest positions along the longest path of the piece of the tree ``nodes`` holding ``a``."""
-    if len(nodes) <= 1:
-        return rest[[a]]
-    h = sub.subgraph(nodes)
-    far = max(nx.single_source_shortest_path_length(h, a).items(), key=lambda kv: kv[1])[0]
-    lens = nx.single_source_shortest_path_length(h, far)
-    other = max(lens.items(), key=lambda kv: kv[1])[0]
-    return rest[nx.shortest_path(h, far, other)]
+def _path_through(sub, labels, u, v, hops):
+    """Tree path through the boundary edge (u, v): up to ``hops`` nodes into either segment."""
+    def far(start, block, label):
+        h = sub.copy()
+        h.remove_edge(start, block)
+        reach = nx.single_source_shortest_path(h, start, cutoff=hops)
+        reach = {w: pth for w, pth in reach.items() if all(labels[q] == label for q in pth)}
+        return max(reach.values(), key=len)
+    return far(u, v, labels[u])[::-1] + far(v, u, labels[v])
