@@ -45,8 +45,9 @@ NEVER = {"numpy", "bpy", "pytest"}
 PLATFORMS = {
     "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64"],
     "windows-x64": ["win_amd64"],
-    "macos-arm64": ["macosx_14_0_arm64"],
-    "macos-x64": ["macosx_14_0_x86_64"],
+    # The oldest macOS targets that the pinned scientific wheels are built for.
+    "macos-arm64": ["macosx_12_0_arm64"],
+    "macos-x64": ["macosx_12_0_x86_64"],
 }
 SOURCES = ["__init__.py", "blender_manifest.toml", "batch.py", "core", "operators", "panels"]
 
@@ -91,13 +92,17 @@ def cached_wheel(requirement: str, tags: list[str]) -> Path | None:
 
 
 def _tag_matches(wheel_plat: str, tag: str) -> bool:
-    arch = tag.split("_", 3)[-1] if tag.startswith("macosx") else tag.split("_", 1)[-1]
+    """Whether a wheel's platform field installs where pip's ``tag`` does (macOS: same
+    architecture and a deployment target no newer than the tag's; manylinux: x86_64)."""
     for plat in wheel_plat.split("."):
-        if tag.startswith("macosx") and plat.startswith("macosx") and plat.endswith(arch):
-            return True
-        if tag.startswith("manylinux") and plat.startswith("manylinux") and plat.endswith("x86_64"):
-            return True
         if plat == tag:
+            return True
+        if tag.startswith("macosx") and plat.startswith("macosx"):
+            _, major, minor, arch = tag.split("_", 3)
+            _, w_major, w_minor, w_arch = plat.split("_", 3)
+            if w_arch == arch and (int(w_major), int(w_minor)) <= (int(major), int(minor)):
+                return True
+        if tag.startswith("manylinux") and plat.startswith("manylinux") and plat.endswith("x86_64"):
             return True
     return False
 
