@@ -28,8 +28,9 @@ pERG, with a confidence per joint, 0 where a joint could not be observed) into s
    (symmetric, so no lag) into a smooth part and a residual; the residual is soft-thresholded at
    ``smoothing`` times the local noise level estimated from third differences (a white-noise
    estimator that stays near zero on clean motion). Clean data keeps its residual and is left
-   practically untouched; noisy data loses the noise. The skeleton is then refitted to the
-   smoothed paths (and to the body).
+   practically untouched; noisy data loses the noise. Less trusted frames (lower weights) get a
+   proportionally higher threshold. The skeleton is then refitted to the smoothed paths (and to
+   the body).
 5. **Output**: positions that are exactly the forward kinematics of that skeleton, and per-bone
    world rotations relative to the rest pose as sign-continuous quaternions ``(w, x, y, z)``.
 
@@ -418,7 +419,8 @@ def _noise_level(x, window):
     return med / (1.538 * np.sqrt(20.0))
 
 
-def smooth_zero_phase(x, smoothing=2.0, window=7, polyorder=2, noise_window=31):
+def smooth_zero_phase(x, smoothing=2.0, window=7, polyorder=2, noise_window=31,
+                      confidence=None):
     """Zero-phase denoising of (F, K, 3) signals that leaves clean data (nearly) untouched.
 
     The Savitzky-Golay filter (symmetric, hence no lag) splits the signal into a smooth part and
@@ -437,6 +439,9 @@ def smooth_zero_phase(x, smoothing=2.0, window=7, polyorder=2, noise_window=31):
         Savitzky-Golay polynomial order.
     noise_window : int
         Frames over which the local noise level is estimated (running median).
+    confidence : (F, K) array, optional
+        Relative confidence (0..1) of each sample: the threshold is divided by it (down to a
+        quarter), so less trusted frames are smoothed harder.
 
     Returns
     -------
@@ -457,7 +462,8 @@ def smooth_zero_phase(x, smoothing=2.0, window=7, polyorder=2, noise_window=31):
         return s, noise
     e = x - s
     en = np.linalg.norm(e, axis=-1)
-    tau = smoothing * noise
+    tau = smoothing * noise if confidence is None else \
+        smoothing * noise / np.clip(np.asarray(confidence, dtype=float), 0.25, 1.0)
     gain = np.clip(1.0 - tau / np.maximum(en, _EPS), 0.0, 1.0)
     return s + gain[..., None] * e, noise
 
@@ -1057,7 +1063,9 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
     final_T, final_W, final_r0, final_lr = None, None, root0, lam_r
     if smoothing:
         p_raw = forward_kinematics(parents, r, d, L)
-        p_s, noise = smooth_zero_phase(p_raw, smoothing, window, polyorder)
+        wmax = float(W.max()) if np.any(W > 0) else 1.0
+        p_s, noise = smooth_zero_phase(p_raw, smoothing, window, polyorder,
+                                       confidence=np.where(W > 0, W / wmax, 1.0))
         noise_j = np.median(noise, axis=0)
         if not np.allclose(p_s, p_raw, rtol=0.0, atol=1e-12):
             final_T = p_s
