@@ -169,9 +169,7 @@ def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame
                         timings=t)
     if not keep_regions:
         return fs
-    order = list(perg.nodes)
-    remap = np.array([order.index(k) for k in nodes] + [-1])
-    labels = remap[np.where(labels >= 0, labels, len(nodes))]
+    # ``nodes`` is list(perg.nodes): labels already index the graph's node order.
     if work is not mesh:
         from scipy.spatial import cKDTree
 
@@ -235,6 +233,23 @@ def _analyse_index(i, capture=None, params=None):
     return fs
 
 
+def _spawn_context():
+    """The spawn context, pointed at a Python interpreter (inside Blender ``sys.executable`` may
+    be the Blender binary on old builds; the bundled interpreter lives under ``sys.prefix``)."""
+    import glob
+    import sys
+
+    ctx = multiprocessing.get_context("spawn")
+    exe = sys.executable or ""
+    if "blender" in os.path.basename(exe).lower():
+        found = sorted(glob.glob(os.path.join(sys.prefix, "bin", "python3*")))
+        found = [f for f in found if os.access(f, os.X_OK) and not f.endswith("-config")]
+        if not found:
+            raise OSError("no Python interpreter for worker processes")
+        ctx.set_executable(found[0])
+    return ctx
+
+
 def _resolve_jobs(jobs, n):
     if jobs is None or jobs <= 0:
         jobs = os.cpu_count() or 1
@@ -272,7 +287,6 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
     cached = [_cache_read(cache, k) if k else None for k in keys]
     todo = [i for i in range(n) if cached[i] is None]
     jobs = _resolve_jobs(jobs, max(1, len(todo)))
-    results = {}
     done = 0
 
     def finish(i, fs):
@@ -283,7 +297,7 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
     executor = None
     if jobs > 1 and len(todo) > 1:
         try:
-            ctx = multiprocessing.get_context("spawn")
+            ctx = _spawn_context()
             executor = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
                                            initializer=_init_worker, initargs=(capture, params))
         except (OSError, ValueError, ImportError, NotImplementedError):

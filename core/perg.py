@@ -102,8 +102,9 @@ class Occupancy:
             inside = ndimage.distance_transform_edt(g)
             outside = ndimage.distance_transform_edt(~g)
             sdf = np.where(g, 0.5 - inside, outside - 0.5) * self.pitch
-            self._sdf = sdf[1:-1, 1:-1, 1:-1].astype(np.float32)
-        return self._sdf
+            # Kept as float16 (half the memory; ~1e-3 relative precision is plenty here).
+            self._sdf = sdf[1:-1, 1:-1, 1:-1].astype(np.float16)
+        return self._sdf.astype(np.float32)
 
     def signed_distance(self, points) -> np.ndarray:
         """Approximate signed distance (negative inside), trilinear in the voxel distance field;
@@ -434,8 +435,10 @@ def build_perg(mrg: MultiResolutionReeb, occ: Occupancy, base_level: int = 3,
     perg : nx.Graph
         Nodes keyed (r, i) with ``pos``, ``area``, ``mu``, ``level``, ``radius``, ``parent``;
         edges with ``loops`` (number of boundary loops shared; > 1 is a cycle).
-    labels : (N,) array of object keys? no: (N,) int index into ``nodes`` of each vertex.
-    nodes : list of keys, the order of ``labels``.
+    labels : (N,) int array
+        Index into ``nodes`` of the pERG node whose region holds each vertex.
+    nodes : list
+        Node keys, in the order of ``list(perg.nodes)``.
     """
     if margin is None:
         margin = 0.25 * occ.pitch
@@ -498,7 +501,7 @@ def build_perg(mrg: MultiResolutionReeb, occ: Occupancy, base_level: int = 3,
     for a, b, d in sorted(g.edges(data=True)):
         perg.add_edge(a, b, loops=int(d["loops"]))
     _route_inside(perg, occ, margin, mrg.levels[R].n_regions, R)
-    nodes = sorted(perg.nodes)
+    nodes = list(perg.nodes)
     index = {k: n for n, k in enumerate(nodes)}
     fine_to_node = np.array([index[cut[f]] for f in range(mrg.levels[R].n_regions)])
     vr = mrg.levels[R].vertex_region

@@ -82,15 +82,18 @@ class Level:
     ----------
     r : int
         Resolution (2**r intervals).
-    label_of_piece : callable data
-        ``piece_face``, ``piece_k``, ``piece_region`` arrays describe the triangle pieces.
-    region_* : arrays over regions
-        ``interval`` (k), ``area`` (share of the total), ``mu`` (lo, hi), ``centroid`` (surface),
-        ``parent`` (region at r - 1, -1 at r = 0), ``pos``, ``radius``.
+    piece_face, piece_k, piece_region : (P,) int arrays
+        The triangle pieces: triangle, interval and region of each.
+    n_regions : int
+    interval, area, mu, centroid, parent, pos, radius : arrays over regions
+        Interval k, share of the total area, (lo, hi) of mu, surface centroid, region at r - 1
+        (-1 at r = 0), inside position and radius (set by :mod:`core.perg`).
     vertex_region : (N,) int array
         Region of every vertex.
-    edges : dict (a, b) -> number of boundary loops between a < b
-    loops : list of (below, above, centroid) per boundary loop at this level's interval borders.
+    edges : dict
+        (a, b) with a < b -> number of boundary loops between regions a and b.
+    loop_below, loop_above, loop_centroid : arrays over this level's boundary loops
+        Regions on both sides of each loop and its centroid.
     """
 
     r: int
