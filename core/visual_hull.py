@@ -385,8 +385,11 @@ def hull_mesh(hull: VoxelHull, source: str = "visual hull", smooth: float = 0.0)
 
 def decimate_hull(mesh, vertex_budget: int):
     """Quadric decimation of a closed hull surface to at most ``vertex_budget`` vertices
-    (fast-simplification), kept only when it stays one closed, consistently wound surface;
-    otherwise ``core.surface.clean_mesh`` takes over."""
+    (fast-simplification), kept only when it stays one closed, consistently wound surface.
+
+    Less aggressive collapse schedules are tried when one opens the surface; when none keeps
+    it closed the surface is returned undecimated (accuracy before the budget).
+    """
     import fast_simplification
     import trimesh
 
@@ -394,17 +397,15 @@ def decimate_hull(mesh, vertex_budget: int):
         return mesh
     v = np.asarray(mesh.vertices, dtype=np.float32)
     f = np.asarray(mesh.faces, dtype=np.int32)
-    for margin in (0.98, 0.9, 0.8):
-        reduction = 1.0 - margin * vertex_budget / len(v)
-        dv, df = fast_simplification.simplify(v, f, target_reduction=reduction)
+    reduction = 1.0 - 0.98 * vertex_budget / len(v)
+    for agg in (7, 5, 3):
+        dv, df = fast_simplification.simplify(v, f, target_reduction=reduction, agg=agg)
         out = trimesh.Trimesh(vertices=dv.astype(float), faces=df, process=False)
-        if len(out.vertices) <= vertex_budget:
-            break
-    if (len(out.vertices) <= vertex_budget and out.is_watertight
-            and out.is_winding_consistent and out.volume > 0):
-        return out
-    from .surface import clean_mesh
-    return clean_mesh(mesh, vertex_budget=vertex_budget)
+        if (len(out.vertices) <= vertex_budget and out.is_watertight
+                and out.is_winding_consistent and out.volume > 0
+                and len(out.split(only_watertight=False)) == 1):
+            return out
+    return mesh
 
 
 def visual_hull(cameras, masks, volume=None, resolution: int = 128, coarse: int = 16,

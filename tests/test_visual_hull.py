@@ -11,7 +11,8 @@ from core.cameras import look_at, ring_rig, ring_volume
 from core.errors import InputError
 from core.silhouette import render_silhouette
 from core.surface import mesh_from_field
-from core.visual_hull import carve, cone_volume, grid_for_volume, hull_mesh, visual_hull
+from core.visual_hull import (carve, cone_volume, decimate_hull, grid_for_volume, hull_mesh,
+                              visual_hull)
 
 
 def _sphere(r=0.5, c=(0.0, 0.0, 0.9)):
@@ -130,6 +131,15 @@ def test_reprojected_hull_matches_input_silhouettes_at_256():
         back = render_silhouette(cam, mesh.vertices, mesh.faces)
         ious.append((back & m).sum() / (back | m).sum())
     assert min(ious) >= 0.97, ious
+    # So does the surface the multi-view capture hands on: smoothed, decimated to 20000
+    # vertices (and the unsmoothed surface decimated).
+    hull = carve(cams, masks, ring_volume(), resolution=256)
+    for smooth in (0.7, 0.0):
+        surface = decimate_hull(hull_mesh(hull, smooth=smooth), 20000)
+        assert len(surface.vertices) <= 20000 and surface.is_watertight
+        for cam, m in zip(cams, masks):
+            back = render_silhouette(cam, surface.vertices, surface.faces)
+            assert (back & m).sum() / (back | m).sum() >= 0.97
     # The hull contains the body's volume (up to the voxel discretisation) and is not much
     # larger than it: 15 views carve most concavities.
     assert body.volume * 0.97 < mesh.volume < body.volume * 1.1
