@@ -28,7 +28,8 @@ labels the tree:
   the 22 scored joints of DESIGN.md. Segment proportions follow Winter's anthropometric table,
   as in ``core.body``: thigh 0.245 H, shin 0.246 H, upper arm 0.186 H, forearm 0.146 H, hand
   0.108 H, head 0.12 H, neck 0.05 H. Found joints are never moved or dropped; those the
-  template has no place for keep numbered names (``forearm.L.001``).
+  template has no place for keep numbered names (``forearm.L.001``). An arm whose trunk junction
+  lies far from the chest (a graph split near the pelvis) hangs from the chest joint instead.
 - **Auto** (other bodies): the root is the junction nearest to all ends, the junctions' subtree
   is the spine chain, every branch is a ``limb_N`` chain (``limb_N``, ``limb_N.001``, ...,
   ``limb_N_end``); limbs that mirror each other across the sagittal plane share ``N`` with
@@ -606,6 +607,9 @@ def _name_human(adj, X, P, up, roles, facing):
                                        out_par)
         entries = complete_branch(X, chain, kind, H, side)
         parent = at[chain[0]]
+        if kind == "arm" and chain[0] in axial_set:
+            parent = _shoulder_attachment(parent, branches["axial"], out_u, out_v, out_t, X,
+                                          head, H)
         idx = []
         for name, u, v, t in entries:
             out_names.append(name)
@@ -655,6 +659,36 @@ def _add_other(adj, nodes, at, names, us, vs, ts, pars, base="junction"):
                 k += 1
                 placed = True
     return nodes
+
+
+#: Path distance of the arms' attachment (the chest) from the head top, in body heights.
+_CHEST_FROM_TOP = 0.26
+
+
+def _shoulder_attachment(parent, axial, us, vs, ts, X, head, H, tolerance=0.1):
+    """Where an arm hangs on the trunk: its found junction, unless that lies far from the chest.
+
+    A trunk junction far below the chest (e.g. a Reeb-graph split near the pelvis) would give a
+    clavicle half a metre long; the arm is then attached to the axial joint (found or inserted)
+    nearest the template's chest, ``0.26 H`` below the head top along the trunk.
+    """
+    top = X[head]
+    pos = {k: (1 - ts[k]) * X[us[k]] + ts[k] * X[vs[k]] for k in [parent] + list(axial)}
+    chain = [k for k in axial if k in pos]
+    # distance from the head top along the axial output chain (tip last)
+    d = {}
+    acc = 0.0
+    prev = top
+    for k in reversed(chain):
+        acc += float(np.linalg.norm(pos[k] - prev))
+        d[k] = acc
+        prev = pos[k]
+    if parent not in d:
+        acc += float(np.linalg.norm(pos[parent] - prev))
+        d[parent] = acc
+    if abs(d[parent] / H - _CHEST_FROM_TOP) <= tolerance:
+        return parent
+    return min(d, key=lambda k: abs(d[k] / H - _CHEST_FROM_TOP))
 
 
 def _side_order(adj, nodes, at):

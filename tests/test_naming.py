@@ -313,3 +313,22 @@ def test_facing_from_bent_knees_when_feet_and_travel_say_nothing():
     assert np.allclose(sk.facing, [0, 1, 0], atol=1e-6)
     out = _by_name(sk, sk.positions(X))
     assert out["thigh.L"][0] < 0 and out["hand.L"][0] < 0
+
+
+def test_arms_hang_from_the_chest_when_their_junction_is_low():
+    # the arms' trunk junction sits at the pelvis (as a Reeb-graph split can): the chest is
+    # inserted from the template and the arms hang from it
+    X, parents, truth = figure(drop=("spine", "neck", "head"), seed=11)
+    X[truth.index("spine.001")] = (0.0, 0.0, 0.59)
+    sk = naming.name_joints(parents, X)
+    out = _by_name(sk, sk.positions(X))
+    for side in ("L", "R"):
+        parent = sk.names[sk.parents[sk.index(f"upper_arm.{side}")]]
+        assert parent == "spine.001" and sk.inserted[sk.index(parent)]
+        assert abs(out[parent][2] - 0.74) < 0.015
+    assert not sk.inserted[sk.index("spine")]              # the low junction is kept
+    # a junction at the chest keeps its arms
+    X, parents, truth = figure(seed=12)
+    sk = naming.name_joints(parents, X)
+    assert sk.names[sk.parents[sk.index("upper_arm.L")]] == "spine.001"
+    assert not sk.inserted.any()
