@@ -20,27 +20,18 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
 from pathlib import Path
 
 import numpy as np
 
 from .cameras import read_cameras_json
+from .capture import frame_number  # the last run of digits of a file name (DESIGN.md)
 from .errors import InputError
 from .silhouette import load_image, silhouette_from_array
 from .visual_hull import carve, cone_volume, decimate_hull, hull_mesh
 
 #: Image files a camera folder may hold (anything Pillow reads without plug-ins).
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".tga")
-
-_DIGITS = re.compile(r"(\d+)(?!.*\d)")
-
-
-def frame_number(name: str) -> int | None:
-    """The last run of digits in a file name's stem (``cam00_0012.png`` -> 12), or None."""
-    m = _DIGITS.search(Path(name).stem)
-    return int(m.group(1)) if m else None
-
 
 def _list_frames(folder: Path) -> dict[int, Path]:
     """Frame number -> image path of a camera folder; an InputError for a duplicated number."""
