@@ -168,6 +168,8 @@ class PiecewiseStructure:
         Eq. 5 velocity correlation of each edge's two nodes.
     reference : int
         Reference frame index.
+    extras : dict
+        ``rigid_tol``: the rigidity tolerance used (after the noise adaptation).
     """
 
     positions: np.ndarray
@@ -315,7 +317,8 @@ def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), ret
         Model edges (neighbours); a spanning tree of them is used.
     params : ClusterParams
     return_info : bool
-        Also return a dict with ``edges``, ``correlation`` (Eq. 5 per edge) and ``cost``.
+        Also return a dict with ``edges`` (the spanning tree used), ``correlation`` (Eq. 5 per
+        edge), ``cost`` (edge ranking) and ``rigid_tol`` (after the noise adaptation).
 
     Returns
     -------
@@ -327,6 +330,8 @@ def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), ret
         raise InputError(f"positions: expected (F>=3, N, 3) node trajectories, got {x.shape}")
     f, n, _ = x.shape
     p = params
+    if p.method not in ("split", "merge"):
+        raise InputError(f"clustering method: expected 'split' or 'merge', got {p.method!r}")
     ref = x[min(max(p.reference, 0), f - 1)]
     tedges = _tree_edges(n, edges, ref)
     if p.smooth > 0:
@@ -369,12 +374,11 @@ def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), ret
         return (_rms(res[:, :k]) <= p.rigid_tol and _rms(res[:, k:]) <= p.rigid_tol
                 and np.sqrt((res ** 2).mean(0)).max() <= p.node_tol)
 
+    info = {"edges": tedges, "correlation": r, "cost": cost, "rigid_tol": p.rigid_tol}
     if p.method == "split":
         labels = _split(ref, x, tedges, cost, p)
         _, labels = np.unique(_absorb_small(labels, ref, x, tedges, p), return_inverse=True)
-        if return_info:
-            return labels, {"edges": tedges, "correlation": r, "cost": cost}
-        return labels
+        return (labels, info) if return_info else labels
 
     order = np.argsort(cost, kind="stable")
     merged = True
@@ -397,9 +401,7 @@ def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), ret
     labels = np.array([find(i) for i in range(n)])
     labels = _absorb_small(labels, ref, x, tedges, p)
     _, labels = np.unique(labels, return_inverse=True)
-    if return_info:
-        return labels, {"edges": tedges, "correlation": r, "cost": cost}
-    return labels
+    return (labels, info) if return_info else labels
 
 
 def _sse(ref, x, nodes):
@@ -716,7 +718,8 @@ def piecewise_structure(positions, edges, params: ClusterParams = ClusterParams(
         kind=kind, branch=np.array(branch, int), node=np.array(node, int),
         joint_segments=np.array(jseg, int), ends=ends, branch_nodes=branch_nodes, attach=attach,
         segments=segments, node_segment=labels, segment_joint=seg_joint,
-        segment_residual=seg_res, edges=tedges, correlation=corr, reference=ref_i)
+        segment_residual=seg_res, edges=tedges, correlation=corr, reference=ref_i,
+        extras={"rigid_tol": info["rigid_tol"]})
 
 
 def _axis_prior(p0, child):

@@ -354,3 +354,14 @@ def test_params_change_segmentation():
     loose = piecewise_structure(pos, edges, ClusterParams(rigid_tol=0.5, node_tol=1.0))
     assert loose.n_articulations == 0
     assert len(loose.segments) == 1
+
+
+def test_merge_method_and_bad_method():
+    pos, edges, elbow, length = _arm()
+    ps = piecewise_structure(pos, edges, ClusterParams(method="merge"))
+    joints = [j for j, k in enumerate(ps.kind) if k == "joint"]
+    assert len(joints) == 1
+    assert np.linalg.norm(ps.positions[:, joints[0]] - elbow, axis=1).mean() / length < 0.03
+    assert ps.extras["rigid_tol"] >= ClusterParams().rigid_tol
+    with pytest.raises(InputError):
+        segment_nodes(pos, edges, ClusterParams(method="bottom-up"))
