@@ -6,7 +6,7 @@ and optionally ``MENUS`` ((menu class name, draw function) pairs); ``register`` 
 
 from importlib import import_module
 
-MODULES = ("op_import", "op_extract", "op_bind", "op_export", "op_structure",
+MODULES = ("op_import", "op_demo", "op_extract", "op_bind", "op_export", "op_structure",
            "import_multiview", "render_silhouettes", "blender_cameras")
 OPTIONAL = {"import_multiview", "render_silhouettes", "blender_cameras"}
 

@@ -29,6 +29,7 @@ class REEBRIG_PT_capture(_ReebRigPanel, bpy.types.Panel):
         row.prop(s, "frame_end")
         col = layout.column(align=True)
         col.operator("reebrig.import_sequence", icon="IMPORT")
+        col.operator("reebrig.demo_capture", icon="OUTLINER_OB_ARMATURE")
         # The multi-view operators are optional modules of the extension.
         if hasattr(bpy.types, "REEBRIG_OT_import_multiview"):
             col.operator("reebrig.import_multiview", icon="CAMERA_DATA")

@@ -274,3 +274,12 @@ def test_alembic_file_through_blenders_importer(ctx, tmp_path):
     first, last = capture.load(0), capture.load(4)
     assert last.vertices.mean(axis=0)[0] - first.vertices.mean(axis=0)[0] == pytest.approx(
         1.0, abs=1e-3)
+
+
+def test_demo_capture_operator_writes_and_imports(ctx, tmp_path):
+    status = bpy.ops.reebrig.demo_capture(directory=str(tmp_path / "demo"), frames=6)
+    assert status == {"FINISHED"}
+    assert (tmp_path / "demo" / "ground_truth.json").exists()
+    s = ctx.scene.reebrig
+    assert s.collection is not None and len(s.collection.objects) == 6
+    assert s.source == str(tmp_path / "demo" / "meshes")
