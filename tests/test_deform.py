@@ -318,7 +318,7 @@ def test_deform_interval_then_clustering_finds_the_elbow():
     joints = [j for j, k in enumerate(ps.kind) if k == "joint"]
     assert len(joints) == 1
     err = np.linalg.norm(ps.positions[:, joints[0]] - elbow, axis=1).mean() / length
-    assert err < 0.06
+    assert err < 0.03
 
 
 def test_stick_figure_interval_end_to_end():
@@ -343,5 +343,5 @@ def test_stick_figure_interval_end_to_end():
         true = np.array([j[name] for j in seq])
         errs.append(min(np.linalg.norm(ps.positions[:, j] - true, axis=1).mean() for j in art))
     errs = np.array(errs)
-    assert (errs < 0.035).sum() >= 7, dict(zip(moving, errs.round(3)))
-    assert np.median(errs) < 0.025
+    assert (errs < 0.035).all(), dict(zip(moving, errs.round(3)))
+    assert np.median(errs) < 0.015
