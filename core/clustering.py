@@ -66,6 +66,17 @@ class ClusterParams:
     split_rounds : int
         Rounds of splitting followed by merging adjacent segments whose union is rigid (a
         first cut may fall between two joints; the merge pass undoes it).
+    merge_factor : float
+        ``"split"``: adjacent segments are merged back only when their union explains both
+        within this fraction of the tolerances.
+    merge_relax : float
+        Internal (the merge pass's hysteresis on the relative test); leave at 1.
+    relative_tol : float
+        A cut is also significant when a part's misfit under the union exceeds ``min_tol`` and
+        this many times the parts' own rigid misfits (clean data, joints that move little);
+        0 disables it.
+    min_tol : float
+        Floor of the relative test.
     rigid_tol : float
         Largest RMS residual, over each of the two parts of a merge (or a split), of the best
         per-frame rigid transform of their union.
@@ -101,6 +112,10 @@ class ClusterParams:
     method: str = "split"
     split_candidates: int = 40
     split_rounds: int = 3
+    merge_factor: float = 1.0
+    merge_relax: float = 1.0
+    relative_tol: float = 3.0
+    min_tol: float = 0.006
     rigid_tol: float = 0.012
     noise_factor: float = 2.0
     node_tol: float = 0.03
@@ -430,6 +445,19 @@ def _split(ref, x, tedges, cost, p):
     return labels
 
 
+def _relative_cut(ref, x, a, b, worst, p):
+    """Whether the union's misfit ``worst`` is many times the parts' own rigid misfits.
+
+    On clean trajectories a joint that moves little (an elbow swinging 20 degrees in a walk)
+    leaves the union a misfit well below ``rigid_tol`` but far above what each part's own rigid
+    motion leaves: above ``min_tol`` and ``relative_tol`` times the worse own fit, it is a cut.
+    """
+    if p.relative_tol <= 0 or worst <= p.min_tol:
+        return False
+    own = max(_rms(rigid_fit(ref[a], x[:, a])[2]), _rms(rigid_fit(ref[b], x[:, b])[2]))
+    return worst > p.relative_tol * own
+
+
 def _explained(ref, x, a, b, p):
     """Whether one rigid motion explains both parts ``a`` and ``b``.
 
@@ -442,6 +470,7 @@ def _explained(ref, x, a, b, p):
     res = rigid_fit(ref[nodes], x[:, nodes])[2]
     worst = max(_rms(res[:, :len(a)]), _rms(res[:, len(a):]))
     ok = worst <= p.rigid_tol and np.sqrt((res ** 2).mean(0)).max() <= p.node_tol
+    ok = ok and not _relative_cut(ref, x, a, b, worst / p.merge_relax, p)
     if ok:
         small, big = (a, b) if len(a) <= len(b) else (b, a)
         r, t, _ = rigid_fit(ref[big], x[:, big])
@@ -451,8 +480,14 @@ def _explained(ref, x, a, b, p):
 
 
 def _merge_pass(ref, x, tedges, p, labels):
-    """Merge adjacent whole segments whose union explains both (most rigid union first)."""
+    """Merge adjacent whole segments whose union explains both (most rigid union first).
+
+    The test uses ``merge_factor * rigid_tol``: a cut the split found significant is only undone
+    when the union is clearly rigid (hysteresis; at the margin decisions would flip-flop).
+    """
     labels = labels.copy()
+    p = replace(p, rigid_tol=p.rigid_tol * p.merge_factor, node_tol=p.node_tol * p.merge_factor,
+                merge_relax=p.merge_factor)
     while True:
         ls = labels[tedges]
         pairs = {tuple(sorted(q)) for q in ls[ls[:, 0] != ls[:, 1]].tolist()}
@@ -503,7 +538,8 @@ def _split_pass(ref, x, tedges, cost, p, labels):
             ra = res[:, [pos_of[v] for v in a]]
             rb = res[:, [pos_of[v] for v in b]]
             node_rms = np.sqrt((res ** 2).mean(0)).max()
-            if max(_rms(ra), _rms(rb)) > p.rigid_tol or node_rms > p.node_tol:
+            worst = max(_rms(ra), _rms(rb))
+            if worst > p.rigid_tol or node_rms > p.node_tol or _relative_cut(ref, x, a, b, worst, p):
                 labels[b] = next_label
                 queue += [s, next_label]
                 next_label += 1
@@ -668,6 +704,13 @@ def piecewise_structure(positions, edges, params: ClusterParams = ClusterParams(
     rest = x[ref_i]
     g, sub, centre, ends, branch_nodes, attach = _branches(n, tedges, rest)
     labels = _refine_boundaries(labels, sub, centre, rest, x, params)
+    if params.method == "split":       # refined boundaries may expose a cut the first passes hid
+        tuned = replace(params, rigid_tol=info["rigid_tol"],
+                        node_tol=params.node_tol * info["rigid_tol"] / params.rigid_tol)
+        again = _split_pass(rest, x, tedges, info["cost"], tuned, labels)
+        if again.max() > labels.max():
+            labels = _refine_boundaries(np.unique(again, return_inverse=True)[1], sub, centre,
+                                        rest, x, params)
     n_seg = int(labels.max()) + 1
     segments = [np.nonzero(labels == s)[0] for s in range(n_seg)]
     cores = _core_nodes(segments, labels, tedges, params, rest)

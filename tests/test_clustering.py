@@ -351,7 +351,8 @@ def test_stick_figure_tree_and_branches(stick_structure):
 
 def test_params_change_segmentation():
     pos, edges, elbow, length = _arm()
-    loose = piecewise_structure(pos, edges, ClusterParams(rigid_tol=0.5, node_tol=1.0))
+    loose = piecewise_structure(pos, edges, ClusterParams(rigid_tol=0.5, node_tol=1.0,
+                                                          relative_tol=0.0))
     assert loose.n_articulations == 0
     assert len(loose.segments) == 1
 
