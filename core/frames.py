@@ -37,7 +37,7 @@ __all__ = ["ShapeParams", "FrameStructure", "analyse_mesh", "analyse_sequence", 
            "SHAPE_VERSION"]
 
 #: Bumped whenever the per-frame results change; part of the cache key.
-SHAPE_VERSION = "shape-1"
+SHAPE_VERSION = "shape-2"
 
 
 @dataclass(frozen=True)
@@ -159,7 +159,8 @@ def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame
     t0 = time.perf_counter()
     perg, labels, nodes = build_perg(mrg, occ, base_level=params.base_level,
                                      refine_limbs=params.refine_limbs)
-    top = topology_of(perg)
+    genus = max(0, (2 - int(work.euler_number)) // 2)
+    top = topology_of(perg, genus=genus)
     summary = mrg.summary()
     t["perg"] = time.perf_counter() - t0
     occ.release()

@@ -2,7 +2,8 @@
 
 The topology of a frame's pERG is its end points (degree 1), its branch points with their degrees
 (degree >= 3) and its number of independent cycles (edges - nodes + components, an edge shared by
-k boundary loops counting k times). A frame is *coherent* when its graph has no loop and matches
+k boundary loops counting k times); the surface's genus is kept too, since a handle inside one
+region (a hand pressed flat on the hip) is a loop the graph may not show. A frame is *coherent* when its graph has no loop and matches
 the expected class. The paper's human class is (i) five end points and (ii) two branch points of
 degrees (4, 3) or three of degree 3 (the two counted as one class). Beyond the paper, ``auto``
 mode takes the most frequent loop-free end count of the sequence as the class (a horse: 6), and
@@ -35,15 +36,25 @@ class Topology:
     branches : dict
         Node key -> degree, for degree >= 3.
     cycles : int
-        Number of independent cycles.
+        Number of independent cycles of the graph.
     signature : str
-        ``"e5 b3.3.3 c0"``: end count, branch degrees (descending), cycles.
+        ``"e5 b3.3.3 c0"``: end count, branch degrees (descending), cycles (and ``g<genus>``
+        when the surface has more handles than the graph shows).
+    genus : int
+        Handles of the surface (from its Euler characteristic); a handle that lies inside one
+        region does not show in the graph but is still a loop of the body.
     """
 
     ends: list = field(default_factory=list)
     branches: dict = field(default_factory=dict)
     cycles: int = 0
     signature: str = ""
+    genus: int = 0
+
+    @property
+    def loops(self) -> int:
+        """Loops of the shape: the graph's cycles, or the surface's genus if that is larger."""
+        return max(self.cycles, self.genus)
 
     @property
     def branch_degrees(self) -> tuple:
@@ -55,8 +66,10 @@ def _loops(d) -> int:
     return int(d.get("loops", 1))
 
 
-def topology_of(graph: nx.Graph) -> Topology:
-    """Ends, branch points (degree counting an edge's ``loops``) and cycles of a pERG."""
+def topology_of(graph: nx.Graph, genus: int = 0) -> Topology:
+    """Ends, branch points (degree counting an edge's ``loops``) and cycles of a pERG.
+
+    ``genus`` is the surface's genus (2 - Euler characteristic) / 2, when known."""
     deg = {n: sum(_loops(d) for _, _, d in graph.edges(n, data=True)) for n in graph.nodes}
     ends = sorted(n for n, k in deg.items() if k == 1)
     branches = {n: k for n, k in sorted(deg.items()) if k >= 3}
@@ -64,8 +77,11 @@ def topology_of(graph: nx.Graph) -> Topology:
     cycles = m - graph.number_of_nodes() + nx.number_connected_components(graph) \
         if graph.number_of_nodes() else 0
     br = ".".join(str(k) for k in sorted(branches.values(), reverse=True)) or "-"
-    return Topology(ends=ends, branches=branches, cycles=int(cycles),
-                    signature=f"e{len(ends)} b{br} c{int(cycles)}")
+    sig = f"e{len(ends)} b{br} c{int(cycles)}"
+    if genus > cycles:
+        sig += f" g{int(genus)}"
+    return Topology(ends=ends, branches=branches, cycles=int(cycles), signature=sig,
+                    genus=int(genus))
 
 
 def is_human(top: Topology, ends: int | None = None) -> bool:
@@ -73,7 +89,7 @@ def is_human(top: Topology, ends: int | None = None) -> bool:
 
     With another end count (``ends``) only the end count and the absence of loops are checked."""
     n = 5 if ends is None else int(ends)
-    if top.cycles != 0 or len(top.ends) != n:
+    if top.loops != 0 or len(top.ends) != n:
         return False
     deg = top.branch_degrees
     if n == 5:
@@ -94,7 +110,7 @@ def expected_ends(structures, mode: str = "human", ends: int | None = None) -> i
         return 5
     if mode != "auto":
         raise ValueError(f"unknown topology mode {mode!r}")
-    counts = Counter(len(t.ends) for t in map(_top, structures) if t.cycles == 0)
+    counts = Counter(len(t.ends) for t in map(_top, structures) if t.loops == 0)
     if not counts:
         return 0
     return max(counts.items(), key=lambda kv: (kv[1], kv[0]))[0]
@@ -115,7 +131,7 @@ def classify(structures, mode: str = "human", ends: int | None = None) -> list:
     if mode == "human":
         return [is_human(t, ends) for t in tops]
     n = expected_ends(tops, mode, ends)
-    return [t.cycles == 0 and len(t.ends) == n and n > 0 for t in tops]
+    return [t.loops == 0 and len(t.ends) == n and n > 0 for t in tops]
 
 
 @dataclass(frozen=True)

@@ -75,3 +75,10 @@ def test_no_interval_is_structure_error():
     msg = str(e.value)
     assert e.value.exit_status == 3 and "\n" not in msg
     assert "3 frames e5 b5 c0" in msg and "1 frame e0 b- c1" in msg
+
+
+def test_genus_counts_as_a_loop():
+    t = topology.topology_of(human("43"), genus=1)
+    assert t.cycles == 0 and t.loops == 1 and t.signature == "e5 b4.3 c0 g1"
+    assert topology.classify([t]) == [False]
+    assert topology.classify([t], "auto", ends=5) == [False]
