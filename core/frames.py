@@ -37,7 +37,7 @@ __all__ = ["ShapeParams", "FrameStructure", "analyse_mesh", "analyse_sequence", 
            "SHAPE_VERSION"]
 
 #: Bumped whenever the per-frame results change; part of the cache key.
-SHAPE_VERSION = "shape-2"
+SHAPE_VERSION = "shape-3"
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,8 @@ class ShapeParams:
         Resolution the pERG cut starts from.
     prune_area, prune_mu : float
         Tip branches under this area share, or spanning less than this range of mu, are pruned.
+    prune_minima : bool
+        Branches descending to a minimum of mu (torso patches) are pruned too.
     voxels : int
         Occupancy grid cells along the body's largest extent.
     refine_limbs : bool
@@ -69,6 +71,7 @@ class ShapeParams:
     base_level: int = 3
     prune_area: float = 0.002
     prune_mu: float = 0.08
+    prune_minima: bool = True
     voxels: int = 128
     refine_limbs: bool = True
 
@@ -150,7 +153,7 @@ def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame
     t["geodesic"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     mrg = build_mrg(work, mu, resolution=params.resolution, prune_area=params.prune_area,
-                    prune_mu=params.prune_mu)
+                    prune_mu=params.prune_mu, prune_minima=params.prune_minima)
     t["reeb"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     pitch = float(np.max(work.extents)) / params.voxels

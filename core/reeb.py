@@ -16,8 +16,9 @@ region of its own, and a finer region always lies inside exactly one coarser reg
 Boundary loops are the connected iso-lines of mu at the interval borders (mesh-edge crossings
 joined through the triangles that straddle the border); their centroids place the nodes of the
 pseudo-endoskeleton Reeb graph (:mod:`core.perg`). Tiny tip branches (a run of nodes from an end
-to the first branch point holding less than ``prune_area`` of the surface) are merged into their
-branch point.
+to the first branch point holding less than ``prune_area`` of the surface or spanning less than
+``prune_mu``), and branches that descend to a minimum of mu (the middle of the torso, never a
+tip), are merged into their branch point.
 """
 
 from __future__ import annotations
@@ -190,10 +191,13 @@ class MultiResolutionReeb:
     prune_mu : float
         Tip branches spanning less than this range of mu (a bump, not a limb: mu grows about as
         fast as the geodesic distance along a limb) are merged too. Both 0 disables pruning.
+    prune_minima : bool
+        Merge branches that descend from their branch point to a minimum of mu (patches around
+        the middle of the torso), whatever their size.
     """
 
     def __init__(self, mesh: trimesh.Trimesh, mu: np.ndarray, resolution: int = 5,
-                 prune_area: float = 0.002, prune_mu: float = 0.08):
+                 prune_area: float = 0.002, prune_mu: float = 0.08, prune_minima: bool = True):
         self.mesh = mesh
         self.R = int(resolution)
         n_fine = 2 ** self.R
@@ -204,6 +208,7 @@ class MultiResolutionReeb:
         self.mu = mu
         self.prune_area = float(prune_area)
         self.prune_mu = float(prune_mu)
+        self.prune_minima = bool(prune_minima)
         faces = np.asarray(mesh.faces)
         self.faces = faces
         self.vertices = np.asarray(mesh.vertices, dtype=float)
@@ -224,7 +229,7 @@ class MultiResolutionReeb:
             if r > 0:
                 lvl.parent = self._parents(lvl, self.levels[r - 1])
             self.levels.append(lvl)
-        if self.prune_area > 0 or self.prune_mu > 0:
+        if self.prune_area > 0 or self.prune_mu > 0 or self.prune_minima:
             for lvl in self.levels:
                 self._prune(lvl)
             for r in range(1, self.R + 1):
@@ -386,8 +391,13 @@ class MultiResolutionReeb:
                     continue  # a path (nothing to prune) or part of a loop
                 span = float(lvl.mu[chain, 1].max() - lvl.mu[chain, 0].min())
                 area = float(lvl.area[chain].sum())
-                if area >= self.prune_area and span >= self.prune_mu:
+                # A branch that descends from its branch point ends at a minimum of mu (the
+                # middle of the body), not at a tip: it is never an end of the structure.
+                descending = self.prune_minima and lvl.mu[leaf, 0] < lvl.mu[cur, 0]
+                if area >= self.prune_area and span >= self.prune_mu and not descending:
                     continue
+                if descending:
+                    span, area = -1.0, area
                 if best is None or (span, area) < best[0]:
                     best = ((span, area), chain, cur)
             if best is None:
@@ -478,7 +488,8 @@ class MultiResolutionReeb:
 
 
 def build_mrg(mesh: trimesh.Trimesh, mu: np.ndarray, resolution: int = 5,
-              prune_area: float = 0.002, prune_mu: float = 0.08) -> MultiResolutionReeb:
+              prune_area: float = 0.002, prune_mu: float = 0.08,
+              prune_minima: bool = True) -> MultiResolutionReeb:
     """Build the multiresolution Reeb graph (see :class:`MultiResolutionReeb`)."""
     return MultiResolutionReeb(mesh, mu, resolution=resolution, prune_area=prune_area,
-                               prune_mu=prune_mu)
+                               prune_mu=prune_mu, prune_minima=prune_minima)

@@ -55,7 +55,7 @@ def test_regions_nest_in_their_parents(body_mrg):
 
 def test_region_mu_ranges_and_edges(body_mrg):
     mesh, mu, _ = body_mrg
-    mrg = reeb.build_mrg(mesh, mu, resolution=5, prune_area=0, prune_mu=0)
+    mrg = reeb.build_mrg(mesh, mu, resolution=5, prune_area=0, prune_mu=0, prune_minima=False)
     for lvl in mrg.levels:
         n = 2 ** lvl.r
         k = lvl.interval
@@ -67,10 +67,15 @@ def test_region_mu_ranges_and_edges(body_mrg):
 
 def test_body_graph_has_five_ends(body_mrg):
     mesh, mu, mrg = body_mrg
-    for r in (3, 4):
+    for r in (3, 4, 5):
         g = mrg.levels[r].graph()
         assert nx.is_tree(g)
         assert sum(1 for _, d in g.degree() if d == 1) == 5
+    # Every end is a tip (a maximum of mu), none a patch around the minimum.
+    lvl = mrg.levels[5]
+    g = lvl.graph()
+    for n in (n for n, d in g.degree() if d == 1):
+        assert lvl.mu[n, 1] > 0.3
 
 
 def test_tube_is_a_path():
@@ -99,7 +104,7 @@ def test_prunes_small_bump():
         d2 = np.linalg.norm(p - [0.1, 0, 0.25], axis=1) - 0.04
         mesh = mesh_from_field(np.minimum(d1, d2).reshape([len(a) for a in ax]), [a[0] for a in ax], pitch)
     mu = geodesic.integral_geodesic(mesh)
-    raw = reeb.build_mrg(mesh, mu, resolution=5, prune_area=0, prune_mu=0)
+    raw = reeb.build_mrg(mesh, mu, resolution=5, prune_area=0, prune_mu=0, prune_minima=False)
     pruned = reeb.build_mrg(mesh, mu, resolution=5)
     ends = lambda g: sum(1 for _, d in g.degree() if d == 1)
     assert max(ends(l.graph()) for l in raw.levels) >= 3
