@@ -4,9 +4,10 @@
 moving synthetic body. The silhouettes are rendered into the DESIGN.md capture contract in a
 temporary directory; then for each effective resolution the script times, per frame, the
 reading of the 15 PNGs, the coarse-to-fine carving and the surface (marching cubes, largest
-component, decimated to the vertex budget as ``MultiViewCapture.load`` does), and reports the
-hull's accuracy: the symmetric chamfer distance between the hull surface and the true surface,
-over the body height H (also for the surface smoothed by a 0.7-voxel Gaussian).
+component, 0.4-voxel blur and decimation to the vertex budget as ``MultiViewCapture.load``
+does), and reports the hull's accuracy: the symmetric chamfer distance between the hull surface
+and the true surface, over the body height H (also for the raw, unblurred surface), and the
+surfaces' genus.
 With ``--end-to-end`` it also runs the whole pipeline on the multi-view capture and on the
 same capture's meshes and prints R_detection / E_dist of both (Eq. 7-9).
 
@@ -176,17 +177,19 @@ def main(argv=None):
             cpu = (time.process_time() - cpu0) / (args.repeat * len(cap.frames))
             r, cv, s = best
             ch = [chamfer(surf, m) for (_, surf), m in zip(hulls, meshes)]
-            ch0 = [chamfer(hull_mesh(h, smooth=0.7), m)[0] for (h, _), m in zip(hulls, meshes)]
+            ch0 = [chamfer(hull_mesh(h), m)[0] for (h, _), m in zip(hulls, meshes)]
+            genus = [1 - sf.euler_number // 2 for _, sf in hulls]
             vols = [surf.volume / m.volume for (_, surf), m in zip(hulls, meshes)]
             print(f"{res}^3 effective (pitch {hulls[0][0].pitch * 1000:.1f} mm): "
                   f"{r + cv + s:.3f} s/frame = read {r:.3f} + carve {cv:.3f} + surface {s:.3f} "
                   f"(CPU {cpu:.3f} s/frame); "
                   f"chamfer/H {np.mean([c[0] for c in ch]) / H:.4f} "
                   f"(hull->true {np.mean([c[1] for c in ch]) / H:.4f}, "
-                  f"true->hull {np.mean([c[2] for c in ch]) / H:.4f}; smoothed 0.7 "
+                  f"true->hull {np.mean([c[2] for c in ch]) / H:.4f}; unsmoothed "
                   f"{np.mean(ch0) / H:.4f}); "
                   f"volume hull/true {np.mean(vols):.3f}; "
-                  f"{np.mean([len(sf.faces) for _, sf in hulls]):.0f} faces")
+                  f"{np.mean([len(sf.faces) for _, sf in hulls]):.0f} faces; genus "
+                  f"{min(genus)}-{max(genus)}")
         # With the per-frame silhouette-cone region (tight=True) instead of the whole volume.
         cap = MultiViewCapture(root, resolution=args.resolutions[0])
         masks = [cap.masks(i) for i in range(len(cap.frames))]

@@ -105,17 +105,19 @@ class MultiViewCapture:
         Voxel size (world units) instead of ``resolution``: the same detail whatever the
         volume's size (e.g. a long walk).
     smooth : float
-        Gaussian blur (standard deviation in voxels) of the occupancy before marching cubes;
-        0.7 removes the voxel staircase but thins limbs a little, so that the surface no
-        longer contains the body (hull volume 0.97 of the true one in bench_visual_hull.py,
-        1.00 unsmoothed). Default 0: the exact hull's surface.
+        Gaussian blur (standard deviation in voxels) of the occupancy before marching cubes.
+        On the raw 0/1 grid every ambiguous face of marching cubes sits exactly at the 0.5
+        level, and the arbitrary choices there make small spurious handles (genus 3-20 on a
+        walking body), which the topology stage counts as loops; the default 0.4 removes them
+        (genus 0) and keeps the volume (within 0.1 %). Larger values also smooth the voxel
+        staircase but thin the limbs (0.7: volume -3 % at 128^3). 0: the raw surface.
     """
 
     def __init__(self, path, threshold: float = 127, backgrounds=None,
                  background_threshold: float = 30, resolution: int = 128, coarse: int = 16,
                  volume=None, frames=None, up: str = "Z", scale: float = 1.0,
                  tight: bool = False, cameras=None, folders=None,
-                 vertex_budget: int | None = 20000, smooth: float = 0.0,
+                 vertex_budget: int | None = 20000, smooth: float = 0.4,
                  pitch: float | None = None):
         path = Path(path)
         if path.name == "cameras.json" and path.is_file():

@@ -349,8 +349,10 @@ def hull_mesh(hull: VoxelHull, source: str = "visual hull", smooth: float = 0.0)
     than ``trimesh.Trimesh.split`` at these sizes.
 
     ``smooth`` > 0 blurs the occupancy with a Gaussian of that many voxels (standard deviation)
-    before marching cubes, which removes the voxel staircase (the surface then lies at
-    sub-voxel positions; a sigma of about one voxel keeps limbs a few voxels thick).
+    before marching cubes. On the raw 0/1 grid the saddle of every ambiguous cube face lies
+    exactly at the 0.5 level, so diagonal contacts are joined or split arbitrarily and the
+    surface gets small spurious handles; 0.4 voxel removes them without changing the volume,
+    larger values also smooth the staircase but thin the limbs.
     """
     import trimesh
     from scipy.sparse import coo_matrix

@@ -205,3 +205,17 @@ def test_smoothed_surface_removes_the_staircase():
     assert normal_error(smooth) < 0.6 * normal_error(exact)
     assert abs(smooth.volume - exact.volume) < 0.03 * exact.volume
     np.testing.assert_allclose(smooth.vertices.mean(0), exact.vertices.mean(0), atol=hull.pitch / 4)
+
+
+@pytest.mark.parametrize("resolution", [128, 256])
+def test_light_smoothing_gives_the_body_its_genus(resolution):
+    """The capsule body is a sphere topologically (genus 0); a 0.4-voxel blur removes the
+    handles that the 0.5-level ties of marching cubes on a 0/1 grid create, and keeps the
+    volume."""
+    cams = ring_rig(15)
+    body = _capsule_body()
+    hull = carve(cams, _masks(cams, body), ring_volume(), resolution=resolution)
+    raw, smooth = hull_mesh(hull), hull_mesh(hull, smooth=0.4)
+    assert smooth.is_watertight
+    assert 1 - smooth.euler_number // 2 == 0
+    assert abs(smooth.volume - raw.volume) < 0.005 * raw.volume
