@@ -104,7 +104,7 @@ class Occupancy:
             sdf = np.where(g, 0.5 - inside, outside - 0.5) * self.pitch
             # Kept as float16 (half the memory; ~1e-3 relative precision is plenty here).
             self._sdf = sdf[1:-1, 1:-1, 1:-1].astype(np.float16)
-        return self._sdf.astype(np.float32)
+        return self._sdf
 
     def signed_distance(self, points) -> np.ndarray:
         """Approximate signed distance (negative inside), trilinear in the voxel distance field;
@@ -113,7 +113,20 @@ class Occupancy:
         sdf = self.distance_field()
         shape = np.array(self.shape) - 1
         clipped = np.clip(idx, 0, shape)
-        d = ndimage.map_coordinates(sdf, clipped.T, order=1, mode="nearest")
+        # Trilinear interpolation, gathering only the 8 corners of each point.
+        i0 = np.minimum(np.floor(clipped).astype(np.int64), np.maximum(shape - 1, 0))
+        f = clipped - i0
+        d = np.zeros(len(idx))
+        for dx in (0, 1):
+            wx = f[:, 0] if dx else 1 - f[:, 0]
+            ix = np.minimum(i0[:, 0] + dx, shape[0])
+            for dy in (0, 1):
+                wy = f[:, 1] if dy else 1 - f[:, 1]
+                iy = np.minimum(i0[:, 1] + dy, shape[1])
+                for dz in (0, 1):
+                    wz = f[:, 2] if dz else 1 - f[:, 2]
+                    iz = np.minimum(i0[:, 2] + dz, shape[2])
+                    d += wx * wy * wz * sdf[ix, iy, iz]
         off = np.linalg.norm(idx - clipped, axis=1) * self.pitch
         return d + off
 
@@ -338,7 +351,7 @@ def _inside_path(occ: Occupancy, a, b, margin: float):
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
 
-    sdf = occ.distance_field()
+    sdf = occ.distance_field().astype(np.float32)
     inside = sdf < -margin
     ia = np.round((np.asarray(a) - occ.origin) / occ.pitch).astype(int)
     ib = np.round((np.asarray(b) - occ.origin) / occ.pitch).astype(int)
