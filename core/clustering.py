@@ -341,8 +341,8 @@ def segment_nodes(positions, edges, params: ClusterParams = ClusterParams(), ret
         Segment label of each node, 0..S-1.
     """
     x = np.asarray(positions, float)
-    if x.ndim != 3 or x.shape[2] != 3 or len(x) < 3:
-        raise InputError(f"positions: expected (F>=3, N, 3) node trajectories, got {x.shape}")
+    if x.ndim != 3 or x.shape[2] != 3 or len(x) < 2:
+        raise InputError(f"positions: expected (F>=2, N, 3) node trajectories, got {x.shape}")
     f, n, _ = x.shape
     p = params
     if p.method not in ("split", "merge"):
@@ -692,7 +692,7 @@ def piecewise_structure(positions, edges, params: ClusterParams = ClusterParams(
         When the model graph has no edges.
     """
     x = np.asarray(positions, float)
-    if x.ndim == 3 and len(x) >= 3 and params.smooth > 0:
+    if x.ndim == 3 and len(x) >= 2 and params.smooth > 0:
         x = gaussian_filter1d(x, params.smooth, axis=0, mode="nearest")
         params = replace(params, smooth=0.0)
     labels, info = segment_nodes(x, edges, params, return_info=True)

@@ -204,6 +204,8 @@ def test_node_velocities_and_input_checks():
         node_velocities(np.zeros((1, 2, 3)))
     with pytest.raises(InputError):
         segment_nodes(np.zeros((5, 4, 2)), [(0, 1)])
+    with pytest.raises(InputError):
+        segment_nodes(np.zeros((1, 4, 3)), [(0, 1)])
 
 
 def test_rigid_fit_recovers_transform():
