@@ -255,13 +255,17 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
     # --- step 5: a piecewise kinematic structure per coherent interval
     models = []
     coherent_runs = [iv for iv in intervals if iv.coherent]
+    # The longest interval decides the body's facing (left and right) for all of them.
+    coherent_runs.sort(key=lambda iv: -iv.length)
+    facing = None
     for k, iv in enumerate(coherent_runs):
         indices = [i for i, f in enumerate(frames) if iv.start <= f <= iv.end]
         model = interval_model(structures, indices, cluster_params, deform_params)
         model.interval = iv
         extend_ends_to_surface(model, structures)
         model.named = naming.name_joints(model.piece.parents, model.piece.rest,
-                                         model.piece.positions, mode=mode)
+                                         model.piece.positions, mode=mode, facing=facing)
+        facing = model.named.facing
         model.prepare_named()
         models.append(model)
         yield progress("structure", k + 1, len(coherent_runs),
