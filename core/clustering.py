@@ -13,7 +13,8 @@ node has a trajectory. This module
    constant; adjacent-node velocity correlation alone cannot tell them from a joint (velocities
    are continuous across a joint, so neighbours correlate highly everywhere). The default is
    top-down: a segment is cut at the edge, among the least rigid ones, that best separates two
-   rigid motions, as long as one part is not explained by the union's motion; adjacent segments
+   rigid motions, as long as one part is not explained by the union's motion (misfit above a
+   tolerance, or many times the parts' own misfits on clean tracks); adjacent segments
    whose union is rigid are merged back; repeated. The paper's bottom-up merging of correlated
    neighbours (Kruskal-style, with the same rigidity test per merge) is ``method="merge"``.
    Each boundary is then slid along its chain to where the two rigid fits are best;
