@@ -78,6 +78,8 @@ class ClusterParams:
         0 disables it.
     min_tol : float
         Floor of the relative test.
+    relative_min_nodes : int
+        Smallest part the relative test applies to.
     rigid_tol : float
         Largest RMS residual, over each of the two parts of a merge (or a split), of the best
         per-frame rigid transform of their union.
@@ -117,6 +119,7 @@ class ClusterParams:
     merge_relax: float = 1.0
     relative_tol: float = 3.0
     min_tol: float = 0.006
+    relative_min_nodes: int = 5
     rigid_tol: float = 0.012
     noise_factor: float = 2.0
     node_tol: float = 0.03
@@ -452,8 +455,10 @@ def _relative_cut(ref, x, a, b, worst, p):
     On clean trajectories a joint that moves little (an elbow swinging 20 degrees in a walk)
     leaves the union a misfit well below ``rigid_tol`` but far above what each part's own rigid
     motion leaves: above ``min_tol`` and ``relative_tol`` times the worse own fit, it is a cut.
+    Parts with fewer than ``relative_min_nodes`` nodes are not tested so (a rigid fit of a few
+    nodes absorbs their noise, which would inflate the ratio).
     """
-    if p.relative_tol <= 0 or worst <= p.min_tol:
+    if p.relative_tol <= 0 or worst <= p.min_tol or min(len(a), len(b)) < p.relative_min_nodes:
         return False
     own = max(_rms(rigid_fit(ref[a], x[:, a])[2]), _rms(rigid_fit(ref[b], x[:, b])[2]))
     return worst > p.relative_tol * own
