@@ -210,6 +210,7 @@ def main(argv=None):
 
 def end_to_end(mv_dir: Path, resolutions, jobs):
     """Whole pipeline on the multi-view capture (each resolution) and on its meshes."""
+    from core.errors import ReebRigError
     from core.evaluate import read_ground_truth, score_sequence
     from core.pipeline import PipelineOptions, run_pipeline
 
@@ -219,8 +220,12 @@ def end_to_end(mv_dir: Path, resolutions, jobs):
     for label, source, extra in runs:
         kind = "meshes" if label == "meshes" else "multiview"
         t0 = time.perf_counter()
-        out = run_pipeline(PipelineOptions(source=str(source), kind=kind, jobs=jobs,
-                                           extra=extra))
+        try:
+            out = run_pipeline(PipelineOptions(source=str(source), kind=kind, jobs=jobs,
+                                               extra=extra))
+        except ReebRigError as exc:
+            print(f"end to end, {label:<15}: exit {exc.exit_status}: {exc}")
+            continue
         m = score_sequence(out.result, truth).mean("all")
         print(f"end to end, {label:<15}: R_detection {m['r_detection']:.3f}, E_dist "
               f"{m['e_dist']:.4f}, joint chamfer {m['chamfer']:.4f}, {m['joints']:.0f} joints "

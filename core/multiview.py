@@ -104,6 +104,11 @@ class MultiViewCapture:
     pitch : float, optional
         Voxel size (world units) instead of ``resolution``: the same detail whatever the
         volume's size (e.g. a long walk).
+    opening : int, optional
+        Iterations of a binary opening (6-connected) of the carved occupancy: removes webs
+        thinner than the silhouettes can resolve, which make handles in fine hulls. Default:
+        1 when the voxel is smaller than the pixel footprint at the volume's centre (about
+        256^3 at 320 x 320 pixels), else 0.
     smooth : float
         Gaussian blur (standard deviation in voxels) of the occupancy before marching cubes.
         On the raw 0/1 grid every ambiguous face of marching cubes sits exactly at the 0.5
@@ -118,7 +123,7 @@ class MultiViewCapture:
                  volume=None, frames=None, up: str = "Z", scale: float = 1.0,
                  tight: bool = False, cameras=None, folders=None,
                  vertex_budget: int | None = 20000, smooth: float = 0.4,
-                 pitch: float | None = None):
+                 pitch: float | None = None, opening: int | None = None):
         path = Path(path)
         if path.name == "cameras.json" and path.is_file():
             path = path.parent
@@ -143,6 +148,7 @@ class MultiViewCapture:
         self.vertex_budget = None if vertex_budget is None else int(vertex_budget)
         self.smooth = float(smooth)
         self.pitch = None if pitch is None else float(pitch)
+        self.opening = None if opening is None else int(opening)
         if self.pitch is not None and not self.pitch > 0:
             raise InputError(f"pitch: must be positive, got {pitch!r}")
         up = str(up).upper()
@@ -248,7 +254,8 @@ class MultiViewCapture:
         h.update(self._cameras_digest.encode())
         h.update(repr((self.threshold, self.background_threshold, self.resolution,
                        self.coarse, self.volume.round(9).tolist(), self.up, self.scale,
-                       self.vertex_budget, self.smooth, self.pitch, "hull-v1")).encode())
+                       self.vertex_budget, self.smooth, self.pitch, self.opening,
+                       "hull-v1")).encode())
         paths = self.image_paths(i)
         if self.backgrounds:
             paths = paths + [self.backgrounds[c.name] for c in self.cameras]
@@ -294,8 +301,27 @@ class MultiViewCapture:
                 region = cone_volume(self.cameras, masks, margin=0.0)
             except InputError:
                 region = None  # let carving report the empty hull
-        return carve(self.cameras, masks, self.volume, resolution=self.resolution,
+        hull = carve(self.cameras, masks, self.volume, resolution=self.resolution,
                      coarse=self.coarse, region=region, pitch=self.pitch)
+        iterations = self.opening_iterations(hull.pitch)
+        if iterations and hull.grid.any():
+            from scipy import ndimage
+            pad = iterations + 1
+            opened = ndimage.binary_opening(np.pad(hull.grid, pad), iterations=iterations)
+            hull.grid = np.ascontiguousarray(opened[pad:-pad, pad:-pad, pad:-pad])
+        return hull
+
+    def pixel_footprint(self) -> float:
+        """Mean size (world units) of a pixel at the capture volume's centre over the views."""
+        centre = self.volume.mean(axis=0)
+        return float(np.mean([c.depth(centre)[0] / np.sqrt(c.K[0, 0] * c.K[1, 1])
+                              for c in self.cameras]))
+
+    def opening_iterations(self, pitch: float) -> int:
+        """The ``opening`` option, or its automatic value for voxels of size ``pitch``."""
+        if self.opening is not None:
+            return self.opening
+        return 1 if pitch < self.pixel_footprint() else 0
 
     def load(self, i: int):
         """The visual-hull surface of frame index ``i``: a watertight ``trimesh.Trimesh``,

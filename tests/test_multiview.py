@@ -234,3 +234,21 @@ def test_end_to_end_multiview_matches_mesh_input(tmp_path):
     assert mesh["r_detection"] > 0.6  # the comparison means something
     assert abs(mv["e_dist"] - mesh["e_dist"]) <= 0.01, scores
     assert abs(mv["r_detection"] - mesh["r_detection"]) <= 0.05, scores
+
+
+def test_opening_of_fine_hulls(tmp_path):
+    _write_capture(tmp_path, frames=(1,), size=96)
+    auto = MultiViewCapture(tmp_path, resolution=128)
+    raw = MultiViewCapture(tmp_path, resolution=128, opening=0)
+    fp = auto.pixel_footprint()
+    cam = auto.cameras[0]
+    np.testing.assert_allclose(fp, np.linalg.norm(cam.center - auto.volume.mean(0))
+                               / cam.K[0, 0], rtol=0.05)
+    a, r = auto.carve(0), raw.carve(0)
+    assert a.pitch < fp and auto.opening_iterations(a.pitch) == 1
+    assert auto.opening_iterations(2 * fp) == 0
+    # The opening only removes voxels, few of them on a sphere.
+    ra = np.argwhere(r.grid) * r.pitch + r.origin
+    assert np.all(r.contains(np.argwhere(a.grid) * a.pitch + a.origin))
+    assert 0.97 * len(ra) < a.count < len(ra)
+    assert auto.fingerprint(0) != raw.fingerprint(0)
