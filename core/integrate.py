@@ -327,7 +327,8 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
         parameters=_parameters(options, params),
         extras={"rest_frame": frames[fit.rest_frame],
                 "coherent": [bool(owner[i] >= 0 and weights[i].max() >= 1.0) for i in range(n)],
-                "residuals": fit.residuals, "facing": reference.named.facing})
+                "residuals": fit.residuals, "facing": reference.named.facing,
+                "twist": motion.bend_twist(parents, fit.positions)})
 
     rest_mesh = capture.load(fit.rest_frame)
     bones = result.bones()

@@ -1097,3 +1097,69 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
                      residuals=res, root=r, directions=d, joint_residuals=jres,
                      filled=W <= 0, rest_frame=rest_frame, noise=noise_j, outside=worst,
                      rejected=spikes)
+
+
+def bend_twist(parents, positions, min_bend: float = 15.0) -> np.ndarray:
+    """Roll reference of every bone from the body's geometry, (F, J, 3) unit vectors.
+
+    A round limb's roll about its own axis is not observable from a medial graph, but the next
+    joint's bend is: the bone ``j -> c`` lies in one plane with its child bone ``c -> g``, and the
+    child's component perpendicular to the bone (the knee bending back, the elbow forward) fixes
+    the bone's roll. Where the next joint is straighter than ``min_bend`` degrees, the reference
+    is carried from the nearest frame where it is observed, re-projected perpendicular to the
+    bone (so it never flips); joints whose bend is never seen, and branching joints (pelvis,
+    chest), take the direction across their first two side children (hips: thigh.L - thigh.R)
+    turned a quarter about the bone; otherwise zero (minimal twist downstream).
+
+    Parameters
+    ----------
+    parents : (J,) ints
+    positions : (F, J, 3) array
+        Forward kinematics of the fitted skeleton.
+    min_bend : float
+        Smallest bend, in degrees, at which the child bone's plane is trusted.
+
+    Returns
+    -------
+    (F, J, 3) array
+        ``twist[f, j]``: a unit vector perpendicular to bone ``j -> first child`` (zeros for
+        leaf tips and where nothing is observed).
+    """
+    parents = np.asarray(parents, dtype=int)
+    P = np.asarray(positions, dtype=float)
+    n_frames, n_joints, _ = P.shape
+    kids = _children(parents)
+    out = np.zeros_like(P)
+    sin_min = np.sin(np.radians(min_bend))
+    for j in range(n_joints):
+        if not kids[j]:
+            continue
+        c = kids[j][0]
+        axis = _normalize(P[:, c] - P[:, j])
+        ref = np.zeros((n_frames, 3))
+        known = np.zeros(n_frames, bool)
+        if len(kids[j]) >= 3 or (len(kids[j]) == 2 and not kids[c]):
+            across = P[:, kids[j][1]] - P[:, kids[j][-1]]
+            across -= np.sum(across * axis, axis=1, keepdims=True) * axis
+            ok = np.linalg.norm(across, axis=1) > 1e-6
+            ref[ok] = np.cross(axis[ok], _normalize(across[ok]))
+            known = ok
+        elif kids[c]:
+            nxt = P[:, kids[c][0]] - P[:, c]
+            perp = nxt - np.sum(nxt * axis, axis=1, keepdims=True) * axis
+            ratio = np.linalg.norm(perp, axis=1) / np.maximum(np.linalg.norm(nxt, axis=1), 1e-12)
+            known = ratio > sin_min
+            ref[known] = _normalize(perp[known])
+        if not known.any():
+            continue
+        seen = np.nonzero(known)[0]
+        # nearest observed frame for every frame, then perpendicular to this frame's bone
+        pos = np.clip(np.searchsorted(seen, np.arange(n_frames)), 1, max(len(seen) - 1, 1))
+        left, right = seen[pos - 1], seen[np.minimum(pos, len(seen) - 1)]
+        nearest = np.where(np.abs(np.arange(n_frames) - left) <= np.abs(right - np.arange(n_frames)),
+                           left, right)
+        carried = ref[nearest]
+        carried -= np.sum(carried * axis, axis=1, keepdims=True) * axis
+        good = np.linalg.norm(carried, axis=1) > 1e-6
+        out[good, j] = _normalize(carried[good])
+    return out

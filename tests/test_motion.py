@@ -385,3 +385,21 @@ def test_local_rotations_compose_to_the_world_ones(noisy_fit, clip):
     Rb = Rotation.from_quat(qb[:, j], scalar_first=True)
     Bj = Rotation.from_matrix(B[j])
     assert np.allclose((Bj * Rb * Bj.inv()).as_matrix(), Rl.as_matrix(), atol=1e-9)
+
+
+def test_bend_twist_follows_the_elbow_plane_and_carries_it_through_straight_frames():
+    from core.motion import bend_twist
+    parents = [-1, 0, 1, 2]                       # shoulder -> elbow -> wrist -> hand tip
+    frames = 10
+    P = np.zeros((frames, 4, 3))
+    for f in range(frames):
+        bend = np.radians(60.0 if f < 5 else 0.0)
+        P[f, 0] = (0.0, 0.0, 1.4)
+        P[f, 1] = (0.0, 0.0, 1.1)
+        P[f, 2] = P[f, 1] + 0.25 * np.array([0.0, -np.sin(bend), -np.cos(bend)])
+        P[f, 3] = P[f, 2] + 0.4 * (P[f, 2] - P[f, 1])
+    twist = bend_twist(parents, P)
+    np.testing.assert_allclose(twist[:, 0], np.tile([0.0, -1.0, 0.0], (frames, 1)), atol=1e-9)
+    bone = P[:, 1] - P[:, 0]
+    assert np.allclose(np.sum(twist[:, 0] * bone, axis=1), 0.0)
+    assert np.all(twist[:, 1] == 0.0) and np.all(twist[:, 3] == 0.0)
