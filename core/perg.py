@@ -18,7 +18,7 @@ recursively, until everything lies inside. Here:
 * nodes still outside at the finest resolution are pushed inside along the distance gradient.
 
 Inside tests use :class:`Occupancy`, a voxel grid of the closed mesh (ray parity along z), with a
-signed distance from scipy.ndimage's Euclidean distance transforms.
+signed distance from scipy.ndimage's Euclidean distance transform.
 """
 
 from __future__ import annotations
@@ -96,12 +96,16 @@ class Occupancy:
         return out
 
     def distance_field(self) -> np.ndarray:
-        """Signed distance at the voxel centres (negative inside), from two distance transforms."""
+        """Signed distance at the voxel centres (negative inside), from one distance transform.
+
+        The nearest inside voxel of an outside voxel, and the nearest outside voxel of an inside
+        one, are next to the inside boundary layer, so one Euclidean distance transform to that
+        layer gives both signs: d - 1/2 voxel outside, -(d + 1/2) inside."""
         if self._sdf is None:
             g = np.pad(self.grid, 1)
-            inside = ndimage.distance_transform_edt(g)
-            outside = ndimage.distance_transform_edt(~g)
-            sdf = np.where(g, 0.5 - inside, outside - 0.5) * self.pitch
+            layer = g & ~ndimage.binary_erosion(g)
+            d = ndimage.distance_transform_edt(~layer)
+            sdf = np.where(g, -(d + 0.5), d - 0.5) * self.pitch
             # Kept as float16 (half the memory; ~1e-3 relative precision is plenty here).
             self._sdf = sdf[1:-1, 1:-1, 1:-1].astype(np.float16)
         return self._sdf
