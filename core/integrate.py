@@ -275,8 +275,7 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
 
     # --- step 6: integration: one named skeleton; every interval gives targets by name
     reference = max(models, key=lambda m: (int(np.sum(~m.named.inserted)), len(m.indices)))
-    names = list(reference.named.names)
-    parents = np.asarray(reference.named.parents)
+    names, parents = skeleton_of(reference.named)
     index_of = {name: j for j, name in enumerate(names)}
     targets = np.full((n, len(names), 3), np.nan)
     weights = np.zeros((n, len(names)))
@@ -340,6 +339,40 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
     close_stage("skinning")
     return PipelineOutput(result=result, rest_mesh=rest_mesh, skin_weights=weights_v,
                           bone_names=[names[a] for a, _ in bones], structures=structures)
+
+
+def human_template_names() -> set:
+    """The joints of the human template (DESIGN.md's naming; the 22 scored joints among them)."""
+    names = {"hips", "head_end"} | {name for name, *_ in naming.TEMPLATES["head"]}
+    for kind in ("leg", "arm"):
+        stems = [name for name, *_ in naming.TEMPLATES[kind]][:-1] + [naming.TIPS[kind][:-4]]
+        for side in (".L", ".R"):
+            names |= {stem + side for stem in stems[:-1]} | {stems[-1] + side + "_end"}
+    return names
+
+
+def skeleton_of(named) -> tuple:
+    """Joint names and parents of the integrated skeleton.
+
+    In human mode, joints the naming could not give a template role (extra cuts of a limb by
+    motion, e.g. ``shin.L.001``) are left out and their children hang from the nearest kept
+    ancestor: a retargeting skeleton has one knee per leg, and spurious joints would otherwise
+    compete with the real ones (they lower E_dist but raise the chamfer distance).
+    """
+    names = list(named.names)
+    parents = np.asarray(named.parents)
+    if named.mode != "human":
+        return names, parents
+    template = human_template_names()
+    keep = [j for j, name in enumerate(names) if name in template]
+    new_index = {j: k for k, j in enumerate(keep)}
+    new_parents = []
+    for j in keep:
+        p = int(parents[j])
+        while p >= 0 and p not in new_index:
+            p = int(parents[p])
+        new_parents.append(new_index.get(p, -1))
+    return [names[j] for j in keep], np.asarray(new_parents)
 
 
 def _rest_index(options, frames, reference) -> int:
