@@ -42,7 +42,7 @@ def run_case(case: str, frames: int, out: Path, jobs: int, reuse_shape: bool) ->
     capture_dir = out / case
     gt_path = capture_dir / "ground_truth.json"
     if not gt_path.exists() or len(evaluate.read_ground_truth(gt_path).frames) != frames:
-        synthetic.write_capture(capture_dir, motion_for(case, frames), jobs=jobs)
+        synthetic.write_capture(capture_dir, motion_for(case, frames), jobs=jobs or 2)
     truth = evaluate.read_ground_truth(gt_path)
     options = pipeline.PipelineOptions(source=str(capture_dir / "meshes"), jobs=jobs,
                                        cache=str(out / "cache") if reuse_shape else None)
