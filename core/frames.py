@@ -312,6 +312,10 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
     try:
         for i in range(n):
             if cached[i] is not None:
+                # The key is the content: the same surface may stand at another frame number
+                # (a motion that returns to its first pose) or in another capture.
+                cached[i].frame = int(capture.frames[i])
+                cached[i].source = capture.name(i)
                 done += 1
                 yield ("frame", done, n, cached[i])
                 continue

@@ -99,36 +99,38 @@ class IntervalModel:
         for k, (a, b, w) in self.insertions.items():
             joints[:, k] = (1.0 - w) * nodes[:, a] + w * nodes[:, b]
         if self.named.mode == "human":
-            place_hips_on_thighs(self.named, joints, nodes, self.thigh_guides)
+            place_limb_roots(self.named, joints, nodes, self.root_guides)
         return joints
 
     def prepare_named(self) -> None:
-        """Precompute the node-path insertions and the thigh guides of the named skeleton."""
+        """Precompute the node-path insertions and the limb-root guides of the named skeleton."""
         import networkx as nx
         self.insertions = self.path_insertions()
-        self.thigh_guides = {}
+        self.root_guides = {}
         graph = nx.Graph()
         graph.add_edges_from(map(tuple, self.piece.edges))
         rest = self.named_joints_rest()
         rest_nodes = self.tracks[self.piece.reference]
-        for side in (".L", ".R"):
-            names = self.named.names
-            if "shin" + side not in names or "thigh" + side not in names:
-                continue
-            knee = rest[names.index("shin" + side)]
-            hip = rest[names.index("thigh" + side)]
-            # model nodes of this leg: nearest to the knee, then the path up to the hip
-            a = int(np.argmin(np.linalg.norm(rest_nodes - knee, axis=1)))
-            b = int(np.argmin(np.linalg.norm(rest_nodes - hip, axis=1)))
-            if a == b or not nx.has_path(graph, a, b):
-                continue
-            path = nx.shortest_path(graph, a, b)
-            arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(rest_nodes[path], axis=0),
-                                                      axis=1))]
-            # well below the crotch, whose coarse region joins the legs with one long edge
-            ankle = rest[names.index("foot" + side)]
-            reach = min(0.6 * arc[-1], 0.6 * np.linalg.norm(ankle - knee))
-            self.thigh_guides[side] = path[max(1, int(np.searchsorted(arc, reach, "right")) - 1)]
+        names = self.named.names
+        for (root, middle, distal), _ in LIMB_ROOTS.items():
+            for side in (".L", ".R"):
+                if any(n + side not in names for n in (root, middle, distal[0])):
+                    continue
+                mid = rest[names.index(middle + side)]
+                top = rest[names.index(root + side)]
+                # model nodes of this limb: nearest to the middle joint, then the path up
+                a = int(np.argmin(np.linalg.norm(rest_nodes - mid, axis=1)))
+                b = int(np.argmin(np.linalg.norm(rest_nodes - top, axis=1)))
+                if a == b or not nx.has_path(graph, a, b):
+                    continue
+                path = nx.shortest_path(graph, a, b)
+                arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(rest_nodes[path], axis=0),
+                                                          axis=1))]
+                # well inside the limb: where it meets the trunk the regions are coarse
+                below = rest[names.index(distal[0] + side)]
+                reach = min(0.6 * arc[-1], 0.6 * np.linalg.norm(below - mid))
+                guide = path[max(1, int(np.searchsorted(arc, reach, "right")) - 1)]
+                self.root_guides[(root, middle, distal, side)] = guide
 
     def named_joints_rest(self) -> np.ndarray:
         joints = self.named.positions(self.piece.rest[None])[0]
@@ -138,24 +140,36 @@ class IntervalModel:
         return joints
 
     insertions: dict = None
-    thigh_guides: dict = None
+    root_guides: dict = None
 
 
-def place_hips_on_thighs(named, joints: np.ndarray, nodes: np.ndarray, guides: dict) -> None:
-    """Put each hip joint (``thigh.L/R``) on its thigh's axis, a shin's length above the knee.
+#: Limb roots placed on their limb's axis: (root, middle, distal chain) -> length of the root
+#: segment over the distal chain's length (Winter: thigh 0.245 H / shin 0.246 H; upper arm
+#: 0.186 H / (forearm 0.146 H + hand 0.108 H)).
+LIMB_ROOTS = {("thigh", "shin", ("foot",)): 0.245 / 0.246,
+              ("upper_arm", "forearm", ("hand", "hand_end")): 0.186 / 0.254}
 
-    The legs' pERG branches meet the trunk at the crotch, below and inside the hip joints, so
-    neither motion nor the path places the hip; the thigh's axis does (the femur runs from the
-    knee to the hip), and thigh and shin are about equally long (Winter: 0.245 H and 0.246 H).
+
+def place_limb_roots(named, joints: np.ndarray, nodes: np.ndarray, guides: dict) -> None:
+    """Put each hip (``thigh``) and shoulder (``upper_arm``) joint on its limb segment's axis.
+
+    A limb's pERG branch meets the trunk inside the body (the legs at the crotch, the arms where
+    the shoulders join the neck), away from the hip or shoulder joint, so neither motion nor the
+    branch point places the joint; the limb's own axis does (the femur runs from the knee to the
+    hip, the humerus from the elbow to the shoulder), at the anthropometric length of the
+    segment relative to the one below it.
     """
     names = named.names
-    for side, guide in guides.items():
-        hip, knee, ankle = (names.index(n + side) for n in ("thigh", "shin", "foot"))
-        # the thigh's direction from its lower part (near the crotch the legs merge)
-        direction = nodes[:, guide] - joints[:, knee]
+    for (root, middle, distal, side), guide in guides.items():
+        top, mid = names.index(root + side), names.index(middle + side)
+        chain = [mid] + [names.index(n + side if not n.endswith("_end")
+                                     else n[:-4] + side + "_end") for n in distal]
+        direction = nodes[:, guide] - joints[:, mid]
         direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
-        shin_length = np.median(np.linalg.norm(joints[:, ankle] - joints[:, knee], axis=1))
-        joints[:, hip] = joints[:, knee] + shin_length * direction
+        below = sum(np.linalg.norm(joints[:, b] - joints[:, a], axis=1)
+                    for a, b in zip(chain, chain[1:]))
+        length = LIMB_ROOTS[(root, middle, distal)] * np.median(below)
+        joints[:, top] = joints[:, mid] + length * direction
 
 
 def graph_arrays(perg):

@@ -115,11 +115,12 @@ def test_cache_is_reused_and_keyed(walk):
     # Poison one entry: a re-run must take the cached object, not recompute it.
     with open(os.path.join(cache, key + ".pkl"), "rb") as fh:
         s = pickle.load(fh)
-    s.source = "from-cache"
+    s.timings = {"from-cache": 1.0}
     with open(os.path.join(cache, key + ".pkl"), "wb") as fh:
         pickle.dump(s, fh)
     again = list(analyse_sequence(capture, ShapeParams(), jobs=1, cache=cache))
-    assert again[0][3].source == "from-cache"
+    assert again[0][3].timings == {"from-cache": 1.0}
+    assert again[0][3].frame == capture.frames[0] and again[0][3].source == capture.name(0)
     assert [(k, d, t) for k, d, t, _ in again] == [("frame", i + 1, len(capture.frames))
                                                   for i in range(len(capture.frames))]
     assert again[5][3].topology.signature == structures[5].topology.signature
@@ -177,3 +178,15 @@ def test_bad_frame_in_pool_is_one_line_input_error(tmp_path):
     with pytest.raises(InputError) as e:
         _run(open_capture(d), jobs=2)
     assert "f3.ply" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_cached_structures_take_the_frame_number_of_their_place(walk, tmp_path):
+    """The cache key is the content: a pose that comes back later must not bring its old
+    frame number along (a motion that ends where it starts)."""
+    capture = walk[0]
+    mesh = capture.load(0)
+    same = MeshArraysCapture([7, 8, 9], [mesh.vertices] * 3, [mesh.faces] * 3)
+    cache = str(tmp_path / "cache")
+    first = _run(same, jobs=1, cache=cache)
+    again = _run(same, jobs=1, cache=cache)
+    assert [s.frame for s in first] == [7, 8, 9] == [s.frame for s in again]
