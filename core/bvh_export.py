@@ -31,14 +31,12 @@ Naming presets (Blender/Rigify default, Mixamo, Unreal) rename bones at export.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
+from .result import write_text_atomic
 
 # ---------------------------------------------------------------------------------------------
 # Naming presets
@@ -514,18 +512,3 @@ def write_bvh(result, path, fps: float = 30.0, scale: float = 1.0, naming: str =
     """Write :func:`bvh_text` to ``path`` atomically (temporary file renamed into place)."""
     text = bvh_text(result, fps=fps, scale=scale, naming=naming, rest_frame=rest_frame)
     write_text_atomic(text, path)
-
-
-def write_text_atomic(text: str, path) -> None:
-    """Write ``text`` through a temporary file in the same folder, then rename it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

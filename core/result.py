@@ -159,19 +159,25 @@ def _jsonable(value):
     return value
 
 
-def write_json_atomic(data: dict, path) -> None:
-    """Write ``data`` as JSON to ``path`` through a temporary file in the same folder."""
+def write_text_atomic(text: str, path) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder, then rename it,
+    so a failed run never leaves a half-written file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as handle:
-            json.dump(data, handle, separators=(",", ":"))
+            handle.write(text)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def write_json_atomic(data: dict, path) -> None:
+    """Write ``data`` as JSON to ``path`` atomically (see :func:`write_text_atomic`)."""
+    write_text_atomic(json.dumps(data, separators=(",", ":")), path)
 
 
 def write_result(result: KinematicResult, path) -> None:

@@ -13,39 +13,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import bpy
-import numpy as np
 from bpy.props import BoolProperty, FloatProperty, IntProperty, StringProperty
 
 from ..core.errors import InputError, ReebRigError
+from .sequence import key_visibility
 
 MULTIVIEW_KEY = "reebrig_multiview"
-_CONSTANT = 0
-
-
-def _key_visibility(obj, frame: int, first: int, last: int) -> None:
-    """Show ``obj`` only at ``frame`` (constant keys on hide_viewport / hide_render)."""
-    from bpy_extras import anim_utils
-
-    adt = obj.animation_data_create()
-    action = bpy.data.actions.new(f"{obj.name}Visibility")
-    slot = action.slots.new(obj.id_type, "Slot")
-    bag = anim_utils.action_ensure_channelbag_for_slot(action, slot)
-    adt.action, adt.action_slot = action, slot
-    keys = [(frame, 0.0)]
-    if frame > first:
-        keys.insert(0, (first - 1, 1.0))
-    if frame < last:
-        keys.append((frame + 1, 1.0))
-    co = np.array(keys, dtype=np.float32).ravel()
-    for prop in ("hide_viewport", "hide_render"):
-        curve = bag.fcurves.new(data_path=prop)
-        curve.keyframe_points.add(len(keys))
-        curve.keyframe_points.foreach_set("co", co)
-        curve.keyframe_points.foreach_set("interpolation",
-                                          np.full(len(keys), _CONSTANT, dtype=np.int32))
-        curve.update()
-
-
 def open_multiview(context, directory, use_scene_cameras: bool = False, **options):
     """The ``MultiViewCapture`` of a folder, with cameras from ``cameras.json`` or from the
     scene (``use_scene_cameras``: images in ``<directory>/<camera name>/``)."""
@@ -90,7 +63,7 @@ def import_multiview(context, directory, resolution: int = 128, threshold: float
             created.append(obj)
             obj[FRAME_KEY] = int(frame)
             collection.objects.link(obj)
-            _key_visibility(obj, int(frame), numbers[0], numbers[-1])
+            key_visibility(obj, int(frame), numbers[0], numbers[-1])
             if progress:
                 progress(i + 1, len(numbers))
     except BaseException:

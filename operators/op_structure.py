@@ -28,7 +28,7 @@ def _clear(scene):
 
 def show_structure(context, arm) -> tuple:
     """Markers and per-frame graph meshes for a ReebRig armature; returns their counts."""
-    from .sequence import _key_visibility
+    from .sequence import key_visibility
     from .writers import stored_graphs, stored_result
     scene = context.scene
     result = stored_result(arm)
@@ -51,7 +51,7 @@ def show_structure(context, arm) -> tuple:
             obj.display_type = "WIRE"
             obj.show_in_front = True
             collection.objects.link(obj)
-            _key_visibility(obj, g["frame"], min(frames), max(frames))
+            key_visibility(obj, g["frame"], min(frames), max(frames))
     return len(result.intervals), len(graphs)
 
 

@@ -29,7 +29,8 @@ FRAME_KEY = "reebrig_frame"
 _CONSTANT = 0
 
 
-def _key_visibility(obj, frame: int, first: int, last: int) -> None:
+def key_visibility(obj, frame: int, first: int, last: int) -> None:
+    """Show ``obj`` only at ``frame`` (constant keys on hide_viewport / hide_render)."""
     adt = obj.animation_data_create()
     action = bpy.data.actions.new(f"{obj.name}Visibility")
     slot = action.slots.new(obj.id_type, "Slot")
@@ -166,7 +167,7 @@ def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frame
             created.append(obj)
             obj[FRAME_KEY] = int(frame)
             collection.objects.link(obj)
-            _key_visibility(obj, int(frame), numbers[0], numbers[-1])
+            key_visibility(obj, int(frame), numbers[0], numbers[-1])
     except BaseException:
         for obj in created:
             mesh = obj.data
