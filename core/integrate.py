@@ -100,6 +100,8 @@ class IntervalModel:
             joints[:, k] = (1.0 - w) * nodes[:, a] + w * nodes[:, b]
         if self.named.mode == "human":
             place_limb_roots(self.named, joints, nodes, self.root_guides)
+            for k, point in self.axial_fixes.items():
+                joints[:, k] = axial_point(joints, self.named, point)
         return joints
 
     def prepare_named(self) -> None:
@@ -112,6 +114,7 @@ class IntervalModel:
         rest = self.named_joints_rest()
         rest_nodes = self.tracks[self.piece.reference]
         names = self.named.names
+        self.axial_fixes = axial_fixes(self.named, rest) if self.named.mode == "human" else {}
         for (root, middle, distal), _ in LIMB_ROOTS.items():
             for side in (".L", ".R"):
                 if any(n + side not in names for n in (root, middle, distal[0])):
@@ -141,6 +144,7 @@ class IntervalModel:
 
     insertions: dict = None
     root_guides: dict = None
+    axial_fixes: dict = None
 
 
 #: Limb roots placed on their limb's axis: (root, middle, distal chain) -> length of the root
@@ -170,6 +174,44 @@ def place_limb_roots(named, joints: np.ndarray, nodes: np.ndarray, guides: dict)
                     for a, b in zip(chain, chain[1:]))
         length = LIMB_ROOTS[(root, middle, distal)] * np.median(below)
         joints[:, top] = joints[:, mid] + length * direction
+
+
+#: Tolerance, in body heights, of a found trunk joint around its template place.
+AXIAL_TOLERANCE = 0.05
+
+
+def axial_point(joints: np.ndarray, named, fraction: float) -> np.ndarray:
+    """The point ``fraction`` of the way from ``hips`` to ``head_end``, (F, 3)."""
+    hips, top = named.names.index("hips"), named.names.index("head_end")
+    return joints[:, hips] + fraction * (joints[:, top] - joints[:, hips])
+
+
+def axial_fixes(named, rest: np.ndarray) -> dict:
+    """Trunk joints found far from their template place, and the template's fraction for each.
+
+    The trunk barely moves on its own, so a trunk joint "found" by the clustering is mostly a
+    cut near the legs' or arms' junction (a spine joint at the pelvis); where it lies more than
+    ``AXIAL_TOLERANCE`` of the body height from the template's place on the hips -> head-top
+    line, the template's place is taken.
+    """
+    names = named.names
+    if "hips" not in names or "head_end" not in names:
+        return {}
+    span = naming.TEMPLATES["head"][-1][1]          # hips, in body heights from the head top
+    height = float(np.linalg.norm(rest[names.index("head_end")] - rest[names.index("hips")])
+                   / span)
+    fixes = {}
+    for name, from_top, *_ in naming.TEMPLATES["head"][:-1]:
+        if name not in names:
+            continue
+        k = names.index(name)
+        fraction = 1.0 - from_top / span
+        if named.inserted[k]:
+            continue
+        if np.linalg.norm(rest[k] - axial_point(rest[None], named, fraction)[0]) > \
+                AXIAL_TOLERANCE * height:
+            fixes[k] = fraction
+    return fixes
 
 
 def graph_arrays(perg):
