@@ -62,6 +62,32 @@ class IntervalModel:
             out[:, j] = np.einsum("fij,j->fi", R, piece.rest[j]) + t
         return out
 
+    def link_lengths(self) -> dict:
+        """Length along the body (the model's node path at rest) of every link of the piecewise
+        structure's tree, ``(min(j, p), max(j, p)) -> length``; at least the straight length."""
+        import networkx as nx
+        piece = self.piece
+        rest_nodes = self.tracks[piece.reference]
+        graph = nx.Graph()
+        for a, b in piece.edges:
+            graph.add_edge(int(a), int(b), length=float(np.linalg.norm(rest_nodes[a] -
+                                                                        rest_nodes[b])))
+        links = {}
+        for j, p in enumerate(piece.parents):
+            if p < 0:
+                continue
+            a, b = int(piece.node[j]), int(piece.node[p])
+            straight = float(np.linalg.norm(piece.rest[j] - piece.rest[p]))
+            try:
+                along = nx.shortest_path_length(graph, a, b, weight="length")
+            except (nx.NetworkXNoPath, nx.NodeNotFound):
+                along = 0.0
+            # the joints themselves sit off their nodes (functional centres, surface tips)
+            along += float(np.linalg.norm(piece.rest[j] - rest_nodes[a]))
+            along += float(np.linalg.norm(piece.rest[p] - rest_nodes[b]))
+            links[(min(j, int(p)), max(j, int(p)))] = max(straight, along)
+        return links
+
     def path_insertions(self) -> dict:
         """For each joint the naming inserted between two found joints, the same fraction of
         the way along the model's node path between them: ``k -> (node_a, node_b, w)``.
@@ -320,7 +346,8 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
         model.interval = iv
         extend_ends_to_surface(model, structures)
         model.named = naming.name_joints(model.piece.parents, model.piece.rest,
-                                         model.piece.positions, mode=mode, facing=facing)
+                                         model.piece.positions, mode=mode, facing=facing,
+                                         links=model.link_lengths())
         facing = model.named.facing
         model.prepare_named()
         models.append(model)
@@ -401,7 +428,9 @@ def human_template_names() -> set:
     """The joints of the human template (DESIGN.md's naming; the 22 scored joints among them)."""
     names = {"hips", "head_end"} | {name for name, *_ in naming.TEMPLATES["head"]}
     for kind in ("leg", "arm"):
-        stems = [name for name, *_ in naming.TEMPLATES[kind]][:-1] + [naming.TIPS[kind][:-4]]
+        # optional template joints (the clavicle's start) are left out: at most 24 joints
+        stems = [name for name, _, _, optional in naming.TEMPLATES[kind][:-1] if not optional]
+        stems += [naming.TIPS[kind][:-4]]
         for side in (".L", ".R"):
             names |= {stem + side for stem in stems[:-1]} | {stems[-1] + side + "_end"}
     return names

@@ -169,11 +169,18 @@ def _path(adj, a, b):
     return out[::-1]
 
 
-def _arc(X, path):
-    """Cumulative arc lengths (len(path),) along a path of joint indices."""
+def _arc(X, path, links=None):
+    """Cumulative arc lengths (len(path),) along a path of joint indices.
+
+    ``links`` optionally maps a tree edge ``(min(a, b), max(a, b))`` to its length along the
+    body (the pERG path between the two joints), which a bent limb's straight line cuts short.
+    """
     if len(path) < 2:
         return np.zeros(len(path))
     seg = np.linalg.norm(np.diff(X[path], axis=0), axis=-1)
+    if links:
+        seg = np.array([max(d, links.get((min(a, b), max(a, b)), 0.0))
+                        for d, a, b in zip(seg, path[:-1], path[1:])])
     return np.concatenate([[0.0], np.cumsum(seg)])
 
 
@@ -252,7 +259,7 @@ def align_to_template(dists, template, extra_cost=_EXTRA_COST):
     return match
 
 
-def complete_branch(X, chain, kind, height, side=""):
+def complete_branch(X, chain, kind, height, side="", links=None):
     """Name one branch and insert the template joints that motion did not find.
 
     Parameters
@@ -267,6 +274,8 @@ def complete_branch(X, chain, kind, height, side=""):
         Body height H (template distances are fractions of it).
     side : str
         ``".L"``, ``".R"`` or ``""``, appended to the names.
+    links : dict, optional
+        Lengths along the body of the tree's edges (see :func:`name_joints`).
 
     Returns
     -------
@@ -280,7 +289,7 @@ def complete_branch(X, chain, kind, height, side=""):
     tpl = TEMPLATES[kind][:-1][::-1]               # interior, attachment side first
     attach_d = TEMPLATES[kind][-1][1]
     chain = list(chain)
-    arc = _arc(X, chain)
+    arc = _arc(X, chain, links)
     total = arc[-1]
     from_tip = (total - arc) / height              # distance from the tip in H
     interior = list(range(1, len(chain) - 1))
@@ -479,7 +488,7 @@ def _median(adj, a, b, c):
 
 
 def name_joints(parents, rest, positions=None, mode="human", roles=None, up=(0.0, 0.0, 1.0),
-                facing=None) -> NamedSkeleton:
+                facing=None, links=None) -> NamedSkeleton:
     """Label a joint tree for retargeting, completing a human one from the template.
 
     Parameters
@@ -498,6 +507,10 @@ def name_joints(parents, rest, positions=None, mode="human", roles=None, up=(0.0
         The up axis (Z).
     facing : 3-vector, optional
         Force the forward direction instead of estimating it.
+    links : dict, optional
+        ``(min(a, b), max(a, b)) -> length`` of tree edges measured along the body (the pERG
+        path between the joints); template distances are then measured along the limb, not on
+        the straight line that a bent arm or a foot's corner cuts short. Default: straight.
 
     Returns
     -------
@@ -528,7 +541,7 @@ def name_joints(parents, rest, positions=None, mode="human", roles=None, up=(0.0
     if mode == "human":
         human = _human_roles(adj, X, P, up, ends, roles)
         if human is not None:
-            return _name_human(adj, X, P, up, human, facing)
+            return _name_human(adj, X, P, up, human, facing, links)
     return _name_auto(adj, X, P, up, ends, facing)
 
 
@@ -549,7 +562,7 @@ def _human_roles(adj, X, P, up, ends, roles):
     return _classify_human(adj, X, P, up, ends)
 
 
-def _name_human(adj, X, P, up, roles, facing):
+def _name_human(adj, X, P, up, roles, facing, links=None):
     head, feet, hands = roles
     hips = _median(adj, feet[0], feet[1], head)
     axial = _path(adj, hips, head)
@@ -605,7 +618,8 @@ def _name_human(adj, X, P, up, roles, facing):
         if gname.startswith("arm") and pending_other:
             pending_other = _add_other(adj, pending_other, at, out_names, out_u, out_v, out_t,
                                        out_par)
-        entries = complete_branch(X, chain, kind, H, side)
+        # a bent arm's straight line cuts its length short; trunk and legs keep their lines
+        entries = complete_branch(X, chain, kind, H, side, links if kind == "arm" else None)
         parent = at[chain[0]]
         if kind == "arm" and chain[0] in axial_set:
             parent = _shoulder_attachment(parent, branches["axial"], out_u, out_v, out_t, X,

@@ -332,3 +332,19 @@ def test_arms_hang_from_the_chest_when_their_junction_is_low():
     sk = naming.name_joints(parents, X)
     assert sk.names[sk.parents[sk.index("upper_arm.L")]] == "spine.001"
     assert not sk.inserted.any()
+
+
+def test_links_measure_a_bent_arm_along_the_body():
+    """With a bent arm the straight line from its one found joint to the hand tip is short;
+    measured along the body (``links``) the found joint is the shoulder, not the elbow."""
+    from core.naming import complete_branch
+    H = 1.75
+    # chest (attachment), the shoulder found by motion, hand tip folded back to the hip
+    X = np.array([[0.0, 0.0, 1.30], [0.20, 0.0, 1.42], [0.15, 0.0, 0.95]])
+    chain = [0, 1, 2]
+    straight = {name: u for name, u, v, t in complete_branch(X, chain, "arm", H, ".L")
+                if u == v}
+    along = complete_branch(X, chain, "arm", H, ".L", links={(1, 2): 0.44 * H})
+    found = {name: u for name, u, v, t in along if u == v}
+    assert found.get("upper_arm.L") == 1
+    assert straight.get("upper_arm.L") != 1
