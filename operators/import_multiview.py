@@ -16,7 +16,7 @@ import bpy
 from bpy.props import BoolProperty, FloatProperty, IntProperty, StringProperty
 
 from ..core.errors import InputError, ReebRigError
-from .sequence import key_visibility
+from .sequence import add_frame_objects
 
 MULTIVIEW_KEY = "reebrig_multiview"
 def open_multiview(context, directory, use_scene_cameras: bool = False, **options):
@@ -46,33 +46,17 @@ def import_multiview(context, directory, resolution: int = 128, threshold: float
         One object per frame (``reebrig_frame`` set), visible only at its frame; nothing is
         left in the scene when a frame fails.
     """
-    from .sequence import FRAME_KEY
-    from .writers import mesh_from_arrays
-
     capture = open_multiview(context, directory, use_scene_cameras, resolution=resolution,
                              threshold=threshold, frames=frames)
     numbers = list(capture.frames)
     name = Path(str(capture.path)).name or "MultiView"
     collection = bpy.data.collections.new(f"{name} hull")
-    created = []
-    try:
-        for i, frame in enumerate(numbers):
-            tm = capture.load(i)
-            mesh = mesh_from_arrays(f"{name}_hull_{frame:04d}", tm.vertices, tm.faces)
-            obj = bpy.data.objects.new(mesh.name, mesh)
-            created.append(obj)
-            obj[FRAME_KEY] = int(frame)
-            collection.objects.link(obj)
-            key_visibility(obj, int(frame), numbers[0], numbers[-1])
-            if progress:
-                progress(i + 1, len(numbers))
-    except BaseException:
-        for obj in created:
-            mesh = obj.data
-            bpy.data.objects.remove(obj)
-            bpy.data.meshes.remove(mesh)
-        bpy.data.collections.remove(collection)
-        raise
+
+    def hull_arrays(i):
+        hull = capture.load(i)
+        return hull.vertices, hull.faces
+
+    add_frame_objects(collection, numbers, f"{name}_hull_", hull_arrays, progress)
     context.scene.collection.children.link(collection)
     collection[MULTIVIEW_KEY] = str(capture.path)
     context.scene.frame_start, context.scene.frame_end = numbers[0], numbers[-1]

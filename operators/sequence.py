@@ -51,6 +51,35 @@ def key_visibility(obj, frame: int, first: int, last: int) -> None:
         curve.update()
 
 
+def add_frame_objects(collection, numbers, prefix: str, arrays_of, progress=None) -> list:
+    """One mesh object per frame in ``collection``, each visible only at its frame.
+
+    ``arrays_of(i)`` gives frame ``i``'s (vertices, faces). When any frame fails, every object
+    made so far and the collection are removed before the error goes on, so the scene is left
+    as it was.
+    """
+    created = []
+    try:
+        for i, frame in enumerate(numbers):
+            vertices, faces = arrays_of(i)
+            mesh = mesh_from_arrays(f"{prefix}{frame:04d}", vertices, faces)
+            obj = bpy.data.objects.new(mesh.name, mesh)
+            created.append(obj)
+            obj[FRAME_KEY] = int(frame)
+            collection.objects.link(obj)
+            key_visibility(obj, int(frame), numbers[0], numbers[-1])
+            if progress:
+                progress(i + 1, len(numbers))
+    except BaseException:
+        for obj in created:
+            mesh = obj.data
+            bpy.data.objects.remove(obj)
+            bpy.data.meshes.remove(mesh)
+        bpy.data.collections.remove(collection)
+        raise
+    return created
+
+
 def _raw_mesh(file: str, up: str, scale: float):
     """A frame's file as it is (no repair: the viewport shows the data), Z-up metres."""
     import trimesh
@@ -152,29 +181,9 @@ def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frame
     if stream:
         obj = streaming_object(source.name or "Capture", numbers, files, up=up, scale=scale)
         collection.objects.link(obj)
-        scene.collection.children.link(collection)
-        collection[SOURCE_KEY] = str(source)
-        collection["reebrig_up"] = up
-        collection["reebrig_scale"] = float(scale)
-        scene.frame_start, scene.frame_end = numbers[0], numbers[-1]
-        return collection
-    created = []
-    try:
-        for i, frame in enumerate(numbers):
-            vertices, faces = _raw_mesh(capture.name(i), up, scale)
-            mesh = mesh_from_arrays(f"{source.name}_{frame:04d}", vertices, faces)
-            obj = bpy.data.objects.new(mesh.name, mesh)
-            created.append(obj)
-            obj[FRAME_KEY] = int(frame)
-            collection.objects.link(obj)
-            key_visibility(obj, int(frame), numbers[0], numbers[-1])
-    except BaseException:
-        for obj in created:
-            mesh = obj.data
-            bpy.data.objects.remove(obj)
-            bpy.data.meshes.remove(mesh)
-        bpy.data.collections.remove(collection)
-        raise
+    else:
+        add_frame_objects(collection, numbers, f"{source.name}_",
+                          lambda i: _raw_mesh(capture.name(i), up, scale))
     scene.collection.children.link(collection)
     collection[SOURCE_KEY] = str(source)
     collection["reebrig_up"] = up
