@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import networkx as nx
 import numpy as np
 
 from . import clustering, deform, motion, naming, similarity, skinning, topology
@@ -62,16 +63,22 @@ class IntervalModel:
             out[:, j] = np.einsum("fij,j->fi", R, piece.rest[j]) + t
         return out
 
+    def node_graph(self):
+        """The model's tree over its nodes, edges weighted by their rest ``length`` (built once)."""
+        if self._node_graph is None:
+            rest_nodes = self.tracks[self.piece.reference]
+            self._node_graph = nx.Graph()
+            for a, b in self.piece.edges:
+                self._node_graph.add_edge(int(a), int(b), length=float(
+                    np.linalg.norm(rest_nodes[a] - rest_nodes[b])))
+        return self._node_graph
+
     def link_lengths(self) -> dict:
         """Length along the body (the model's node path at rest) of every link of the piecewise
         structure's tree, ``(min(j, p), max(j, p)) -> length``; at least the straight length."""
-        import networkx as nx
         piece = self.piece
         rest_nodes = self.tracks[piece.reference]
-        graph = nx.Graph()
-        for a, b in piece.edges:
-            graph.add_edge(int(a), int(b), length=float(np.linalg.norm(rest_nodes[a] -
-                                                                        rest_nodes[b])))
+        graph = self.node_graph()
         links = {}
         for j, p in enumerate(piece.parents):
             if p < 0:
@@ -95,10 +102,8 @@ class IntervalModel:
         The straight line between two found joints cuts corners the body does not (a leg
         whose knee and ankle never bend: hips -> toe tip); the node path follows the limb.
         """
-        import networkx as nx
         piece, named = self.piece, self.named
-        graph = nx.Graph()
-        graph.add_edges_from(map(tuple, piece.edges))
+        graph = self.node_graph()
         rest_nodes = self.tracks[piece.reference]
         out = {}
         limbs = {k for name, members in named.branches.items()
@@ -132,11 +137,9 @@ class IntervalModel:
 
     def prepare_named(self) -> None:
         """Precompute the node-path insertions and the limb-root guides of the named skeleton."""
-        import networkx as nx
         self.insertions = self.path_insertions()
         self.root_guides = {}
-        graph = nx.Graph()
-        graph.add_edges_from(map(tuple, self.piece.edges))
+        graph = self.node_graph()
         rest = self.named_joints_rest()
         rest_nodes = self.tracks[self.piece.reference]
         names = self.named.names
@@ -171,6 +174,7 @@ class IntervalModel:
     insertions: dict = None
     root_guides: dict = None
     axial_fixes: dict = None
+    _node_graph: object = None
 
 
 #: Limb roots placed on their limb's axis: (root, middle, distal chain) -> length of the root
