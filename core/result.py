@@ -109,11 +109,11 @@ class KinematicResult:
                        for n, p in zip(self.joint_names, self.parents)],
             "positions": np.round(self.positions, 6).tolist(),
             "intervals": [dict(i) for i in self.intervals],
-            "parameters": _jsonable(self.parameters),
+            "parameters": jsonable(self.parameters),
             "reebrig_version": self.reebrig_version,
         }
         for key, value in self.extras.items():
-            data[key] = _jsonable(value)
+            data[key] = jsonable(value)
         return data
 
 
@@ -141,7 +141,9 @@ def _structure_problem(frames, names, parents, positions) -> str | None:
     return None
 
 
-def _jsonable(value):
+def jsonable(value):
+    """``value`` with numpy arrays and scalars turned into plain JSON types (floats rounded to
+    micrometres; non-finite floats become null)."""
     if isinstance(value, np.ndarray):
         return np.round(value, 6).tolist() if value.dtype.kind == "f" else value.tolist()
     if isinstance(value, (np.floating,)):
@@ -151,9 +153,9 @@ def _jsonable(value):
     if isinstance(value, (np.bool_,)):
         return bool(value)
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value

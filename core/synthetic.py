@@ -33,6 +33,7 @@ import numpy as np
 from .body import (ANKLE_HEIGHT, FK_PARENTS, J, JOINTS, SCORED, SCORED_PARENTS, EXTREMITIES,
                    Body, rest_pose, sole_heights)
 from .errors import InputError
+from .result import jsonable
 
 FORMAT = "reebrig-ground-truth"
 VERSION = 1
@@ -568,7 +569,7 @@ def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: 
     params = {"height": H, "voxel": body.voxel, "blend": body.blend, "fps": motion.fps,
               "stride": motion.parameters.get("stride", 1), "cameras": int(cameras),
               "image_size": int(image_size), "motion": motion.name, "source": motion.source,
-              "frame_count": total, "motion_parameters": _jsonable(motion.parameters)}
+              "frame_count": total, "motion_parameters": jsonable(motion.parameters)}
     doc = {"format": FORMAT, "version": VERSION, "height": H, "up": "Z", "units": "m",
            "joints": [{"name": n, "parent": p} for n, p in zip(SCORED, SCORED_PARENTS)],
            "parameters": params, "frames": frames_doc}
@@ -582,18 +583,6 @@ def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: 
                           voxel=body.voxel, height=H, cameras=int(cameras),
                           seconds=time.perf_counter() - t0,
                           watertight=all(r["watertight"] for r in results))
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def demo_capture(out_dir, cameras: int = 0, jobs: int = 1, progress=None) -> CaptureSummary:
