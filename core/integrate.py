@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import networkx as nx
 import numpy as np
 
-from . import clustering, deform, motion, naming, similarity, skinning, topology
+from . import axial, clustering, deform, motion, naming, similarity, skinning, topology
 from .errors import StructureError
 from .result import KinematicResult
 
@@ -133,7 +133,56 @@ class IntervalModel:
             place_limb_roots(self.named, joints, nodes, self.root_guides)
             for k, point in self.axial_fixes.items():
                 joints[:, k] = axial_point(joints, self.named, point)
+            if self.axial_path is not None:
+                top = self.named.names.index("head_end")
+                line = np.concatenate([joints[:, top][:, None], nodes[:, self.axial_path]], 1)
+                for k, fraction in self.axial_places.items():
+                    joints[:, k] = point_along(line, fraction)
         return joints
+
+    def place_axial_by_shape(self, structures) -> None:
+        """Head, neck and spine joints from the neck's waist on the axial path (:mod:`core.axial`).
+
+        Sets ``axial_path`` (model nodes from the head top's node down to the hips' node) and
+        ``axial_places`` (joint -> fraction of that path's length, the head top's surface point
+        first); leaves them unset where the shape shows no waist.
+        """
+        named, piece = self.named, self.piece
+        names = named.names
+        if named.mode != "human" or "hips" not in names or "head_end" not in names:
+            return
+        rest_nodes = self.tracks[piece.reference]
+        all_joints = named.positions(piece.positions)
+        top_k, hips_k = names.index("head_end"), names.index("hips")
+        graph = self.node_graph()
+        a = int(np.argmin(np.linalg.norm(rest_nodes - all_joints[piece.reference, top_k],
+                                         axis=1)))
+        b = int(np.argmin(np.linalg.norm(rest_nodes - all_joints[piece.reference, hips_k],
+                                         axis=1)))
+        if a == b or a not in graph or b not in graph or not nx.has_path(graph, a, b):
+            return
+        path = nx.shortest_path(graph, a, b)
+        picks = np.unique(np.linspace(0, len(self.indices) - 1, axial.SAMPLE_FRAMES).astype(int))
+        lines = [np.vstack([all_joints[f, top_k], self.tracks[f][path]]) for f in picks]
+        occupancies = [structures[self.indices[f]].occupancy for f in picks]
+        waist = axial.waist_arc(lines, occupancies, named.height)
+        if waist is None:
+            return
+        rest_line = np.vstack([all_joints[piece.reference, top_k], rest_nodes[path]])
+        total = float(np.sum(np.linalg.norm(np.diff(rest_line, axis=0), axis=1)))
+        fractions = {}
+        span = naming.TEMPLATES["head"][-1][1] - _template_from_top("neck")
+        for name in names:
+            if name.startswith("spine") and _template_from_top(name) is not None:
+                fractions[name] = (naming.TEMPLATES["head"][-1][1] - _template_from_top(name)) / span
+        arcs = axial.axial_arcs(waist, named.height, total, fractions)
+        if arcs["neck"] >= total:
+            return
+        self.axial_path = path
+        self.axial_places = {names.index(name): float(np.clip(arc / total, 0.0, 1.0))
+                             for name, arc in arcs.items() if name in names}
+        for k in self.axial_places:
+            self.axial_fixes.pop(k, None)
 
     def prepare_named(self) -> None:
         """Precompute the node-path insertions and the limb-root guides of the named skeleton."""
@@ -174,6 +223,8 @@ class IntervalModel:
     insertions: dict = None
     root_guides: dict = None
     axial_fixes: dict = None
+    axial_path: list = None
+    axial_places: dict = None
     _node_graph: object = None
 
 
@@ -216,6 +267,22 @@ def axial_point(joints: np.ndarray, named, fraction: float) -> np.ndarray:
     return joints[:, hips] + fraction * (joints[:, top] - joints[:, hips])
 
 
+def _template_from_top(name):
+    """A trunk joint's distance from the head top in the human template (body heights)."""
+    return next((d for n, d, *_ in naming.TEMPLATES["head"] if n == name), None)
+
+
+def point_along(line: np.ndarray, fraction: float) -> np.ndarray:
+    """Points (F, 3) ``fraction`` of the way along polylines (F, P, 3), by arc length."""
+    seg = np.linalg.norm(np.diff(line, axis=1), axis=2)
+    arc = np.concatenate([np.zeros((len(line), 1)), np.cumsum(seg, axis=1)], axis=1)
+    target = fraction * arc[:, -1]
+    out = np.empty((len(line), 3))
+    for f in range(len(line)):
+        out[f] = [np.interp(target[f], arc[f], line[f, :, c]) for c in range(3)]
+    return out
+
+
 def axial_fixes(named, rest: np.ndarray) -> dict:
     """Trunk joints found far from their template place, and the template's fraction for each.
 
@@ -242,6 +309,34 @@ def axial_fixes(named, rest: np.ndarray) -> dict:
                 AXIAL_TOLERANCE * height:
             fixes[k] = fraction
     return fixes
+
+
+#: Facing cues of the body itself (its feet point forward, its knees bend forward); travel
+#: and Blender's default say little about a body that turns on the spot.
+ANATOMICAL_CUES = ("feet", "knees")
+
+
+def settle_facing(models, mode) -> None:
+    """Left and right of every interval from a cue the interval can trust.
+
+    Each interval first names its sides from its own motion. A body may turn between
+    intervals, so one facing for the whole sequence would swap the sides of the turned
+    intervals; an interval whose only cue is weak (travel, the default) takes the facing of the
+    nearest interval in time that the body's anatomy decided, and is named again with it.
+    """
+    strong = [m for m in models if m.named.facing_cue in ANATOMICAL_CUES]
+    if not strong:
+        longest = max(models, key=lambda m: len(m.indices))
+        strong = [longest]
+    for model in models:
+        if model in strong:
+            continue
+        centre = float(np.mean(model.indices))
+        nearest = min(strong, key=lambda m: abs(float(np.mean(m.indices)) - centre))
+        model.named = naming.name_joints(model.piece.parents, model.piece.rest,
+                                         model.piece.positions, mode=mode,
+                                         facing=nearest.named.facing,
+                                         links=model.link_lengths())
 
 
 def graph_arrays(perg):
@@ -340,24 +435,23 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
 
     # --- step 5: a piecewise kinematic structure per coherent interval
     models = []
-    coherent_runs = [iv for iv in intervals if iv.coherent]
-    # The longest interval decides the body's facing (left and right) for all of them.
-    coherent_runs.sort(key=lambda iv: -iv.length)
-    facing = None
+    coherent_runs = sorted((iv for iv in intervals if iv.coherent), key=lambda iv: iv.start)
     for k, iv in enumerate(coherent_runs):
         indices = [i for i, f in enumerate(frames) if iv.start <= f <= iv.end]
         model = interval_model(structures, indices, cluster_params, deform_params)
         model.interval = iv
         extend_ends_to_surface(model, structures)
         model.named = naming.name_joints(model.piece.parents, model.piece.rest,
-                                         model.piece.positions, mode=mode, facing=facing,
+                                         model.piece.positions, mode=mode,
                                          links=model.link_lengths())
-        facing = model.named.facing
-        model.prepare_named()
         models.append(model)
         yield progress("structure", k + 1, len(coherent_runs),
                        f"piecewise structure of frames {iv.start}-{iv.end}: "
                        f"{model.piece.n_articulations} joints from motion")
+    settle_facing(models, mode)
+    for model in models:
+        model.prepare_named()
+        model.place_axial_by_shape(structures)
     close_stage("structure")
 
     # --- step 6: integration: one named skeleton; every interval gives targets by name

@@ -68,6 +68,12 @@ TIPS = {"head": "head_end", "leg": "toe_end", "arm": "hand_end"}
 #: Path lengths hips -> head top and hips -> toe tip, in body heights.
 _AXIAL_H, _LEG_H = 0.43, 0.674
 _EXTRA_COST = 0.08
+#: Range of a limb's scale relative to the body height that an anchored joint may set.
+_ANCHOR_SCALE = (0.6, 1.4)
+#: Least bend range (degrees, 5th to 95th percentile over the motion) of an elbow.
+_ELBOW_BEND = 25.0
+#: Distances from the hand's tip (in body heights) within which an elbow is looked for.
+_ELBOW_WINDOW = (0.10, 0.36)
 
 
 @dataclass
@@ -259,7 +265,7 @@ def align_to_template(dists, template, extra_cost=_EXTRA_COST):
     return match
 
 
-def complete_branch(X, chain, kind, height, side="", links=None):
+def complete_branch(X, chain, kind, height, side="", links=None, anchor=None):
     """Name one branch and insert the template joints that motion did not find.
 
     Parameters
@@ -276,6 +282,10 @@ def complete_branch(X, chain, kind, height, side="", links=None):
         ``".L"``, ``".R"`` or ``""``, appended to the names.
     links : dict, optional
         Lengths along the body of the tree's edges (see :func:`name_joints`).
+    anchor : (int, str), optional
+        ``(chain position, template name)`` of a joint whose role the motion settled (the
+        elbow, see :func:`elbow_of`): the branch's template is scaled so that joint takes that
+        name, and the other joints are placed in this body's proportions of it.
 
     Returns
     -------
@@ -291,8 +301,19 @@ def complete_branch(X, chain, kind, height, side="", links=None):
     chain = list(chain)
     arc = _arc(X, chain, links)
     total = arc[-1]
+    if anchor is not None:
+        at, role = anchor
+        d_role = next(d for name, d, *_ in tpl if name == role)
+        d_found = (total - arc[at]) / height
+        if d_found > 0:
+            # this limb's proportions: its segments scale with the anchored one
+            height = height * float(np.clip(d_found / d_role, *_ANCHOR_SCALE))
     from_tip = (total - arc) / height              # distance from the tip in H
     interior = list(range(1, len(chain) - 1))
+    if anchor is not None:
+        # in the anchored limb's proportions a found joint above the elbow is the shoulder
+        # (the clavicle's start barely moves on its own)
+        tpl = [entry for entry in tpl if not entry[3]]
     match = align_to_template(from_tip[interior], tpl)
     # anchors: (chain position, template distance)
     anchors = [(0, attach_d)] + [(i, tpl[mk][1]) for i, mk in zip(interior, match) if mk >= 0] \
@@ -347,6 +368,35 @@ def complete_branch(X, chain, kind, height, side="", links=None):
     if kind == "head":
         out = _rename_axial(out)
     return out
+
+
+def elbow_of(P, X, chain, height, links=None):
+    """Chain position of the arm's elbow, or None: the interior joint that bends the most.
+
+    Of the arm's joints found by motion, the elbow is the hinge with the widest range of bend
+    (angle between the segment into the joint and the segment out of it) over the motion; the
+    wrist bends less and the shoulder's swing shows at the arm's attachment, not inside the
+    chain. Only joints at an elbow's distance from the hand's tip compete, and the bend must
+    span at least ``_ELBOW_BEND`` degrees: an arm that hardly bends settles nothing.
+    """
+    chain = list(chain)
+    if len(P) < 3 or len(chain) < 3:
+        return None
+    arc = _arc(X, chain, links)
+    from_tip = (arc[-1] - arc) / height
+    best, best_range = None, _ELBOW_BEND
+    for i in range(1, len(chain) - 1):
+        if not _ELBOW_WINDOW[0] <= from_tip[i] <= _ELBOW_WINDOW[1]:
+            continue
+        a = P[:, chain[i]] - P[:, chain[i - 1]]
+        b = P[:, chain[i + 1]] - P[:, chain[i]]
+        cos = np.sum(a * b, -1) / np.maximum(np.linalg.norm(a, axis=-1)
+                                             * np.linalg.norm(b, axis=-1), 1e-12)
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        spread = float(np.percentile(angle, 95) - np.percentile(angle, 5))
+        if spread > best_range:
+            best, best_range = i, spread
+    return best
 
 
 def _rename_axial(out):
@@ -619,7 +669,12 @@ def _name_human(adj, X, P, up, roles, facing, links=None):
             pending_other = _add_other(adj, pending_other, at, out_names, out_u, out_v, out_t,
                                        out_par)
         # a bent arm's straight line cuts its length short; trunk and legs keep their lines
-        entries = complete_branch(X, chain, kind, H, side, links if kind == "arm" else None)
+        limb_links = links if kind == "arm" else None
+        anchor = None
+        if kind == "arm":
+            elbow = elbow_of(P, X, chain, H, limb_links)
+            anchor = None if elbow is None else (elbow, "forearm")
+        entries = complete_branch(X, chain, kind, H, side, limb_links, anchor)
         parent = at[chain[0]]
         if kind == "arm" and chain[0] in axial_set:
             parent = _shoulder_attachment(parent, branches["axial"], out_u, out_v, out_t, X,

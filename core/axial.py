@@ -1,0 +1,139 @@
+"""The trunk's joints from the body's shape: the neck is the thinnest stretch of the axial branch.
+
+The trunk hardly moves on its own, so the motion of sec. 2.3 seldom shows where the spine, the
+neck and the head joints are, and a template of body-height fractions misses bodies whose head
+or neck is shorter or longer than the template's. The shape does show the neck: walking the
+pERG's axial path (paper sec. 2.2, the endoskeleton's trunk) down from the head top, the body's
+depth (distance from the path to the surface) grows to the head's radius, shrinks to its
+smallest at the neck and grows again into the shoulders. The neck joint (its base) and the head
+joint (the skull's base) sit either side of that waist; the spine joints are placed at the
+template's fractions between the hips and the neck's base.
+
+The waist is measured on several frames of the interval (the median of its arc position), so an
+arm touching the head in one frame does not move it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+#: Where, in body heights along the axial path from the head top, the neck's waist is sought.
+WAIST_WINDOW = (0.06, 0.24)
+#: The waist must be at most this fraction of the head's largest depth above it.
+WAIST_CONTRAST = 0.85
+#: Half the neck segment's length, in body heights (Winter's neck 0.05 H; mocap skeletons
+#: place the neck's base lower, up to 0.062 H).
+HALF_NECK = 0.028
+#: Tilts (degrees) of the section planes tried around the path's direction.
+SECTION_TILTS = (25.0, 50.0)
+#: Half-width (body heights) of the sampled section planes: wider than a head, so a neck's
+#: section is whole, and larger sections (the shoulders) are cut off, as only the least matters.
+SECTION_EXTENT = 0.08
+#: Frames of an interval on which the waist is measured.
+SAMPLE_FRAMES = 5
+
+
+def section_radius(occupancy, centre, normal, extent: float) -> float:
+    """Equivalent radius ``sqrt(area / pi)`` of the body's cross-section through ``centre``.
+
+    The plane normal to ``normal`` is sampled on a square grid of half-width ``extent`` at half
+    the occupancy's pitch; the inside samples connected to the one nearest ``centre`` make the
+    section (an arm beside the neck is another component and does not count).
+    """
+    normal = np.asarray(normal, float) / max(np.linalg.norm(normal), 1e-12)
+    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
+    u = np.cross(normal, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    spacing = 0.5 * occupancy.pitch
+    g = np.arange(-extent, extent + 0.5 * spacing, spacing)
+    a, b = np.meshgrid(g, g, indexing="ij")
+    points = centre + a[..., None] * u + b[..., None] * v
+    inside = occupancy.signed_distance(points.reshape(-1, 3)).reshape(a.shape) < 0
+    if not inside.any():
+        return 0.0
+    labels, _ = ndimage.label(inside)
+    r2 = a ** 2 + b ** 2
+    seed = np.unravel_index(np.argmin(np.where(inside, r2, np.inf)), a.shape)
+    area = np.count_nonzero(labels == labels[seed]) * spacing ** 2
+    return float(np.sqrt(area / np.pi))
+
+
+def radius_profile(points, occupancy, height: float, step: float):
+    """Arc positions (from the first point) and section radii along a polyline's first
+    ``WAIST_WINDOW[1]`` body heights, sections normal to the path's direction."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    arc = np.r_[0.0, np.cumsum(seg)]
+    s = np.arange(0.0, min(WAIST_WINDOW[1] * height, arc[-1]), step)
+    at = np.column_stack([np.interp(s, arc, points[:, k]) for k in range(3)])
+    # the path's direction over a few centimetres: the nodes are sparse along the neck
+    reach = 0.03 * height
+    ahead = np.column_stack([np.interp(s + reach, arc, points[:, k]) for k in range(3)])
+    behind = np.column_stack([np.interp(s - reach, arc, points[:, k]) for k in range(3)])
+    radii = np.array([min(section_radius(occupancy, c, m, SECTION_EXTENT * height)
+                          for m in tilted_normals(n)) for c, n in zip(at, ahead - behind)])
+    return s, radii
+
+
+def tilted_normals(normal):
+    """The normal and normals tilted from it by ``SECTION_TILTS`` degrees in six directions: a
+    tube's cross-section is its smallest section through the point, whichever way the path
+    between sparse nodes happens to run."""
+    normal = np.asarray(normal, float) / max(np.linalg.norm(normal), 1e-12)
+    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
+    u = np.cross(normal, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    out = [normal]
+    for tilt in np.radians(SECTION_TILTS):
+        for phi in np.linspace(0.0, 2 * np.pi, 6, endpoint=False):
+            out.append(np.cos(tilt) * normal + np.sin(tilt) * (np.cos(phi) * u + np.sin(phi) * v))
+    return out
+
+
+def waist_arc(path_points, occupancies, height: float):
+    """Arc distance from the head top (first point) of the axial path's thinnest stretch.
+
+    Parameters
+    ----------
+    path_points : list of (P, 3) arrays
+        The axial path (head top first) on each sampled frame.
+    occupancies : list
+        The frames' :class:`core.perg.Occupancy` (``signed_distance``, ``pitch``).
+    height : float
+        Body height H.
+
+    Returns
+    -------
+    float or None
+        The median over the frames of the waist's arc position, None where no frame shows a
+        waist clearly thinner than the head above it.
+    """
+    found = []
+    for points, occupancy in zip(path_points, occupancies):
+        s, radii = radius_profile(points, occupancy, height, occupancy.pitch)
+        window = s >= WAIST_WINDOW[0] * height
+        if not window.any() or s[-1] < 0.9 * WAIST_WINDOW[1] * height:
+            continue
+        k = int(np.argmin(np.where(window, radii, np.inf)))
+        head = float(radii[:k + 1].max())
+        if head <= 0 or radii[k] > WAIST_CONTRAST * head:
+            continue
+        found.append(float(s[k]))
+    if not found:
+        return None
+    return float(np.median(found))
+
+
+def axial_arcs(waist: float, height: float, hips_arc: float, spine_fractions) -> dict:
+    """Arc positions from the head top of the head, neck and spine joints.
+
+    ``spine_fractions`` maps a spine joint's name to its fraction of the way from the hips to
+    the neck's base (the template's).
+    """
+    neck = waist + HALF_NECK * height
+    out = {"head": max(waist - HALF_NECK * height, 0.0), "neck": neck}
+    for name, fraction in spine_fractions.items():
+        out[name] = hips_arc + fraction * (neck - hips_arc)
+    return out
