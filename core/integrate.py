@@ -9,7 +9,10 @@ Sec. 2.4: the piecewise structures are integrated. Each is labelled (:mod:`core.
 branches head/arms/legs, left and right from the body's facing, completed to the human template
 where motion could not show a joint), branches are matched across intervals by those labels, and
 for each branch the structure whose motion shows the most joints gives the branch's joint
-placement; trunk variants (4, 3) and (3, 3, 3) meet in the same named trunk.
+placement; trunk variants (4, 3) and (3, 3, 3) meet in the same named trunk. Where motion shows
+no joint the shape does: the head, neck and spine joints from the neck's waist on the axial
+path (:mod:`core.axial`), the hips and shoulders on their limb's axis (the shoulders at the
+clavicle's length from the neck's base).
 
 Sec. 2.5: the integrated structure is fitted to every frame. Frames of coherent intervals take
 their joints from the interval's deformed model; frames outside (self-contact, loops, wrong end
@@ -130,7 +133,6 @@ class IntervalModel:
         for k, (a, b, w) in self.insertions.items():
             joints[:, k] = (1.0 - w) * nodes[:, a] + w * nodes[:, b]
         if self.named.mode == "human":
-            place_limb_roots(self.named, joints, nodes, self.root_guides)
             for k, point in self.axial_fixes.items():
                 joints[:, k] = axial_point(joints, self.named, point)
             if self.axial_path is not None:
@@ -138,6 +140,7 @@ class IntervalModel:
                 line = np.concatenate([joints[:, top][:, None], nodes[:, self.axial_path]], 1)
                 for k, fraction in self.axial_places.items():
                     joints[:, k] = point_along(line, fraction)
+            place_limb_roots(self.named, joints, nodes, self.root_guides)
         return joints
 
     def place_axial_by_shape(self, structures) -> None:
@@ -255,6 +258,28 @@ def place_limb_roots(named, joints: np.ndarray, nodes: np.ndarray, guides: dict)
                     for a, b in zip(chain, chain[1:]))
         length = LIMB_ROOTS[(root, middle, distal)] * np.median(below)
         joints[:, top] = joints[:, mid] + length * direction
+        if root == "upper_arm" and "neck" in names:
+            # the shoulder joint keeps its distance to the neck's base (the clavicle's length)
+            # where the upper arm's axis reaches that far
+            reach = _ray_sphere(joints[:, mid], direction, joints[:, names.index("neck")],
+                                CLAVICLE * named.height)
+            ok = np.isfinite(reach) & (reach > 0.4 * length) & (reach < 2.0 * length)
+            joints[ok, top] = joints[ok, mid] + reach[ok, None] * direction[ok]
+
+
+#: Distance from the neck's base to the shoulder joint, in body heights (Winter's proportions
+#: in :mod:`core.body`: 0.121 H; the CMU skeletons: 0.117 H).
+CLAVICLE = 0.12
+
+
+def _ray_sphere(origin, direction, centre, radius):
+    """Per frame, the distance along unit rays (F, 3) from ``origin`` to where they first
+    enter the sphere (``centre`` (F, 3), ``radius``); NaN where a ray misses it."""
+    rel = origin - centre
+    b = np.sum(direction * rel, axis=1)
+    disc = b ** 2 - (np.sum(rel * rel, axis=1) - radius ** 2)
+    with np.errstate(invalid="ignore"):
+        return np.where(disc >= 0, -b - np.sqrt(np.maximum(disc, 0.0)), np.nan)
 
 
 #: Tolerance, in body heights, of a found trunk joint around its template place.
@@ -316,20 +341,21 @@ def axial_fixes(named, rest: np.ndarray) -> dict:
 ANATOMICAL_CUES = ("feet", "knees")
 
 
-def settle_facing(models, mode) -> None:
+def settle_naming(models, mode) -> None:
     """Left and right of every interval from a cue the interval can trust.
 
     Each interval first names its sides from its own motion. A body may turn between
     intervals, so one facing for the whole sequence would swap the sides of the turned
     intervals; an interval whose only cue is weak (travel, the default) takes the facing of the
-    nearest interval in time that the body's anatomy decided, and is named again with it.
+    nearest interval in time that the body's anatomy decided (its feet or knees), and is named
+    again with it.
     """
     strong = [m for m in models if m.named.facing_cue in ANATOMICAL_CUES]
     if not strong:
-        longest = max(models, key=lambda m: len(m.indices))
-        strong = [longest]
+        strong = [max(models, key=lambda m: len(m.indices))]
+    trusted = {id(m) for m in strong}
     for model in models:
-        if model in strong:
+        if id(model) in trusted:
             continue
         centre = float(np.mean(model.indices))
         nearest = min(strong, key=lambda m: abs(float(np.mean(m.indices)) - centre))
@@ -448,7 +474,7 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
         yield progress("structure", k + 1, len(coherent_runs),
                        f"piecewise structure of frames {iv.start}-{iv.end}: "
                        f"{model.piece.n_articulations} joints from motion")
-    settle_facing(models, mode)
+    settle_naming(models, mode)
     for model in models:
         model.prepare_named()
         model.place_axial_by_shape(structures)

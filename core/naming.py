@@ -12,10 +12,11 @@ labels the tree:
   spine chain (``spine``, ``spine.001``, ...), ``neck``, ``head`` and ``head_end``; legs are
   ``thigh, shin, foot, toe`` + ``toe_end``, arms ``(shoulder), upper_arm, forearm, hand`` +
   ``hand_end``, with ``.L`` on the body's left.
-- **Left and right** come from the facing direction, estimated from the motion and decided once
-  for the sequence: the feet point forward (the last leg segment's horizontal direction), else
-  the knees bend forward and the elbows backward, else the direction of travel of the pelvis,
-  else Blender's convention (facing -Y). The lateral axis
+- **Left and right** come from the facing direction, estimated from the motion: the feet point
+  forward (the last leg segment's horizontal direction), else the knees bend forward and the
+  elbows backward, else the direction of travel of the pelvis, else Blender's convention
+  (facing -Y); a caller may pass the facing instead (:func:`core.integrate.settle_naming` gives
+  an interval without an anatomical cue its neighbour's). The lateral axis
   comes from the two hip joints (and the arms' from the shoulders) frame by frame, so a body
   that turns around keeps its labels.
 - **Template completion**: each branch's joints are aligned to a human template by their path
@@ -25,7 +26,10 @@ labels the tree:
   around each template joint). Template joints that motion could not find (e.g. a wrist that
   never bends) are inserted along the branch at the template's distance from the next found
   joint towards the tip (squeezed in when the found segment is shorter), so a human always has
-  the 22 scored joints of DESIGN.md. Segment proportions follow Winter's anthropometric table,
+  the 22 scored joints of DESIGN.md. An arm whose motion shows its elbow (the hinge nearest the
+  hand that bends through a wide range, :func:`elbow_of`) has its template scaled to that
+  elbow, so a short or long forearm and hand are named in their own proportions rather than
+  the table's. Segment proportions follow Winter's anthropometric table,
   as in ``core.body``: thigh 0.245 H, shin 0.246 H, upper arm 0.186 H, forearm 0.146 H, hand
   0.108 H, head 0.12 H, neck 0.05 H. Found joints are never moved or dropped; those the
   template has no place for keep numbered names (``forearm.L.001``). An arm whose trunk junction
@@ -73,7 +77,7 @@ _ANCHOR_SCALE = (0.6, 1.4)
 #: Least bend range (degrees, 5th to 95th percentile over the motion) of an elbow.
 _ELBOW_BEND = 25.0
 #: Distances from the hand's tip (in body heights) within which an elbow is looked for.
-_ELBOW_WINDOW = (0.10, 0.36)
+_ELBOW_WINDOW = (0.14, 0.30)
 
 
 @dataclass
@@ -301,16 +305,13 @@ def complete_branch(X, chain, kind, height, side="", links=None, anchor=None):
     chain = list(chain)
     arc = _arc(X, chain, links)
     total = arc[-1]
-    if anchor is not None:
-        at, role = anchor
-        d_role = next(d for name, d, *_ in tpl if name == role)
-        d_found = (total - arc[at]) / height
-        if d_found > 0:
-            # this limb's proportions: its segments scale with the anchored one
-            height = height * float(np.clip(d_found / d_role, *_ANCHOR_SCALE))
+    scale = None if anchor is None else anchor_scale(X, chain, kind, height, anchor, links)
+    if scale is not None:
+        # this limb's proportions: its segments scale with the anchored one
+        height = height * scale
     from_tip = (total - arc) / height              # distance from the tip in H
     interior = list(range(1, len(chain) - 1))
-    if anchor is not None:
+    if scale is not None:
         # in the anchored limb's proportions a found joint above the elbow is the shoulder
         # (the clavicle's start barely moves on its own)
         tpl = [entry for entry in tpl if not entry[3]]
@@ -370,21 +371,34 @@ def complete_branch(X, chain, kind, height, side="", links=None, anchor=None):
     return out
 
 
-def elbow_of(P, X, chain, height, links=None):
-    """Chain position of the arm's elbow, or None: the interior joint that bends the most.
+def anchor_scale(X, chain, kind, height, anchor, links=None):
+    """The limb's size relative to the template's that puts the anchored joint at its role's
+    template distance from the tip (clipped to ``_ANCHOR_SCALE``), or None."""
+    at, role = anchor
+    d_role = next(d for name, d, *_ in TEMPLATES[kind] if name == role)
+    arc = _arc(X, list(chain), links)
+    d_found = (arc[-1] - arc[at]) / height
+    if d_found <= 0:
+        return None
+    return float(np.clip(d_found / d_role, *_ANCHOR_SCALE))
 
-    Of the arm's joints found by motion, the elbow is the hinge with the widest range of bend
-    (angle between the segment into the joint and the segment out of it) over the motion; the
-    wrist bends less and the shoulder's swing shows at the arm's attachment, not inside the
-    chain. Only joints at an elbow's distance from the hand's tip compete, and the bend must
-    span at least ``_ELBOW_BEND`` degrees: an arm that hardly bends settles nothing.
+
+def elbow_of(P, X, chain, height, links=None):
+    """Chain position of the arm's elbow, or None: the joint that bends the most.
+
+    Of the arm's joints found by motion, the elbow bends through the widest range (the angle
+    between the segment into the joint and the segment out of it, 5th to 95th percentile over
+    the motion). Only joints at an elbow's distance from the hand's tip compete
+    (``_ELBOW_WINDOW``: the wrist is nearer, the shoulder farther, in Winter's proportions and
+    in the CMU skeletons' alike), and the bend must span at least ``_ELBOW_BEND`` degrees: an
+    arm that hardly bends settles nothing.
     """
     chain = list(chain)
     if len(P) < 3 or len(chain) < 3:
         return None
     arc = _arc(X, chain, links)
     from_tip = (arc[-1] - arc) / height
-    best, best_range = None, _ELBOW_BEND
+    spreads = {}
     for i in range(1, len(chain) - 1):
         if not _ELBOW_WINDOW[0] <= from_tip[i] <= _ELBOW_WINDOW[1]:
             continue
@@ -393,10 +407,10 @@ def elbow_of(P, X, chain, height, links=None):
         cos = np.sum(a * b, -1) / np.maximum(np.linalg.norm(a, axis=-1)
                                              * np.linalg.norm(b, axis=-1), 1e-12)
         angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-        spread = float(np.percentile(angle, 95) - np.percentile(angle, 5))
-        if spread > best_range:
-            best, best_range = i, spread
-    return best
+        spreads[i] = float(np.percentile(angle, 95) - np.percentile(angle, 5))
+    if not spreads or max(spreads.values()) < _ELBOW_BEND:
+        return None
+    return max(spreads, key=spreads.get)
 
 
 def _rename_axial(out):

@@ -348,3 +348,42 @@ def test_links_measure_a_bent_arm_along_the_body():
     found = {name: u for name, u, v, t in along if u == v}
     assert found.get("upper_arm.L") == 1
     assert straight.get("upper_arm.L") != 1
+
+
+def _bending_arm(frames=30, hand=0.05):
+    """An arm of a body of height 1 with a short hand (as in the CMU skeletons): chest,
+    shoulder, elbow, wrist and hand tip; the elbow bends 10-110 degrees, the wrist 0-15."""
+    chest, shoulder = np.array([0.0, 0.0, 0.80]), np.array([0.15, 0.0, 0.80])
+    P = np.empty((frames, 5, 3))
+    for f, s in enumerate(np.linspace(0.0, 1.0, frames)):
+        elbow_bend, wrist_bend = np.radians(10 + 100 * s), np.radians(15 * s)
+        elbow = shoulder + 0.17 * np.array([0.0, 0.0, -1.0])
+        fore = np.array([0.0, -np.sin(elbow_bend), -np.cos(elbow_bend)])
+        wrist = elbow + 0.13 * fore
+        a = elbow_bend + wrist_bend
+        tip = wrist + hand * np.array([0.0, -np.sin(a), -np.cos(a)])
+        P[f] = [chest, shoulder, elbow, wrist, tip]
+    return P
+
+
+def test_elbow_is_the_joint_that_bends_most():
+    P = _bending_arm()
+    assert naming.elbow_of(P, P[0], [0, 1, 2, 3, 4], 1.0) == 2
+    # an arm that hardly bends settles nothing
+    still = np.repeat(P[:1], 10, axis=0)
+    assert naming.elbow_of(still, P[0], [0, 1, 2, 3, 4], 1.0) is None
+
+
+def test_anchored_elbow_names_a_short_handed_arm():
+    """With a short hand the elbow lies nearer the tip than the template's elbow; anchored on
+    it, the arm is named in its own proportions (the wrist close to the tip, the shoulder found)."""
+    P = _bending_arm()
+    X = P[0]
+    chain = [0, 1, 2, 4]                               # the wrist was not found by motion
+    anchored = naming.complete_branch(X, chain, "arm", 1.0, ".L", anchor=(2, "forearm"))
+    found = {name: u for name, u, v, t in anchored if u == v}
+    assert found["forearm.L"] == 2 and found["upper_arm.L"] == 1
+    hand = next((u, v, t) for name, u, v, t in anchored if name == "hand.L")
+    wrist = (1 - hand[2]) * X[hand[0]] + hand[2] * X[hand[1]]
+    # the template's wrist (0.108 H from the tip) scaled by this arm's elbow: within 3 cm
+    assert np.linalg.norm(wrist - P[0, 3]) < 0.03
