@@ -41,11 +41,7 @@ def section_radius(occupancy, centre, normal, extent: float) -> float:
     the occupancy's pitch; the inside samples connected to the one nearest ``centre`` make the
     section (an arm beside the neck is another component and does not count).
     """
-    normal = np.asarray(normal, float) / max(np.linalg.norm(normal), 1e-12)
-    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
-    u = np.cross(normal, helper)
-    u /= np.linalg.norm(u)
-    v = np.cross(normal, u)
+    u, v = _plane_basis(normal)
     spacing = 0.5 * occupancy.pitch
     g = np.arange(-extent, extent + 0.5 * spacing, spacing)
     a, b = np.meshgrid(g, g, indexing="ij")
@@ -60,17 +56,40 @@ def section_radius(occupancy, centre, normal, extent: float) -> float:
     return float(np.sqrt(area / np.pi))
 
 
+def _unit(v):
+    v = np.asarray(v, float)
+    return v / max(np.linalg.norm(v), 1e-12)
+
+
+def _plane_basis(normal):
+    """Two unit vectors spanning the plane normal to ``normal`` (the first one also normal to
+    the coordinate axis along which ``normal`` is smallest)."""
+    normal = _unit(normal)
+    u = np.cross(normal, np.eye(3)[int(np.argmin(np.abs(normal)))])
+    u /= np.linalg.norm(u)
+    return u, np.cross(normal, u)
+
+
+def arc_lengths(points) -> np.ndarray:
+    """Cumulative arc lengths (P,) along a polyline (P, 3), 0 at its first point."""
+    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
+
+
+def points_at(points, arc, s) -> np.ndarray:
+    """Points (len(s), 3) at arc distances ``s`` along a polyline (P, 3) with arc lengths
+    ``arc``; clamped to its ends."""
+    return np.column_stack([np.interp(s, arc, points[:, k]) for k in range(3)])
+
+
 def radius_profile(points, occupancy, height: float, step: float):
     """Arc positions (from the first point) and section radii along a polyline's first
     ``WAIST_WINDOW[1]`` body heights, sections normal to the path's direction."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    arc = np.r_[0.0, np.cumsum(seg)]
+    arc = arc_lengths(points)
     s = np.arange(0.0, min(WAIST_WINDOW[1] * height, arc[-1]), step)
-    at = np.column_stack([np.interp(s, arc, points[:, k]) for k in range(3)])
+    at = points_at(points, arc, s)
     # the path's direction over a few centimetres: the nodes are sparse along the neck
     reach = 0.03 * height
-    ahead = np.column_stack([np.interp(s + reach, arc, points[:, k]) for k in range(3)])
-    behind = np.column_stack([np.interp(s - reach, arc, points[:, k]) for k in range(3)])
+    ahead, behind = points_at(points, arc, s + reach), points_at(points, arc, s - reach)
     radii = np.array([min(section_radius(occupancy, c, m, SECTION_EXTENT * height)
                           for m in tilted_normals(n)) for c, n in zip(at, ahead - behind)])
     return s, radii
@@ -80,11 +99,8 @@ def tilted_normals(normal):
     """The normal and normals tilted from it by ``SECTION_TILTS`` degrees in six directions: a
     tube's cross-section is its smallest section through the point, whichever way the path
     between sparse nodes happens to run."""
-    normal = np.asarray(normal, float) / max(np.linalg.norm(normal), 1e-12)
-    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
-    u = np.cross(normal, helper)
-    u /= np.linalg.norm(u)
-    v = np.cross(normal, u)
+    normal = _unit(normal)
+    u, v = _plane_basis(normal)
     out = [normal]
     for tilt in np.radians(SECTION_TILTS):
         for phi in np.linspace(0.0, 2 * np.pi, 6, endpoint=False):

@@ -76,6 +76,18 @@ class IntervalModel:
                     np.linalg.norm(rest_nodes[a] - rest_nodes[b])))
         return self._node_graph
 
+    def nearest_node(self, point) -> int:
+        """The model node nearest ``point`` at rest."""
+        rest_nodes = self.tracks[self.piece.reference]
+        return int(np.argmin(np.linalg.norm(rest_nodes - point, axis=1)))
+
+    def node_path(self, a: int, b: int):
+        """The model's node path from ``a`` to ``b``; None for one node or no connection."""
+        graph = self.node_graph()
+        if a == b or a not in graph or b not in graph or not nx.has_path(graph, a, b):
+            return None
+        return nx.shortest_path(graph, a, b)
+
     def link_lengths(self) -> dict:
         """Length along the body (the model's node path at rest) of every link of the piecewise
         structure's tree, ``(min(j, p), max(j, p)) -> length``; at least the straight length."""
@@ -106,7 +118,6 @@ class IntervalModel:
         whose knee and ankle never bend: hips -> toe tip); the node path follows the limb.
         """
         piece, named = self.piece, self.named
-        graph = self.node_graph()
         rest_nodes = self.tracks[piece.reference]
         out = {}
         limbs = {k for name, members in named.branches.items()
@@ -114,12 +125,10 @@ class IntervalModel:
         for k in np.nonzero(named.inserted)[0]:
             if k not in limbs:
                 continue
-            a, b = int(piece.node[named.u[k]]), int(piece.node[named.v[k]])
-            if a == b or a not in graph or b not in graph or not nx.has_path(graph, a, b):
+            path = self.node_path(int(piece.node[named.u[k]]), int(piece.node[named.v[k]]))
+            if path is None:
                 continue
-            path = nx.shortest_path(graph, a, b)
-            arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(rest_nodes[path], axis=0),
-                                                      axis=1))]
+            arc = axial.arc_lengths(rest_nodes[path])
             s = float(named.t[k]) * arc[-1]
             e = int(np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(path) - 2))
             span = arc[e + 1] - arc[e]
@@ -157,27 +166,22 @@ class IntervalModel:
         rest_nodes = self.tracks[piece.reference]
         all_joints = named.positions(piece.positions)
         top_k, hips_k = names.index("head_end"), names.index("hips")
-        graph = self.node_graph()
-        a = int(np.argmin(np.linalg.norm(rest_nodes - all_joints[piece.reference, top_k],
-                                         axis=1)))
-        b = int(np.argmin(np.linalg.norm(rest_nodes - all_joints[piece.reference, hips_k],
-                                         axis=1)))
-        if a == b or a not in graph or b not in graph or not nx.has_path(graph, a, b):
+        path = self.node_path(self.nearest_node(all_joints[piece.reference, top_k]),
+                              self.nearest_node(all_joints[piece.reference, hips_k]))
+        if path is None:
             return
-        path = nx.shortest_path(graph, a, b)
         picks = np.unique(np.linspace(0, len(self.indices) - 1, axial.SAMPLE_FRAMES).astype(int))
         lines = [np.vstack([all_joints[f, top_k], self.tracks[f][path]]) for f in picks]
         occupancies = [structures[self.indices[f]].occupancy for f in picks]
         waist = axial.waist_arc(lines, occupancies, named.height)
         if waist is None:
             return
-        rest_line = np.vstack([all_joints[piece.reference, top_k], rest_nodes[path]])
-        total = float(np.sum(np.linalg.norm(np.diff(rest_line, axis=0), axis=1)))
-        fractions = {}
-        span = naming.TEMPLATES["head"][-1][1] - _template_from_top("neck")
-        for name in names:
-            if name.startswith("spine") and _template_from_top(name) is not None:
-                fractions[name] = (naming.TEMPLATES["head"][-1][1] - _template_from_top(name)) / span
+        total = float(axial.arc_lengths(
+            np.vstack([all_joints[piece.reference, top_k], rest_nodes[path]]))[-1])
+        # the template's spine joints, as fractions of the way from the hips to the neck
+        hips_d, neck_d = _template_from_top("hips"), _template_from_top("neck")
+        fractions = {name: (hips_d - d) / (hips_d - neck_d) for name in names
+                     if name.startswith("spine") and (d := _template_from_top(name)) is not None}
         arcs = axial.axial_arcs(waist, named.height, total, fractions)
         if arcs["neck"] >= total:
             return
@@ -191,7 +195,6 @@ class IntervalModel:
         """Precompute the node-path insertions and the limb-root guides of the named skeleton."""
         self.insertions = self.path_insertions()
         self.root_guides = {}
-        graph = self.node_graph()
         rest = self.named_joints_rest()
         rest_nodes = self.tracks[self.piece.reference]
         names = self.named.names
@@ -203,13 +206,10 @@ class IntervalModel:
                 mid = rest[names.index(middle + side)]
                 top = rest[names.index(root + side)]
                 # model nodes of this limb: nearest to the middle joint, then the path up
-                a = int(np.argmin(np.linalg.norm(rest_nodes - mid, axis=1)))
-                b = int(np.argmin(np.linalg.norm(rest_nodes - top, axis=1)))
-                if a == b or not nx.has_path(graph, a, b):
+                path = self.node_path(self.nearest_node(mid), self.nearest_node(top))
+                if path is None:
                     continue
-                path = nx.shortest_path(graph, a, b)
-                arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(rest_nodes[path], axis=0),
-                                                          axis=1))]
+                arc = axial.arc_lengths(rest_nodes[path])
                 # well inside the limb: where it meets the trunk the regions are coarse
                 below = rest[names.index(distal[0] + side)]
                 reach = min(0.6 * arc[-1], 0.6 * np.linalg.norm(below - mid))
@@ -299,12 +299,10 @@ def _template_from_top(name):
 
 def point_along(line: np.ndarray, fraction: float) -> np.ndarray:
     """Points (F, 3) ``fraction`` of the way along polylines (F, P, 3), by arc length."""
-    seg = np.linalg.norm(np.diff(line, axis=1), axis=2)
-    arc = np.concatenate([np.zeros((len(line), 1)), np.cumsum(seg, axis=1)], axis=1)
-    target = fraction * arc[:, -1]
     out = np.empty((len(line), 3))
-    for f in range(len(line)):
-        out[f] = [np.interp(target[f], arc[f], line[f, :, c]) for c in range(3)]
+    for f, points in enumerate(line):
+        arc = axial.arc_lengths(points)
+        out[f] = axial.points_at(points, arc, [fraction * arc[-1]])[0]
     return out
 
 
@@ -359,10 +357,15 @@ def settle_naming(models, mode) -> None:
             continue
         centre = float(np.mean(model.indices))
         nearest = min(strong, key=lambda m: abs(float(np.mean(m.indices)) - centre))
-        model.named = naming.name_joints(model.piece.parents, model.piece.rest,
-                                         model.piece.positions, mode=mode,
-                                         facing=nearest.named.facing,
-                                         links=model.link_lengths())
+        model.named = name_interval(model, mode, facing=nearest.named.facing)
+
+
+def name_interval(model, mode, facing=None):
+    """Names of an interval's piecewise structure (:func:`core.naming.name_joints`), its
+    bent limbs measured along the model's node paths."""
+    piece = model.piece
+    return naming.name_joints(piece.parents, piece.rest, piece.positions, mode=mode,
+                              facing=facing, links=model.link_lengths())
 
 
 def graph_arrays(perg):
@@ -467,9 +470,7 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
         model = interval_model(structures, indices, cluster_params, deform_params)
         model.interval = iv
         extend_ends_to_surface(model, structures)
-        model.named = naming.name_joints(model.piece.parents, model.piece.rest,
-                                         model.piece.positions, mode=mode,
-                                         links=model.link_lengths())
+        model.named = name_interval(model, mode)
         models.append(model)
         yield progress("structure", k + 1, len(coherent_runs),
                        f"piecewise structure of frames {iv.start}-{iv.end}: "

@@ -305,16 +305,15 @@ def complete_branch(X, chain, kind, height, side="", links=None, anchor=None):
     chain = list(chain)
     arc = _arc(X, chain, links)
     total = arc[-1]
-    scale = None if anchor is None else anchor_scale(X, chain, kind, height, anchor, links)
-    if scale is not None:
-        # this limb's proportions: its segments scale with the anchored one
-        height = height * scale
+    if anchor is not None and total - arc[anchor[0]] > 0:
+        # this limb's proportions: its segments scale with the anchored one, and a found
+        # joint above the elbow is the shoulder (the clavicle's start barely moves on its own)
+        d_role = next(d for name, d, *_ in tpl if name == anchor[1])
+        height = height * float(np.clip((total - arc[anchor[0]]) / height / d_role,
+                                        *_ANCHOR_SCALE))
+        tpl = [entry for entry in tpl if not entry[3]]
     from_tip = (total - arc) / height              # distance from the tip in H
     interior = list(range(1, len(chain) - 1))
-    if scale is not None:
-        # in the anchored limb's proportions a found joint above the elbow is the shoulder
-        # (the clavicle's start barely moves on its own)
-        tpl = [entry for entry in tpl if not entry[3]]
     match = align_to_template(from_tip[interior], tpl)
     # anchors: (chain position, template distance)
     anchors = [(0, attach_d)] + [(i, tpl[mk][1]) for i, mk in zip(interior, match) if mk >= 0] \
@@ -369,18 +368,6 @@ def complete_branch(X, chain, kind, height, side="", links=None, anchor=None):
     if kind == "head":
         out = _rename_axial(out)
     return out
-
-
-def anchor_scale(X, chain, kind, height, anchor, links=None):
-    """The limb's size relative to the template's that puts the anchored joint at its role's
-    template distance from the tip (clipped to ``_ANCHOR_SCALE``), or None."""
-    at, role = anchor
-    d_role = next(d for name, d, *_ in TEMPLATES[kind] if name == role)
-    arc = _arc(X, list(chain), links)
-    d_found = (arc[-1] - arc[at]) / height
-    if d_found <= 0:
-        return None
-    return float(np.clip(d_found / d_role, *_ANCHOR_SCALE))
 
 
 def elbow_of(P, X, chain, height, links=None):
