@@ -831,20 +831,8 @@ def _refine_boundaries(labels, sub, centre, rest, x, p):
         if su == sv:
             continue
         # chain nodes: proximal side (from u towards the centre), distal (from v away)
-        prox, a, prev = [], u, v
-        while len(prox) < p.window_hops and labels[a] == su:
-            nxt = [w for w in sub.neighbors(a) if w != prev]
-            if sub.degree(a) != 2 or not nxt:
-                break
-            prox.append(a)
-            prev, a = a, nxt[0]
-        dist, a, prev = [], v, u
-        while len(dist) < p.window_hops and labels[a] == sv:
-            nxt = [w for w in sub.neighbors(a) if w != prev]
-            if sub.degree(a) != 2 or not nxt:
-                break
-            dist.append(a)
-            prev, a = a, nxt[0]
+        prox = _chain_from(sub, labels, u, v, p.window_hops)
+        dist = _chain_from(sub, labels, v, u, p.window_hops)
         par = set(np.nonzero(labels == su)[0].tolist())
         chi = set(np.nonzero(labels == sv)[0].tolist())
         options = []
@@ -868,6 +856,19 @@ def _refine_boundaries(labels, sub, centre, rest, x, p):
         labels[cc] = sv
     _, labels = np.unique(labels, return_inverse=True)
     return labels
+
+
+def _chain_from(sub, labels, start, prev, hops):
+    """Up to ``hops`` chain nodes (degree 2) of ``start``'s segment, walking from ``start``
+    away from its neighbour ``prev``."""
+    chain, a, label = [], start, labels[start]
+    while len(chain) < hops and labels[a] == label:
+        nxt = [w for w in sub.neighbors(a) if w != prev]
+        if sub.degree(a) != 2 or not nxt:
+            break
+        chain.append(a)
+        prev, a = a, nxt[0]
+    return chain
 
 
 def _path_through(sub, labels, u, v, hops):
