@@ -11,8 +11,10 @@ where motion could not show a joint), branches are matched across intervals by t
 for each branch the structure whose motion shows the most joints gives the branch's joint
 placement; trunk variants (4, 3) and (3, 3, 3) meet in the same named trunk. Where motion shows
 no joint the shape does: the head, neck and spine joints from the neck's waist on the axial
-path (:mod:`core.axial`), the hips and shoulders on their limb's axis (the shoulders at the
-clavicle's length from the neck's base).
+path (:mod:`core.axial`), the hips on the thigh's axis and the shoulders where the arm's path
+meets the clavicles' sphere around the neck (:mod:`core.limbs`). The arms are then named again
+in the body's own proportions, settled over all intervals: the arm's length from the shape and
+the elbow's place from the intervals whose motion shows it.
 
 Sec. 2.5: the integrated structure is fitted to every frame. Frames of coherent intervals take
 their joints from the interval's deformed model; frames outside (self-contact, loops, wrong end
@@ -29,7 +31,7 @@ from dataclasses import dataclass
 import networkx as nx
 import numpy as np
 
-from . import axial, clustering, deform, motion, naming, similarity, skinning, topology
+from . import axial, clustering, deform, limbs, motion, naming, similarity, skinning, topology
 from .errors import StructureError
 from .result import KinematicResult
 
@@ -149,7 +151,8 @@ class IntervalModel:
                 line = np.concatenate([joints[:, top][:, None], nodes[:, self.axial_path]], 1)
                 for k, fraction in self.axial_places.items():
                     joints[:, k] = point_along(line, fraction)
-            place_limb_roots(self.named, joints, nodes, self.root_guides)
+            limbs.place_limb_roots(self.named, joints, nodes, self.root_guides,
+                                   self.shoulder_paths)
         return joints
 
     def place_axial_by_shape(self, structures) -> None:
@@ -199,7 +202,7 @@ class IntervalModel:
         rest_nodes = self.tracks[self.piece.reference]
         names = self.named.names
         self.axial_fixes = axial_fixes(self.named, rest) if self.named.mode == "human" else {}
-        for (root, middle, distal), _ in LIMB_ROOTS.items():
+        for (root, middle, distal), _ in limbs.LIMB_ROOTS.items():
             for side in (".L", ".R"):
                 if any(n + side not in names for n in (root, middle, distal[0])):
                     continue
@@ -215,6 +218,16 @@ class IntervalModel:
                 reach = min(0.6 * arc[-1], 0.6 * np.linalg.norm(below - mid))
                 guide = path[max(1, int(np.searchsorted(arc, reach, "right")) - 1)]
                 self.root_guides[(root, middle, distal, side)] = guide
+        # each arm's way from the hand's tip to the head top, past the shoulder and the neck
+        self.shoulder_paths = {}
+        if self.named.mode == "human" and "neck" in names:
+            top = self.nearest_node(rest[names.index("head_end")])
+            for side in (".L", ".R"):
+                if f"hand{side}_end" in names and f"upper_arm{side}" in names:
+                    path = self.node_path(self.nearest_node(rest[names.index(f"hand{side}_end")]),
+                                          top)
+                    if path is not None:
+                        self.shoulder_paths[side] = path
 
     def named_joints_rest(self) -> np.ndarray:
         joints = self.named.positions(self.piece.rest[None])[0]
@@ -225,61 +238,11 @@ class IntervalModel:
 
     insertions: dict = None
     root_guides: dict = None
+    shoulder_paths: dict = None
     axial_fixes: dict = None
     axial_path: list = None
     axial_places: dict = None
     _node_graph: object = None
-
-
-#: Limb roots placed on their limb's axis: (root, middle, distal chain) -> length of the root
-#: segment over the distal chain's length (Winter: thigh 0.245 H / shin 0.246 H; upper arm
-#: 0.186 H / (forearm 0.146 H + hand 0.108 H)).
-LIMB_ROOTS = {("thigh", "shin", ("foot",)): 0.245 / 0.246,
-              ("upper_arm", "forearm", ("hand", "hand_end")): 0.186 / 0.254}
-
-
-def place_limb_roots(named, joints: np.ndarray, nodes: np.ndarray, guides: dict) -> None:
-    """Put each hip (``thigh``) and shoulder (``upper_arm``) joint on its limb segment's axis.
-
-    A limb's pERG branch meets the trunk inside the body (the legs at the crotch, the arms where
-    the shoulders join the neck), away from the hip or shoulder joint, so neither motion nor the
-    branch point places the joint; the limb's own axis does (the femur runs from the knee to the
-    hip, the humerus from the elbow to the shoulder), at the anthropometric length of the
-    segment relative to the one below it.
-    """
-    names = named.names
-    for (root, middle, distal, side), guide in guides.items():
-        top, mid = names.index(root + side), names.index(middle + side)
-        chain = [mid] + [names.index(n + side if not n.endswith("_end")
-                                     else n[:-4] + side + "_end") for n in distal]
-        direction = nodes[:, guide] - joints[:, mid]
-        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
-        below = sum(np.linalg.norm(joints[:, b] - joints[:, a], axis=1)
-                    for a, b in zip(chain, chain[1:]))
-        length = LIMB_ROOTS[(root, middle, distal)] * np.median(below)
-        joints[:, top] = joints[:, mid] + length * direction
-        if root == "upper_arm" and "neck" in names:
-            # the shoulder joint keeps its distance to the neck's base (the clavicle's length)
-            # where the upper arm's axis reaches that far
-            reach = _ray_sphere(joints[:, mid], direction, joints[:, names.index("neck")],
-                                CLAVICLE * named.height)
-            ok = np.isfinite(reach) & (reach > 0.4 * length) & (reach < 2.0 * length)
-            joints[ok, top] = joints[ok, mid] + reach[ok, None] * direction[ok]
-
-
-#: Distance from the neck's base to the shoulder joint, in body heights (Winter's proportions
-#: in :mod:`core.body`: 0.121 H; the CMU skeletons: 0.117 H).
-CLAVICLE = 0.12
-
-
-def _ray_sphere(origin, direction, centre, radius):
-    """Per frame, the distance along unit rays (F, 3) from ``origin`` to where they first
-    enter the sphere (``centre`` (F, 3), ``radius``); NaN where a ray misses it."""
-    rel = origin - centre
-    b = np.sum(direction * rel, axis=1)
-    disc = b ** 2 - (np.sum(rel * rel, axis=1) - radius ** 2)
-    with np.errstate(invalid="ignore"):
-        return np.where(disc >= 0, -b - np.sqrt(np.maximum(disc, 0.0)), np.nan)
 
 
 #: Tolerance, in body heights, of a found trunk joint around its template place.
@@ -360,12 +323,32 @@ def settle_naming(models, mode) -> None:
         model.named = name_interval(model, mode, facing=nearest.named.facing)
 
 
-def name_interval(model, mode, facing=None):
+def settle_arms(models, mode, structures) -> None:
+    """Name every interval's arms in the body's own proportions, keeping each interval's sides:
+    the arm's length from the shape (:func:`core.limbs.arm_length`, over all intervals) and
+    the elbow's distance from the hand's tip (the median over the intervals whose motion shows
+    an elbow, :func:`core.naming.elbow_of`)."""
+    length = limbs.arm_length(models) if mode == "human" else None
+    if length is None:
+        return
+    arm = {"upper_arm": length}
+    elbows = [d for m in models for d in m.named.elbows.values()]
+    if elbows:
+        arm["forearm"] = float(np.median(elbows))
+    for model in models:
+        if model.named.mode != "human":
+            continue
+        model.named = name_interval(model, mode, facing=model.named.facing, arm=arm)
+        model.prepare_named()
+        model.place_axial_by_shape(structures)
+
+
+def name_interval(model, mode, facing=None, arm=None):
     """Names of an interval's piecewise structure (:func:`core.naming.name_joints`), its
     bent limbs measured along the model's node paths."""
     piece = model.piece
     return naming.name_joints(piece.parents, piece.rest, piece.positions, mode=mode,
-                              facing=facing, links=model.link_lengths())
+                              facing=facing, links=model.link_lengths(), arm=arm)
 
 
 def graph_arrays(perg):
@@ -479,6 +462,7 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
     for model in models:
         model.prepare_named()
         model.place_axial_by_shape(structures)
+    settle_arms(models, mode, structures)
     close_stage("structure")
 
     # --- step 6: integration: one named skeleton; every interval gives targets by name

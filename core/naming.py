@@ -26,10 +26,12 @@ labels the tree:
   around each template joint). Template joints that motion could not find (e.g. a wrist that
   never bends) are inserted along the branch at the template's distance from the next found
   joint towards the tip (squeezed in when the found segment is shorter), so a human always has
-  the 22 scored joints of DESIGN.md. An arm whose motion shows its elbow (the hinge nearest the
-  hand that bends through a wide range, :func:`elbow_of`) has its template scaled to that
-  elbow, so a short or long forearm and hand are named in their own proportions rather than
-  the table's. Segment proportions follow Winter's anthropometric table,
+  the 22 scored joints of DESIGN.md. The arm's template is warped (:func:`template_warp`)
+  through what this body shows: the elbow where the motion shows it (the hinge nearest the
+  hand that bends through a wide range, :func:`elbow_of`), else the sequence's elbow, and the
+  shoulder at the arm's length measured on the shape (:mod:`core.limbs`), so a short or long
+  arm is named in its own proportions rather than the table's. An arm joint that hardly bends
+  near the hand is weak evidence: it takes a role only near the template's place. Segment proportions follow Winter's anthropometric table,
   as in ``core.body``: thigh 0.245 H, shin 0.246 H, upper arm 0.186 H, forearm 0.146 H, hand
   0.108 H, head 0.12 H, neck 0.05 H. Found joints are never moved or dropped; those the
   template has no place for keep numbered names (``forearm.L.001``). An arm whose trunk junction
@@ -76,6 +78,11 @@ _EXTRA_COST = 0.08
 _ANCHOR_SCALE = (0.6, 1.4)
 #: Least bend range (degrees, 5th to 95th percentile over the motion) of an elbow.
 _ELBOW_BEND = 25.0
+#: Bend range (degrees) below which a found arm joint is weak evidence of an articulation.
+_STILL_BEND = 10.0
+#: Fraction of the farthest template joint's distance from the tip within which joints are
+#: taken for hinges (:func:`complete_branch`).
+_HINGE_ZONE = 0.85
 #: Distances from the hand's tip (in body heights) within which an elbow is looked for.
 _ELBOW_WINDOW = (0.14, 0.30)
 
@@ -110,6 +117,9 @@ class NamedSkeleton:
         Body height estimated from the tree (human) or the rest pose's extent (auto).
     facing_cue : str
         What decided the facing: ``"feet"``, ``"travel"``, ``"given"`` or ``"default"``.
+    elbows : dict
+        Side -> the elbow's distance from the hand's tip along the arm (metres) where this
+        motion shows the elbow (:func:`elbow_of`).
     """
 
     names: list
@@ -125,6 +135,7 @@ class NamedSkeleton:
     branches: dict = field(default_factory=dict)
     height: float = 0.0
     facing_cue: str = "default"
+    elbows: dict = field(default_factory=dict)
 
     @property
     def inserted(self) -> np.ndarray:
@@ -223,8 +234,8 @@ def align_to_template(dists, template, extra_cost=_EXTRA_COST):
         heights, ordered from the attachment towards the tip (decreasing).
     template : list of (name, distance, missing_cost, optional)
         Interior template joints in the same order (attachment side first).
-    extra_cost : float
-        Cost of leaving a found joint unmatched. A found joint may take a template joint only
+    extra_cost : float or (n,) array
+        Cost of leaving a found joint unmatched (per joint, or one for all). A found joint may take a template joint only
         within ``max(0.6 d, 0.06)`` of its distance ``d`` from the tip.
 
     Returns
@@ -233,6 +244,7 @@ def align_to_template(dists, template, extra_cost=_EXTRA_COST):
         For each found joint, the template index it takes, or -1 (an extra joint).
     """
     n, m = len(dists), len(template)
+    extra_cost = np.broadcast_to(np.asarray(extra_cost, float), (n,))
     D = np.full((n + 1, m + 1), np.inf)
     back = np.zeros((n + 1, m + 1), dtype=int)
     D[0, 0] = 0.0
@@ -247,7 +259,7 @@ def align_to_template(dists, template, extra_cost=_EXTRA_COST):
                 if dev <= _window(template[k - 1][1]) and c < best:
                     best, arg = c, 1
             if i > 0:
-                c = D[i - 1, k] + extra_cost
+                c = D[i - 1, k] + extra_cost[i - 1]
                 if c < best:
                     best, arg = c, 2
             if k > 0:
@@ -269,7 +281,32 @@ def align_to_template(dists, template, extra_cost=_EXTRA_COST):
     return match
 
 
-def complete_branch(X, chain, kind, height, side="", links=None, anchor=None):
+def template_warp(template, anchors, height):
+    """The map from template distances (body heights from the tip) to this body's, through
+    the ``anchors`` (template name -> metres from the tip): piecewise linear, each anchor's
+    scale clipped to ``_ANCHOR_SCALE``, beyond the last anchor at its scale. An anchor that
+    would leave the segment below it less than half its template length (at the scale below)
+    is dropped; the one nearer the tip is kept (the elbow, found by motion, before a measured
+    shoulder)."""
+    knots_t, knots_b = [0.0], [0.0]
+    for name, d, *_ in sorted(template, key=lambda entry: entry[1]):
+        if name not in anchors or d <= 0:
+            continue
+        b = d * float(np.clip(anchors[name] / height / d, *_ANCHOR_SCALE))
+        scale_below = knots_b[-1] / knots_t[-1] if len(knots_t) > 1 else 1.0
+        if b - knots_b[-1] >= 0.5 * (d - knots_t[-1]) * scale_below:
+            knots_t.append(d)
+            knots_b.append(b)
+    scale = knots_b[-1] / knots_t[-1] if len(knots_t) > 1 else 1.0
+
+    def warp(d):
+        if d <= knots_t[-1]:
+            return float(np.interp(d, knots_t, knots_b))
+        return knots_b[-1] + (d - knots_t[-1]) * scale
+    return warp
+
+
+def complete_branch(X, chain, kind, height, side="", links=None, anchors=None, bends=None):
     """Name one branch and insert the template joints that motion did not find.
 
     Parameters
@@ -286,10 +323,19 @@ def complete_branch(X, chain, kind, height, side="", links=None, anchor=None):
         ``".L"``, ``".R"`` or ``""``, appended to the names.
     links : dict, optional
         Lengths along the body of the tree's edges (see :func:`name_joints`).
-    anchor : (int, str), optional
-        ``(chain position, template name)`` of a joint whose role the motion settled (the
-        elbow, see :func:`elbow_of`): the branch's template is scaled so that joint takes that
-        name, and the other joints are placed in this body's proportions of it.
+    anchors : dict, optional
+        Template name -> this body's distance of that joint from the tip (metres along the
+        branch), where the motion (the elbow, :func:`elbow_of`) or the shape (the shoulder,
+        :mod:`core.limbs`) settled it: the template is warped piecewise linearly through these
+        distances, so the other joints are placed in this body's proportions of them.
+    bends : (len(chain) - 2,) array, optional
+        Bend range of each interior joint over the motion (:func:`bend_ranges`). A joint that
+        hardly bends (below ``_STILL_BEND`` degrees) nearer the tip than the hinges' zone
+        (``_HINGE_ZONE`` of the farthest template joint's distance: elbow and wrist, whose
+        flexion is a bend, not the shoulder, whose swing need not be) is weak evidence of an
+        articulation: it takes a template role only near the template's place (its cost of
+        staying unmatched is nil), otherwise it keeps a numbered name and the template's joint
+        is inserted.
 
     Returns
     -------
@@ -305,31 +351,36 @@ def complete_branch(X, chain, kind, height, side="", links=None, anchor=None):
     chain = list(chain)
     arc = _arc(X, chain, links)
     total = arc[-1]
-    if anchor is not None and total - arc[anchor[0]] > 0:
-        # this limb's proportions: its segments scale with the anchored one, and a found
-        # joint above the elbow is the shoulder (the clavicle's start barely moves on its own)
-        d_role = next(d for name, d, *_ in tpl if name == anchor[1])
-        height = height * float(np.clip((total - arc[anchor[0]]) / height / d_role,
-                                        *_ANCHOR_SCALE))
-        tpl = [entry for entry in tpl if not entry[3]]
+    if anchors:
+        # this limb's proportions; a found joint above the upper arm is the shoulder (the
+        # clavicle's start barely moves on its own)
+        warp = template_warp(TEMPLATES[kind], anchors, height)
+        tpl = [(name, warp(d), cost, optional) for name, d, cost, optional in tpl
+               if not optional]
+        attach_d = warp(attach_d)
     from_tip = (total - arc) / height              # distance from the tip in H
     interior = list(range(1, len(chain) - 1))
-    match = align_to_template(from_tip[interior], tpl)
-    # anchors: (chain position, template distance)
-    anchors = [(0, attach_d)] + [(i, tpl[mk][1]) for i, mk in zip(interior, match) if mk >= 0] \
+    extra = np.full(len(interior), _EXTRA_COST)
+    if bends is not None:
+        # hinges (elbow, wrist) show in the bend; a ball joint's swing (the shoulder) need not
+        hinge_zone = _HINGE_ZONE * max(d for name, d, *_ in tpl)
+        extra[(np.asarray(bends) < _STILL_BEND) & (from_tip[interior] < hinge_zone)] = 0.0
+    match = align_to_template(from_tip[interior], tpl, extra)
+    # fixed points: (chain position, template distance)
+    fixed = [(0, attach_d)] + [(i, tpl[mk][1]) for i, mk in zip(interior, match) if mk >= 0] \
         + [(len(chain) - 1, 0.0)]
     matched = {mk for mk in match if mk >= 0}
     entries = []      # (sort key = distance from tip in metres, name, u, v, t, found)
     for i, mk in zip(interior, match):
         entries.append([total - arc[i], tpl[mk][0] if mk >= 0 else None, chain[i], chain[i], 0.0])
-    # missing template joints, grouped by their bracketing anchors
+    # missing template joints, grouped by their bracketing fixed points
     groups = {}
     for k, (name, d_t, _, optional) in enumerate(tpl):
         if k in matched or optional:
             continue
         # a on the attachment side (template distance > d_t), b on the tip side
-        a = max((an for an in anchors if an[1] > d_t), key=lambda an: an[0])
-        b = min((an for an in anchors if an[1] < d_t and an[0] > a[0]), key=lambda an: an[0])
+        a = max((an for an in fixed if an[1] > d_t), key=lambda an: an[0])
+        b = min((an for an in fixed if an[1] < d_t and an[0] > a[0]), key=lambda an: an[0])
         groups.setdefault((a, b), []).append((name, d_t))
     for (a, b), missing in groups.items():
         ia, ib = a[0], b[0]
@@ -370,12 +421,26 @@ def complete_branch(X, chain, kind, height, side="", links=None, anchor=None):
     return out
 
 
+def bend_ranges(P, chain) -> np.ndarray:
+    """Bend range (degrees) of each interior joint of a chain over the motion: the angle
+    between the segment into the joint and the segment out of it, 5th to 95th percentile."""
+    chain = list(chain)
+    out = np.zeros(max(len(chain) - 2, 0))
+    for i in range(1, len(chain) - 1):
+        a = P[:, chain[i]] - P[:, chain[i - 1]]
+        b = P[:, chain[i + 1]] - P[:, chain[i]]
+        cos = np.sum(a * b, -1) / np.maximum(np.linalg.norm(a, axis=-1)
+                                             * np.linalg.norm(b, axis=-1), 1e-12)
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        out[i - 1] = np.percentile(angle, 95) - np.percentile(angle, 5)
+    return out
+
+
 def elbow_of(P, X, chain, height, links=None):
     """Chain position of the arm's elbow, or None: the joint that bends the most.
 
-    Of the arm's joints found by motion, the elbow bends through the widest range (the angle
-    between the segment into the joint and the segment out of it, 5th to 95th percentile over
-    the motion). Only joints at an elbow's distance from the hand's tip compete
+    Of the arm's joints found by motion, the elbow bends through the widest range
+    (:func:`bend_ranges`). Only joints at an elbow's distance from the hand's tip compete
     (``_ELBOW_WINDOW``: the wrist is nearer, the shoulder farther, in Winter's proportions and
     in the CMU skeletons' alike), and the bend must span at least ``_ELBOW_BEND`` degrees: an
     arm that hardly bends settles nothing.
@@ -385,16 +450,9 @@ def elbow_of(P, X, chain, height, links=None):
         return None
     arc = _arc(X, chain, links)
     from_tip = (arc[-1] - arc) / height
-    spreads = {}
-    for i in range(1, len(chain) - 1):
-        if not _ELBOW_WINDOW[0] <= from_tip[i] <= _ELBOW_WINDOW[1]:
-            continue
-        a = P[:, chain[i]] - P[:, chain[i - 1]]
-        b = P[:, chain[i + 1]] - P[:, chain[i]]
-        cos = np.sum(a * b, -1) / np.maximum(np.linalg.norm(a, axis=-1)
-                                             * np.linalg.norm(b, axis=-1), 1e-12)
-        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-        spreads[i] = float(np.percentile(angle, 95) - np.percentile(angle, 5))
+    bends = bend_ranges(P, chain)
+    spreads = {i: bends[i - 1] for i in range(1, len(chain) - 1)
+               if _ELBOW_WINDOW[0] <= from_tip[i] <= _ELBOW_WINDOW[1]}
     if not spreads or max(spreads.values()) < _ELBOW_BEND:
         return None
     return max(spreads, key=spreads.get)
@@ -539,7 +597,7 @@ def _median(adj, a, b, c):
 
 
 def name_joints(parents, rest, positions=None, mode="human", roles=None, up=(0.0, 0.0, 1.0),
-                facing=None, links=None) -> NamedSkeleton:
+                facing=None, links=None, arm=None) -> NamedSkeleton:
     """Label a joint tree for retargeting, completing a human one from the template.
 
     Parameters
@@ -562,7 +620,13 @@ def name_joints(parents, rest, positions=None, mode="human", roles=None, up=(0.0
         ``(min(a, b), max(a, b)) -> length`` of tree edges measured along the body (the pERG
         path between the joints); template distances are then measured along the limb, not on
         the straight line that a bent arm or a foot's corner cuts short. Default: straight.
-
+    arm : dict, optional
+        The body's arm measured over the whole sequence: arm template name -> metres from the
+        hand's tip along the arm (``upper_arm``: the shoulder, from the shape,
+        :func:`core.limbs.arm_length`; ``forearm``: the elbow, from the intervals whose motion
+        shows it). The arms' templates are warped to it, so a short or long arm is named in
+        its own proportions; an elbow this motion shows (:func:`elbow_of`) overrides
+        ``forearm``.
     Returns
     -------
     NamedSkeleton
@@ -592,7 +656,7 @@ def name_joints(parents, rest, positions=None, mode="human", roles=None, up=(0.0
     if mode == "human":
         human = _human_roles(adj, X, P, up, ends, roles)
         if human is not None:
-            return _name_human(adj, X, P, up, human, facing, links)
+            return _name_human(adj, X, P, up, human, facing, links, arm)
     return _name_auto(adj, X, P, up, ends, facing)
 
 
@@ -613,7 +677,7 @@ def _human_roles(adj, X, P, up, ends, roles):
     return _classify_human(adj, X, P, up, ends)
 
 
-def _name_human(adj, X, P, up, roles, facing, links=None):
+def _name_human(adj, X, P, up, roles, facing, links=None, arm=None):
     head, feet, hands = roles
     hips = _median(adj, feet[0], feet[1], head)
     axial = _path(adj, hips, head)
@@ -663,6 +727,7 @@ def _name_human(adj, X, P, up, roles, facing, links=None):
     out_names, out_u, out_v, out_t, out_par = ["hips"], [hips], [hips], [0.0], [-1]
     at = {hips: 0}                    # input joint -> output index (found joints)
     branches = {}
+    elbows = {}
     # nodes outside every branch (shared arm nodes before the fork): after the axial chain
     pending_other = sorted(shared)
     for gname, kind, chain, side in groups:
@@ -671,11 +736,15 @@ def _name_human(adj, X, P, up, roles, facing, links=None):
                                        out_par)
         # a bent arm's straight line cuts its length short; trunk and legs keep their lines
         limb_links = links if kind == "arm" else None
-        anchor = None
+        anchors = {}
         if kind == "arm":
+            anchors = dict(arm or {})
             elbow = elbow_of(P, X, chain, H, limb_links)
-            anchor = None if elbow is None else (elbow, "forearm")
-        entries = complete_branch(X, chain, kind, H, side, limb_links, anchor)
+            if elbow is not None:
+                arc = _arc(X, chain, limb_links)
+                anchors["forearm"] = elbows[side] = float(arc[-1] - arc[elbow])
+        bends = bend_ranges(P, chain) if kind == "arm" and len(P) >= 3 else None
+        entries = complete_branch(X, chain, kind, H, side, limb_links, anchors, bends)
         parent = at[chain[0]]
         if kind == "arm" and chain[0] in axial_set:
             parent = _shoulder_attachment(parent, branches["axial"], out_u, out_v, out_t, X,
@@ -706,7 +775,9 @@ def _name_human(adj, X, P, up, roles, facing, links=None):
         out_t.append(0.0)
         out_par.append(at[p])
         at[n] = len(out_names) - 1
-    return _finish(out_names, out_par, out_u, out_v, out_t, "human", fwd, up, branches, H, cue)
+    named = _finish(out_names, out_par, out_u, out_v, out_t, "human", fwd, up, branches, H, cue)
+    named.elbows = elbows
+    return named
 
 
 def _add_other(adj, nodes, at, names, us, vs, ts, pars, base="junction"):

@@ -380,10 +380,61 @@ def test_anchored_elbow_names_a_short_handed_arm():
     P = _bending_arm()
     X = P[0]
     chain = [0, 1, 2, 4]                               # the wrist was not found by motion
-    anchored = naming.complete_branch(X, chain, "arm", 1.0, ".L", anchor=(2, "forearm"))
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X[chain], axis=0), axis=1))])
+    anchored = naming.complete_branch(X, chain, "arm", 1.0, ".L",
+                                      anchors={"forearm": arc[-1] - arc[2]})
     found = {name: u for name, u, v, t in anchored if u == v}
     assert found["forearm.L"] == 2 and found["upper_arm.L"] == 1
     hand = next((u, v, t) for name, u, v, t in anchored if name == "hand.L")
     wrist = (1 - hand[2]) * X[hand[0]] + hand[2] * X[hand[1]]
     # the template's wrist (0.108 H from the tip) scaled by this arm's elbow: within 3 cm
     assert np.linalg.norm(wrist - P[0, 3]) < 0.03
+
+
+def test_template_warp_through_the_elbow_and_the_shoulder():
+    arm = naming.TEMPLATES["arm"]
+    warp = naming.template_warp(arm, {"forearm": 0.17, "upper_arm": 0.34}, 1.0)
+    assert abs(warp(0.254) - 0.17) < 1e-9 and abs(warp(0.44) - 0.34) < 1e-9
+    # the hand at the elbow's scale, the attachment beyond the shoulder at the shoulder's
+    assert abs(warp(0.108) - 0.108 * 0.17 / 0.254) < 1e-9
+    assert abs(warp(0.6226) - 0.6226 * 0.34 / 0.44) < 1e-9
+    # a shoulder just above the elbow would leave no upper arm: the elbow (nearer the tip) rules
+    bad = naming.template_warp(arm, {"forearm": 0.20, "upper_arm": 0.27}, 1.0)
+    assert abs(bad(0.44) - 0.44 * 0.20 / 0.254) < 1e-9
+    # scales are clipped to the anchor range
+    far = naming.template_warp(arm, {"upper_arm": 5.0}, 1.0)
+    assert abs(far(0.44) - 0.44 * 1.4) < 1e-9
+
+
+def test_a_short_arm_is_named_in_its_measured_length():
+    """A mocap-like arm (tip -> shoulder 0.33 H, not Winter's 0.44 H; a 3 cm hand) with a
+    joint found at its elbow, 0.16 H from the tip: in Winter's proportions that joint is nearer
+    the template's wrist (0.108 H) than its elbow (0.254 H); in the arm's measured length it is
+    the elbow, and the shoulder is the joint above it."""
+    P = _bending_arm(hand=0.03)
+    X = P[0]
+    chain = [0, 1, 2, 4]
+    winter = {name: u for name, u, v, t in naming.complete_branch(X, chain, "arm", 1.0, ".L")
+              if u == v}
+    assert winter.get("hand.L") == 2
+    shoulder = float(np.linalg.norm(X[4] - X[2]) + np.linalg.norm(X[2] - X[1]))
+    named = naming.complete_branch(X, chain, "arm", 1.0, ".L", anchors={"upper_arm": shoulder})
+    found = {name: u for name, u, v, t in named if u == v}
+    assert found["forearm.L"] == 2 and found["upper_arm.L"] == 1
+
+
+def test_a_joint_that_never_bends_is_no_elbow_far_from_the_elbows_place():
+    """A cut in the middle of a straight upper arm (the clustering's, bending 2 degrees) is
+    left out of the arm's roles unless it lies near a template joint; bending, it is matched."""
+    chest, shoulder = np.array([0.0, 0.0, 0.82]), np.array([0.12, 0.0, 0.82])
+    down = np.array([0.0, 0.0, -1.0])
+    mid_upper = shoulder + 0.10 * down                # 0.34 H from the tip
+    tip = shoulder + 0.44 * down
+    X = np.array([chest, shoulder, mid_upper, tip])
+    chain = [0, 1, 2, 3]
+    still = naming.complete_branch(X, chain, "arm", 1.0, ".L", bends=[30.0, 2.0])
+    names = {u: name for name, u, v, t in still if u == v}
+    assert names[2] not in ("forearm.L", "upper_arm.L", "hand.L")
+    assert any(name == "forearm.L" and u != v for name, u, v, t in still)
+    bending = naming.complete_branch(X, chain, "arm", 1.0, ".L", bends=[30.0, 40.0])
+    assert {u: name for name, u, v, t in bending if u == v}[2] == "forearm.L"

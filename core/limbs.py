@@ -1,0 +1,157 @@
+"""The limbs' roots and the arms' length from the body's shape (after paper sec. 2.4).
+
+A limb's pERG branch meets the trunk inside the body (the legs at the crotch, the arms where the
+shoulders join the neck), away from the hip or shoulder joint, and the trunk hardly moves
+relative to a limb's first segment, so neither motion (sec. 2.3) nor the branch point places
+these joints. The shape does:
+
+- **Shoulder**: the shoulder joint lies on the arm's way to the trunk at the clavicle's length
+  from the neck's base (Winter's proportions 0.121 H; the CMU skeletons 0.117 H). Walking the
+  model's node path from the hand's tip towards the head, the shoulder is where that path
+  first enters the sphere of that radius around the neck joint (found on the shape by
+  :mod:`core.axial`), frame by frame. Where the path does not reach it, the shoulder goes on
+  the upper arm's axis (elbow -> a node well inside the upper arm) at the clavicle's length
+  from the neck, else at the template's length from the elbow.
+- **Hip**: on the thigh's axis (knee -> a node well inside the thigh) at the template's length
+  relative to the shin.
+- **Arm length**: the same path gives, frame by frame, the arc from the hand's tip to the
+  shoulder. Arms of one body are equally long and a neck joint off the midline lengthens one
+  arm's measure by what it shortens the other's, so each frame's measure is the mean of the
+  two arms; a bent arm's node path cuts the elbow's corner, so the body's arm is a high
+  percentile of these means over every frame of every interval. The naming (:func:`core.naming.name_joints`) warps the arm template to it,
+  so arms shorter than Winter's (mocap skeletons end the hand at the knuckles) are named in
+  their own proportions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["LIMB_ROOTS", "CLAVICLE", "sphere_entry", "ray_sphere", "shoulder_entries",
+           "place_limb_roots", "arm_length"]
+
+#: Limb roots placed on their limb's axis: (root, middle, distal chain) -> length of the root
+#: segment over the distal chain's length (Winter: thigh 0.245 H / shin 0.246 H; upper arm
+#: 0.186 H / (forearm 0.146 H + hand 0.108 H)).
+LIMB_ROOTS = {("thigh", "shin", ("foot",)): 0.245 / 0.246,
+              ("upper_arm", "forearm", ("hand", "hand_end")): 0.186 / 0.254}
+
+#: Distance from the neck's base to the shoulder joint, in body heights (Winter's proportions
+#: in :mod:`core.body`: 0.121 H; the CMU skeletons: 0.117 H).
+CLAVICLE = 0.12
+
+#: Percentile of the measured tip-to-shoulder arcs taken as the body's arm length.
+ARM_PERCENTILE = 90
+#: Fewest measured frames for an arm length.
+ARM_MIN_FRAMES = 5
+
+
+def sphere_entry(lines: np.ndarray, centres: np.ndarray, radius: float):
+    """Where polylines first enter a sphere from outside, walking from their first point.
+
+    ``lines`` (F, P, 3), ``centres`` (F, 3). Returns the arc length along each line to the
+    entry (F,) and the entry point (F, 3), NaN where a line never enters from outside (a line
+    that starts inside counts only once it has left).
+    """
+    lines = np.asarray(lines, float)
+    n = len(lines)
+    d = np.linalg.norm(lines - centres[:, None], axis=2)
+    enter = (d[:, :-1] > radius) & (d[:, 1:] <= radius)
+    has = enter.any(axis=1)
+    f = np.arange(n)
+    i = np.argmax(enter, axis=1)
+    w = (d[f, i] - radius) / np.maximum(d[f, i] - d[f, i + 1], 1e-12)
+    seg = np.linalg.norm(np.diff(lines, axis=1), axis=2)
+    arc = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)
+    s = arc[f, i] + w * seg[f, i]
+    points = lines[f, i] + w[:, None] * (lines[f, i + 1] - lines[f, i])
+    s[~has] = np.nan
+    points[~has] = np.nan
+    return s, points
+
+
+def ray_sphere(origin, direction, centre, radius):
+    """Per frame, the distance along unit rays (F, 3) from ``origin`` to where they first
+    enter the sphere (``centre`` (F, 3), ``radius``); NaN where a ray misses it."""
+    rel = origin - centre
+    b = np.sum(direction * rel, axis=1)
+    disc = b ** 2 - (np.sum(rel * rel, axis=1) - radius ** 2)
+    with np.errstate(invalid="ignore"):
+        return np.where(disc >= 0, -b - np.sqrt(np.maximum(disc, 0.0)), np.nan)
+
+
+def shoulder_line(named, joints: np.ndarray, nodes: np.ndarray, path, side: str):
+    """The polylines (F, P, 3) from the hand's tip along the node ``path`` towards the head."""
+    tip = joints[:, named.names.index(f"hand{side}_end")]
+    return np.concatenate([tip[:, None], nodes[:, path]], axis=1)
+
+
+def shoulder_entries(named, joints: np.ndarray, nodes: np.ndarray, paths: dict) -> dict:
+    """Per arm side and frame, the arc from the hand's tip to the shoulder and the shoulder's
+    position (NaN where the arm's path does not reach the clavicle's sphere around the neck)."""
+    radius = CLAVICLE * named.height
+    neck = joints[:, named.names.index("neck")]
+    return {side: sphere_entry(shoulder_line(named, joints, nodes, path, side), neck, radius)
+            for side, path in paths.items()}
+
+
+def place_limb_roots(named, joints: np.ndarray, nodes: np.ndarray, guides: dict,
+                     shoulder_paths: dict | None = None) -> None:
+    """Put each hip (``thigh``) and shoulder (``upper_arm``) joint in place (module docstring).
+
+    ``guides``: (root, middle, distal, side) -> a model node well inside the root segment;
+    ``shoulder_paths``: side -> model node path from the hand's tip towards the head.
+    """
+    names = named.names
+    shoulder_paths = shoulder_paths or {}
+    entries = None
+    for (root, middle, distal, side), guide in guides.items():
+        top, mid = names.index(root + side), names.index(middle + side)
+        chain = [mid] + [names.index(n + side if not n.endswith("_end")
+                                     else n[:-4] + side + "_end") for n in distal]
+        direction = nodes[:, guide] - joints[:, mid]
+        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
+        below = sum(np.linalg.norm(joints[:, b] - joints[:, a], axis=1)
+                    for a, b in zip(chain, chain[1:]))
+        length = LIMB_ROOTS[(root, middle, distal)] * np.median(below)
+        joints[:, top] = joints[:, mid] + length * direction
+        if root != "upper_arm" or "neck" not in names:
+            continue
+        # the shoulder joint keeps its distance to the neck's base (the clavicle's length)
+        reach = ray_sphere(joints[:, mid], direction, joints[:, names.index("neck")],
+                           CLAVICLE * named.height)
+        ok = np.isfinite(reach) & (reach > 0.4 * length) & (reach < 2.0 * length)
+        joints[ok, top] = joints[ok, mid] + reach[ok, None] * direction[ok]
+        if side in shoulder_paths:
+            if entries is None:
+                entries = shoulder_entries(named, joints, nodes, shoulder_paths)
+            entry = entries[side][1]
+            up_arm = np.linalg.norm(entry - joints[:, mid], axis=1)
+            ok = np.isfinite(up_arm) & (up_arm > 0.4 * length)
+            joints[ok, top] = entry[ok]
+
+
+def arm_length(models):
+    """The body's arm (hand tip -> shoulder, metres along the arm) over every interval's frames,
+    or None where too few frames show it (module docstring).
+
+    Per frame the two arms' measures are averaged: a neck joint found off the body's midline
+    moves the clavicles' sphere towards one shoulder, lengthening that arm's measure by what it
+    shortens the other's.
+    """
+    both, single = [], []
+    for model in models:
+        if not model.shoulder_paths:
+            continue
+        joints = model.named_joints(model.tracks)
+        arcs = [s for s, _ in shoulder_entries(model.named, joints, model.tracks,
+                                               model.shoulder_paths).values()]
+        single.extend(s[np.isfinite(s)] for s in arcs)
+        if len(arcs) == 2:
+            mean = 0.5 * (arcs[0] + arcs[1])
+            both.append(mean[np.isfinite(mean)])
+    for pool in (both, single):
+        values = np.concatenate(pool) if pool else np.zeros(0)
+        if len(values) >= ARM_MIN_FRAMES:
+            return float(np.percentile(values, ARM_PERCENTILE))
+    return None
