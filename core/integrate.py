@@ -153,6 +153,7 @@ class IntervalModel:
                     joints[:, k] = point_along(line, fraction)
             limbs.place_limb_roots(self.named, joints, nodes, self.root_guides,
                                    self.shoulder_paths)
+            limbs.place_pelvis(self.named, joints)
         return joints
 
     def place_axial_by_shape(self, structures) -> None:
@@ -207,8 +208,10 @@ class IntervalModel:
                 if any(n + side not in names for n in (root, middle, distal[0])):
                     continue
                 mid = rest[names.index(middle + side)]
-                top = rest[names.index(root + side)]
-                # model nodes of this limb: nearest to the middle joint, then the path up
+                # the limb's way up to the trunk (not to the root joint itself: a root joint
+                # the clustering cut near the knee or elbow would leave no way to follow)
+                towards = limbs.LIMB_WAY_UP[root]
+                top = rest[names.index(towards if towards in names else root + side)]
                 path = self.node_path(self.nearest_node(mid), self.nearest_node(top))
                 if path is None:
                     continue

@@ -14,6 +14,9 @@ these joints. The shape does:
   from the neck, else at the template's length from the elbow.
 - **Hip**: on the thigh's axis (knee -> a node well inside the thigh) at the template's length
   relative to the shin.
+- **Pelvis**: the tree's root is where the legs' branches meet the trunk, at the crotch; the
+  ``hips`` joint goes halfway from there to the point between the hip joints raised towards
+  the neck (:func:`place_pelvis`).
 - **Arm length**: the same path gives, frame by frame, the arc from the hand's tip to the
   shoulder. Arms of one body are equally long and a neck joint off the midline lengthens one
   arm's measure by what it shortens the other's, so each frame's measure is the mean of the
@@ -27,14 +30,18 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["LIMB_ROOTS", "CLAVICLE", "sphere_entry", "ray_sphere", "shoulder_entries",
-           "place_limb_roots", "arm_length"]
+__all__ = ["LIMB_ROOTS", "LIMB_WAY_UP", "CLAVICLE", "sphere_entry", "ray_sphere", "shoulder_entries",
+           "place_limb_roots", "place_pelvis", "arm_length"]
 
 #: Limb roots placed on their limb's axis: (root, middle, distal chain) -> length of the root
 #: segment over the distal chain's length (Winter: thigh 0.245 H / shin 0.246 H; upper arm
 #: 0.186 H / (forearm 0.146 H + hand 0.108 H)).
 LIMB_ROOTS = {("thigh", "shin", ("foot",)): 0.245 / 0.246,
               ("upper_arm", "forearm", ("hand", "hand_end")): 0.186 / 0.254}
+
+#: Where each limb root's guide path leads from the joint below it: the legs up to the hips,
+#: the arms up to the head top (past the shoulder and the neck).
+LIMB_WAY_UP = {"thigh": "hips", "upper_arm": "head_end"}
 
 #: Distance from the neck's base to the shoulder joint, in body heights (Winter's proportions
 #: in :mod:`core.body`: 0.121 H; the CMU skeletons: 0.117 H).
@@ -129,6 +136,38 @@ def place_limb_roots(named, joints: np.ndarray, nodes: np.ndarray, guides: dict,
             up_arm = np.linalg.norm(entry - joints[:, mid], axis=1)
             ok = np.isfinite(up_arm) & (up_arm > 0.4 * length)
             joints[ok, top] = entry[ok]
+
+
+#: The pelvis joint (``hips``) on the trunk above the hip joints: this fraction of the way from
+#: their midpoint to the neck's base (Winter's body: 0.04 H of 0.30 H, 0.13; the CMU skeletons'
+#: root: 0.065 H of 0.28 H, 0.23).
+PELVIS_RISE = 0.18
+
+
+def place_pelvis(named, joints: np.ndarray) -> None:
+    """Move ``hips`` halfway to the point between the hip joints raised towards the neck
+    (``PELVIS_RISE``).
+
+    The legs' branches meet the trunk at the crotch, below the pelvis, so the tree's root sits
+    low; the hip joints (on the thighs' axes) and the neck's base (from the shape) say where
+    the pelvis is, with errors of their own (a thigh placed from a short shin sits low), so the
+    two estimates are averaged. The spine joints keep their places relative to the neck: each
+    moves with the hips by its fraction of the way down from the neck.
+    """
+    names = named.names
+    if not all(n in names for n in ("hips", "neck", "thigh.L", "thigh.R")):
+        return
+    hips, neck = names.index("hips"), names.index("neck")
+    base = 0.5 * (joints[:, names.index("thigh.L")] + joints[:, names.index("thigh.R")])
+    new = 0.5 * (joints[:, hips] + base + PELVIS_RISE * (joints[:, neck] - base))
+    shift = new - joints[:, hips]
+    old_span = np.linalg.norm(joints[:, neck] - joints[:, hips], axis=1)
+    for k, name in enumerate(names):
+        if name.startswith("spine"):
+            up = np.linalg.norm(joints[:, neck] - joints[:, k], axis=1)
+            w = np.clip(up / np.maximum(old_span, 1e-12), 0.0, 1.0)
+            joints[:, k] += w[:, None] * shift
+    joints[:, hips] = new
 
 
 def arm_length(models):

@@ -112,3 +112,19 @@ def test_a_neck_off_the_midline_hardly_changes_the_arm_length():
     worst = max(abs(off_sides[side] - sides[side]) for side in sides)
     assert worst > 0.03
     assert abs(off - centred) < 0.5 * worst
+
+
+def test_pelvis_between_the_hips_raised_towards_the_neck():
+    names = ["hips", "spine", "neck", "thigh.L", "thigh.R"]
+    named = SimpleNamespace(names=names)
+    crotch = np.array([0.0, 0.0, 0.45])                  # the tree's root, low
+    neck = np.array([0.0, 0.0, 0.83])
+    thighs = [np.array([0.06, 0.0, 0.53]), np.array([-0.06, 0.0, 0.53])]
+    spine = crotch + 0.25 * (neck - crotch)
+    joints = np.array([[crotch, spine, neck, *thighs]] * 3)
+    limbs.place_pelvis(named, joints)
+    raised = np.array([0.0, 0.0, 0.53]) + limbs.PELVIS_RISE * (neck - [0.0, 0.0, 0.53])
+    assert np.allclose(joints[:, 0], 0.5 * (crotch + raised))
+    # the spine joint moves with the hips by its share of the way down from the neck
+    assert np.allclose(joints[:, 1], spine + 0.75 * (joints[0, 0] - crotch))
+    assert np.allclose(joints[:, 2], neck) and np.allclose(joints[:, 3], thighs[0])
