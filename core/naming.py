@@ -85,6 +85,9 @@ _STILL_BEND = 10.0
 _HINGE_ZONE = 0.85
 #: Distances from the hand's tip (in body heights) within which an elbow is looked for.
 _ELBOW_WINDOW = (0.14, 0.30)
+#: The same as shares of the arm's length from the tip to the shoulder (Winter's elbow: 0.58;
+#: the CMU skeletons': 0.51); a folded arm's path cuts the elbow's corner, shortening both.
+_ELBOW_SHARE = (0.35, 0.68)
 
 
 @dataclass
@@ -436,14 +439,15 @@ def bend_ranges(P, chain) -> np.ndarray:
     return out
 
 
-def elbow_of(P, X, chain, height, links=None):
+def elbow_of(P, X, chain, height, links=None, arm_length=None):
     """Chain position of the arm's elbow, or None: the joint that bends the most.
 
     Of the arm's joints found by motion, the elbow bends through the widest range
     (:func:`bend_ranges`). Only joints at an elbow's distance from the hand's tip compete
     (``_ELBOW_WINDOW``: the wrist is nearer, the shoulder farther, in Winter's proportions and
-    in the CMU skeletons' alike), and the bend must span at least ``_ELBOW_BEND`` degrees: an
-    arm that hardly bends settles nothing.
+    in the CMU skeletons' alike; ``_ELBOW_SHARE`` of the arm's length where the body's arm is
+    measured, ``arm_length`` in metres from the tip to the shoulder), and the bend must span at
+    least ``_ELBOW_BEND`` degrees: an arm that hardly bends settles nothing.
     """
     chain = list(chain)
     if len(P) < 3 or len(chain) < 3:
@@ -451,8 +455,10 @@ def elbow_of(P, X, chain, height, links=None):
     arc = _arc(X, chain, links)
     from_tip = (arc[-1] - arc) / height
     bends = bend_ranges(P, chain)
+    window = _ELBOW_WINDOW if not arm_length else \
+        tuple(share * arm_length / height for share in _ELBOW_SHARE)
     spreads = {i: bends[i - 1] for i in range(1, len(chain) - 1)
-               if _ELBOW_WINDOW[0] <= from_tip[i] <= _ELBOW_WINDOW[1]}
+               if window[0] <= from_tip[i] <= window[1]}
     if not spreads or max(spreads.values()) < _ELBOW_BEND:
         return None
     return max(spreads, key=spreads.get)
@@ -739,7 +745,7 @@ def _name_human(adj, X, P, up, roles, facing, links=None, arm=None):
         anchors = {}
         if kind == "arm":
             anchors = dict(arm or {})
-            elbow = elbow_of(P, X, chain, H, limb_links)
+            elbow = elbow_of(P, X, chain, H, limb_links, anchors.get("upper_arm"))
             if elbow is not None:
                 arc = _arc(X, chain, limb_links)
                 anchors["forearm"] = elbows[side] = float(arc[-1] - arc[elbow])

@@ -438,3 +438,22 @@ def test_a_joint_that_never_bends_is_no_elbow_far_from_the_elbows_place():
     assert any(name == "forearm.L" and u != v for name, u, v, t in still)
     bending = naming.complete_branch(X, chain, "arm", 1.0, ".L", bends=[30.0, 40.0])
     assert {u: name for name, u, v, t in bending if u == v}[2] == "forearm.L"
+
+
+def test_elbow_window_follows_the_measured_arm():
+    """A short arm (shoulder 0.28 H from the tip) whose shoulder swings more than its elbow
+    bends: within Winter's elbow window both compete and the shoulder wins; with the arm's
+    measured length the window holds the elbow only."""
+    frames = 30
+    chest, shoulder = np.array([0.0, 0.0, 0.80]), np.array([0.12, 0.0, 0.80])
+    P = np.empty((frames, 5, 3))
+    for f, s in enumerate(np.linspace(0.0, 1.0, frames)):
+        swing, bend = np.radians(20 + 120 * s), np.radians(30 + 40 * s)
+        upper = np.array([np.cos(swing), 0.0, -np.sin(swing)])
+        elbow = shoulder + 0.136 * upper
+        fore = np.array([np.cos(swing + bend), 0.0, -np.sin(swing + bend)])
+        wrist = elbow + 0.104 * fore
+        P[f] = [chest, shoulder, elbow, wrist, wrist + 0.04 * fore]
+    chain = [0, 1, 2, 3, 4]
+    assert naming.elbow_of(P, P[0], chain, 1.0) == 1
+    assert naming.elbow_of(P, P[0], chain, 1.0, arm_length=0.28) == 2
