@@ -309,7 +309,8 @@ def template_warp(template, anchors, height):
     return warp
 
 
-def complete_branch(X, chain, kind, height, side="", links=None, anchors=None, bends=None):
+def complete_branch(X, chain, kind, height, side="", links=None, anchors=None, bends=None,
+                    weak_bend=None):
     """Name one branch and insert the template joints that motion did not find.
 
     Parameters
@@ -339,6 +340,10 @@ def complete_branch(X, chain, kind, height, side="", links=None, anchors=None, b
         articulation: it takes a template role only near the template's place (its cost of
         staying unmatched is nil), otherwise it keeps a numbered name and the template's joint
         is inserted.
+    weak_bend : float, optional
+        Hinge-zone joints bending less than this (degrees) take no role at all: where the
+        sequence knows this arm's elbow (``anchors``) and this motion shows no elbow, a cut the
+        clustering made in a still forearm says nothing the anchors do not.
 
     Returns
     -------
@@ -364,11 +369,17 @@ def complete_branch(X, chain, kind, height, side="", links=None, anchors=None, b
     from_tip = (total - arc) / height              # distance from the tip in H
     interior = list(range(1, len(chain) - 1))
     extra = np.full(len(interior), _EXTRA_COST)
+    weak = np.zeros(len(interior), bool)
     if bends is not None:
         # hinges (elbow, wrist) show in the bend; a ball joint's swing (the shoulder) need not
-        hinge_zone = _HINGE_ZONE * max(d for name, d, *_ in tpl)
-        extra[(np.asarray(bends) < _STILL_BEND) & (from_tip[interior] < hinge_zone)] = 0.0
-    match = align_to_template(from_tip[interior], tpl, extra)
+        hinge = from_tip[interior] < _HINGE_ZONE * max(d for name, d, *_ in tpl)
+        bends = np.asarray(bends, float)
+        extra[(bends < _STILL_BEND) & hinge] = 0.0
+        if weak_bend is not None:
+            weak = (bends < weak_bend) & hinge
+    match = np.full(len(interior), -1)
+    strong = np.nonzero(~weak)[0]
+    match[strong] = align_to_template(from_tip[interior][strong], tpl, extra[strong])
     # fixed points: (chain position, template distance)
     fixed = [(0, attach_d)] + [(i, tpl[mk][1]) for i, mk in zip(interior, match) if mk >= 0] \
         + [(len(chain) - 1, 0.0)]
@@ -750,7 +761,10 @@ def _name_human(adj, X, P, up, roles, facing, links=None, arm=None):
                 arc = _arc(X, chain, limb_links)
                 anchors["forearm"] = elbows[side] = float(arc[-1] - arc[elbow])
         bends = bend_ranges(P, chain) if kind == "arm" and len(P) >= 3 else None
-        entries = complete_branch(X, chain, kind, H, side, limb_links, anchors, bends)
+        weak_bend = _ELBOW_BEND if kind == "arm" and elbow is None and "forearm" in anchors \
+            else None
+        entries = complete_branch(X, chain, kind, H, side, limb_links, anchors, bends,
+                                  weak_bend)
         parent = at[chain[0]]
         if kind == "arm" and chain[0] in axial_set:
             parent = _shoulder_attachment(parent, branches["axial"], out_u, out_v, out_t, X,

@@ -457,3 +457,26 @@ def test_elbow_window_follows_the_measured_arm():
     chain = [0, 1, 2, 3, 4]
     assert naming.elbow_of(P, P[0], chain, 1.0) == 1
     assert naming.elbow_of(P, P[0], chain, 1.0, arm_length=0.28) == 2
+
+
+def test_a_cut_in_a_still_forearm_yields_to_the_sequences_elbow():
+    """The sequence knows the elbow (0.17 H from the tip); this interval's arm stays straight
+    and the clustering cut its forearm 0.13 H from the tip. With ``weak_bend`` that cut takes
+    no role and the elbow is inserted at the sequence's distance."""
+    chest, shoulder = np.array([0.0, 0.0, 0.82]), np.array([0.12, 0.0, 0.82])
+    down = np.array([0.0, 0.0, -1.0])
+    tip = shoulder + 0.34 * down
+    X = np.array([chest, shoulder, tip - 0.13 * down, tip])
+    chain = [0, 1, 2, 3]
+    anchors = {"upper_arm": 0.34, "forearm": 0.17}
+    plain = naming.complete_branch(X, chain, "arm", 1.0, ".L", anchors=anchors,
+                                   bends=[30.0, 12.0])
+    assert {u: name for name, u, v, t in plain if u == v}[2] == "forearm.L"
+    weak = naming.complete_branch(X, chain, "arm", 1.0, ".L", anchors=anchors,
+                                  bends=[30.0, 12.0], weak_bend=25.0)
+    roles = {name: (u, v, t) for name, u, v, t in weak}
+    assert roles["forearm.L"][0] != roles["forearm.L"][1]            # inserted
+    u, v, t = roles["forearm.L"]
+    elbow = (1 - t) * X[u] + t * X[v]
+    assert abs(np.linalg.norm(tip - elbow) - 0.17) < 0.01
+    assert roles["upper_arm.L"][:2] == (1, 1)
