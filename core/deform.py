@@ -97,6 +97,10 @@ class DeformParams:
         to its node sampling (which shifts along the limbs from frame to frame with ``mu``).
     end_gain : float
         Pull of the model's end nodes to the target's end nodes (only with ``target_edges``).
+    end_reach : float
+        With ``target_edges``, an end pair farther apart than this many median edge lengths is
+        not pulled (a frame whose hand touches the body has no end for that hand: the matching
+        would pull it to another end).
     anchor_branches : bool
         Also pull the model's branch nodes (degree >= 3) to the target's, one to one.
     project_below : float
@@ -123,6 +127,7 @@ class DeformParams:
     tol: float = 1e-2
     inside_margin: float = 0.0
     end_gain: float = 0.5
+    end_reach: float = float("inf")
     densify: int = 3
     anchor_branches: bool = False
     project_below: float = 3.0
@@ -414,6 +419,8 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
             for m_a, t_a in zip(m_ends, t_ends):
                 cost = np.linalg.norm(x[m_a][:, None] - t_a[None], axis=2)
                 rows, cols = linear_sum_assignment(cost)
+                near = cost[rows, cols] <= p.end_reach * scale
+                rows, cols = rows[near], cols[near]
                 f_ext[m_a[rows]] += p.end_gain * (t_a[cols] - x[m_a[rows]])
         d = x[j] - x[i]
         u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)

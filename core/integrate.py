@@ -19,14 +19,15 @@ the elbow's place from the intervals whose motion shows it.
 Sec. 2.5: the integrated structure is fitted to every frame. Frames of coherent intervals take
 their joints from the interval's deformed model; frames outside (self-contact, loops, wrong end
 counts) are reached by deforming the nearest interval's model on from its last fitted frame, kept
-inside the body, with a lower confidence. :mod:`core.motion` then fits one skeleton with one fixed
+inside the body, with a lower confidence; the model's ends are pulled to the frame's ends only
+where one lies near (a hand in contact has no end of its own). :mod:`core.motion` then fits one skeleton with one fixed
 length per bone to all frames and smooths it without lag, so the result's positions are exactly
 that skeleton's forward kinematics.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import networkx as nx
 import numpy as np
@@ -37,6 +38,9 @@ from .result import KinematicResult
 
 #: Confidence of joints in frames reached by deformation outside a coherent interval.
 INCOHERENT_WEIGHT = 0.5
+#: Outside the coherent intervals, the farthest (in median edge lengths) a model end is pulled
+#: to one of the frame's ends (:class:`core.deform.DeformParams` ``end_reach``).
+INCOHERENT_END_REACH = 3.0
 
 
 @dataclass
@@ -494,13 +498,16 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
 
     # --- step 7: frames outside the coherent intervals, by deformation from their neighbours
     order = _distance_order(n, owner >= 0)
+    # an end is pulled only to a frame's end near it: a limb in contact has none of its own
+    incoherent_params = replace(deform_params, end_reach=INCOHERENT_END_REACH) \
+        if deform_params.end_reach == float("inf") else deform_params
     for done, (i, source) in enumerate(order, 1):
         m = int(owner[source])
         model = models[m]
-        target_pos, _ = graph_arrays(structures[i].perg)
+        target_pos, target_edges = graph_arrays(structures[i].perg)
         nodes = deform.deform_graph(model.tracks[model.piece.reference], model.model_edges,
-                                    target_pos, structures[i].occupancy, deform_params,
-                                    start_pos=last_nodes[source])
+                                    target_pos, structures[i].occupancy, incoherent_params,
+                                    start_pos=last_nodes[source], target_edges=target_edges)
         last_nodes[i] = nodes
         place(m, [i], nodes[None], INCOHERENT_WEIGHT)
         if done % 5 == 0 or done == len(order):

@@ -180,3 +180,22 @@ def test_stick_figure_interval_end_to_end():
     errs = np.array(errs)
     assert (errs < 0.035).all(), dict(zip(moving, errs.round(3)))
     assert np.median(errs) < 0.015
+
+
+def test_end_reach_keeps_an_end_from_a_far_end():
+    """A frame whose hand merged with the body has no end for it: with ``end_reach`` the
+    model's end is not pulled to the frame's other, far end."""
+    model = np.array([[float(k), 0.0, 0.0] for k in range(7)])
+    edges = np.array([(k, k + 1) for k in range(6)])
+    # the same chain, but its far end continues into a loop (no end there) and a branch from
+    # the middle ends at (3, 5, 0)
+    side = np.array([[3.0, float(k), 0.0] for k in range(1, 6)])
+    target = np.vstack([model, [[6.0, 1.0, 0.0], [5.0, 1.0, 0.0]], side])
+    t_edges = np.vstack([edges, [(6, 7), (7, 8), (8, 5), (3, 9)],
+                         [(9 + k, 10 + k) for k in range(4)]])
+    free = deform_graph(model, edges, target, target_edges=t_edges)
+    gated = deform_graph(model, edges, target, target_edges=t_edges,
+                         params=DeformParams(end_reach=3.0))
+    far_end = np.array([3.0, 5.0, 0.0])
+    assert np.linalg.norm(gated[6] - model[6]) < 0.6
+    assert np.linalg.norm(free[6] - far_end) < np.linalg.norm(gated[6] - far_end) - 2.0
