@@ -20,9 +20,9 @@ Sec. 2.5: the integrated structure is fitted to every frame. Frames of coherent 
 their joints from the interval's deformed model; frames outside (self-contact, loops, wrong end
 counts) are reached by deforming the nearest interval's model on from its last fitted frame, kept
 inside the body, with a lower confidence; the model's ends are pulled to the frame's ends only
-where one lies near (a hand in contact has no end of its own). :mod:`core.motion` then fits one skeleton with one fixed
-length per bone to all frames and smooths it without lag, so the result's positions are exactly
-that skeleton's forward kinematics.
+where one lies near (a hand in contact has no end of its own). :mod:`core.motion` then fits one
+skeleton with one fixed length per bone to all frames and smooths it without lag, so the
+result's positions are exactly that skeleton's forward kinematics.
 """
 
 from __future__ import annotations

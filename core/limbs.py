@@ -21,17 +21,17 @@ these joints. The shape does:
   shoulder. Arms of one body are equally long and a neck joint off the midline lengthens one
   arm's measure by what it shortens the other's, so each frame's measure is the mean of the
   two arms; a bent arm's node path cuts the elbow's corner, so the body's arm is a high
-  percentile of these means over every frame of every interval. The naming (:func:`core.naming.name_joints`) warps the arm template to it,
-  so arms shorter than Winter's (mocap skeletons end the hand at the knuckles) are named in
-  their own proportions.
+  percentile of these means over every frame of every interval. The naming
+  (:func:`core.naming.name_joints`) warps the arm template to it, so arms shorter than
+  Winter's (mocap skeletons end the hand at the knuckles) are named in their own proportions.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["LIMB_ROOTS", "LIMB_WAY_UP", "CLAVICLE", "sphere_entry", "ray_sphere", "shoulder_entries",
-           "place_limb_roots", "place_pelvis", "arm_length"]
+__all__ = ["LIMB_ROOTS", "LIMB_WAY_UP", "CLAVICLE", "sphere_entry", "ray_sphere",
+           "shoulder_entries", "place_limb_roots", "place_pelvis", "arm_length"]
 
 #: Limb roots placed on their limb's axis: (root, middle, distal chain) -> length of the root
 #: segment over the distal chain's length (Winter: thigh 0.245 H / shin 0.246 H; upper arm

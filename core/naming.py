@@ -31,11 +31,12 @@ labels the tree:
   hand that bends through a wide range, :func:`elbow_of`), else the sequence's elbow, and the
   shoulder at the arm's length measured on the shape (:mod:`core.limbs`), so a short or long
   arm is named in its own proportions rather than the table's. An arm joint that hardly bends
-  near the hand is weak evidence: it takes a role only near the template's place. Segment proportions follow Winter's anthropometric table,
-  as in ``core.body``: thigh 0.245 H, shin 0.246 H, upper arm 0.186 H, forearm 0.146 H, hand
-  0.108 H, head 0.12 H, neck 0.05 H. Found joints are never moved or dropped; those the
-  template has no place for keep numbered names (``forearm.L.001``). An arm whose trunk junction
-  lies far from the chest (a graph split near the pelvis) hangs from the chest joint instead.
+  near the hand is weak evidence: it takes a role only near the template's place. Segment
+  proportions follow Winter's anthropometric table, as in ``core.body``: thigh 0.245 H, shin
+  0.246 H, upper arm 0.186 H, forearm 0.146 H, hand 0.108 H, head 0.12 H, neck 0.05 H. Found
+  joints are never moved or dropped; those the template has no place for keep numbered names
+  (``forearm.L.001``). An arm whose trunk junction lies far from the chest (a graph split near
+  the pelvis) hangs from the chest joint instead.
 - **Auto** (other bodies): the root is the junction nearest to all ends, the junctions' subtree
   is the spine chain, every branch is a ``limb_N`` chain (``limb_N``, ``limb_N.001``, ...,
   ``limb_N_end``); limbs that mirror each other across the sagittal plane share ``N`` with
@@ -238,8 +239,9 @@ def align_to_template(dists, template, extra_cost=_EXTRA_COST):
     template : list of (name, distance, missing_cost, optional)
         Interior template joints in the same order (attachment side first).
     extra_cost : float or (n,) array
-        Cost of leaving a found joint unmatched (per joint, or one for all). A found joint may take a template joint only
-        within ``max(0.6 d, 0.06)`` of its distance ``d`` from the tip.
+        Cost of leaving a found joint unmatched (per joint, or one for all). A found joint may
+        take a template joint only within ``max(0.6 d, 0.06)`` of its distance ``d`` from the
+        tip.
 
     Returns
     -------
