@@ -100,7 +100,9 @@ class DeformParams:
     end_reach : float
         With ``target_edges``, an end pair farther apart than this many median edge lengths is
         not pulled (a frame whose hand touches the body has no end for that hand: the matching
-        would pull it to another end).
+        would pull it to another end). With a finite reach and ``start_pos``, a model end left
+        without a target end is held at its start (the previous frame's place) with
+        ``end_gain``.
     anchor_branches : bool
         Also pull the model's branch nodes (degree >= 3) to the target's, one to one.
     project_below : float
@@ -366,6 +368,7 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
     n = len(rest)
     target = _check_positions(target_pos, "target_pos")
     x = rest.copy() if start_pos is None else _check_positions(start_pos, "start_pos", n).copy()
+    start = x.copy()
     edges = np.asarray(model_edges, dtype=int).reshape(-1, 2)
     if len(edges) and (edges.min() < 0 or edges.max() >= n):
         raise InputError("model_edges: node index out of range")
@@ -422,6 +425,10 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
                 near = cost[rows, cols] <= p.end_reach * scale
                 rows, cols = rows[near], cols[near]
                 f_ext[m_a[rows]] += p.end_gain * (t_a[cols] - x[m_a[rows]])
+                if start_pos is not None and np.isfinite(p.end_reach):
+                    # an end the frame does not show stays where the previous frame had it
+                    unseen = np.setdiff1d(np.arange(len(m_a)), rows)
+                    f_ext[m_a[unseen]] += p.end_gain * (start[m_a[unseen]] - x[m_a[unseen]])
         d = x[j] - x[i]
         u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
         b = np.zeros_like(x)          # b_i = sum_j k l_ij u_ij  (F_int = -L x - b)

@@ -199,3 +199,21 @@ def test_end_reach_keeps_an_end_from_a_far_end():
     far_end = np.array([3.0, 5.0, 0.0])
     assert np.linalg.norm(gated[6] - model[6]) < 0.6
     assert np.linalg.norm(free[6] - far_end) < np.linalg.norm(gated[6] - far_end) - 2.0
+
+
+def test_an_unseen_end_is_held_where_the_previous_frame_had_it():
+    """Deforming on from a previous frame (``start_pos``) onto a frame that shows no end near
+    the model's end: with ``end_reach`` that end is held at its previous place, not drawn
+    onto the nearest body points."""
+    model = np.array([[float(k), 0.0, 0.0] for k in range(7)])
+    edges = np.array([(k, k + 1) for k in range(6)])
+    previous = model.copy()
+    previous[4:] += [[0.0, 0.3 * k, 0.0] for k in range(1, 4)]         # the end raised a little
+    # the frame: the chain's first part only, its last nodes merged into a blob below
+    target = np.vstack([model[:4], [[4.0, -1.0, 0.0], [5.0, -1.5, 0.0], [4.5, -2.0, 0.0],
+                                    [4.0, -1.6, 0.0]]])
+    t_edges = np.array([(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 6), (6, 7), (7, 4)])
+    held = deform_graph(model, edges, target, target_edges=t_edges, start_pos=previous,
+                        params=DeformParams(end_reach=3.0))
+    free = deform_graph(model, edges, target, target_edges=t_edges, start_pos=previous)
+    assert np.linalg.norm(held[6] - previous[6]) < np.linalg.norm(free[6] - previous[6]) - 0.3
