@@ -169,6 +169,7 @@ class IntervalModel:
         """
         named, piece = self.named, self.piece
         names = named.names
+        self.axial_path = self.axial_places = None
         if named.mode != "human" or "hips" not in names or "head_end" not in names:
             return
         rest_nodes = self.tracks[piece.reference]
@@ -178,10 +179,17 @@ class IntervalModel:
                               self.nearest_node(all_joints[piece.reference, hips_k]))
         if path is None:
             return
-        picks = np.unique(np.linspace(0, len(self.indices) - 1, axial.SAMPLE_FRAMES).astype(int))
-        lines = [np.vstack([all_joints[f, top_k], self.tracks[f][path]]) for f in picks]
-        occupancies = [structures[self.indices[f]].occupancy for f in picks]
-        waist = axial.waist_arc(lines, occupancies, named.height)
+        # the waist depends on the head top's track, the path and the height only: the arms'
+        # second naming (settle_arms) reuses it
+        key = (tuple(path), float(named.height), int(named.u[top_k]), int(named.v[top_k]),
+               float(named.t[top_k]))
+        if self._waist is None or self._waist[0] != key:
+            picks = np.unique(np.linspace(0, len(self.indices) - 1,
+                                          axial.SAMPLE_FRAMES).astype(int))
+            lines = [np.vstack([all_joints[f, top_k], self.tracks[f][path]]) for f in picks]
+            occupancies = [structures[self.indices[f]].occupancy for f in picks]
+            self._waist = (key, axial.waist_arc(lines, occupancies, named.height))
+        waist = self._waist[1]
         if waist is None:
             return
         total = float(axial.arc_lengths(
@@ -250,6 +258,7 @@ class IntervalModel:
     axial_path: list = None
     axial_places: dict = None
     _node_graph: object = None
+    _waist: tuple = None
 
 
 #: Tolerance, in body heights, of a found trunk joint around its template place.
