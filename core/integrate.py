@@ -526,7 +526,7 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
     rest_index = _rest_index(options, frames, reference)
     fit = motion.fit_motion(parents, targets, weights,
                             inside=[s.occupancy for s in structures], rest_frame=rest_index,
-                            **options.extra.get("motion", {}))
+                            **{"mirror": mirror_pairs(names), **options.extra.get("motion", {})})
     yield progress("motion", 1, 1, "one skeleton fitted to every frame")
     close_stage("motion")
 
@@ -550,6 +550,18 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
     close_stage("skinning")
     return PipelineOutput(result=result, rest_mesh=rest_mesh, skin_weights=weights_v,
                           bone_names=[names[a] for a, _ in bones], structures=structures)
+
+
+def mirror_pairs(names) -> list:
+    """Joint index pairs of the body's left and right (``x.L`` / ``x.R``, ``x.L_end`` /
+    ``x.R_end``): one body's mirrored bones are equally long."""
+    index = {name: j for j, name in enumerate(names)}
+    pairs = []
+    for name, j in index.items():
+        other = name.replace(".L", ".R") if ".L" in name else None
+        if other is not None and other in index:
+            pairs.append((j, index[other]))
+    return pairs
 
 
 def human_template_names() -> set:

@@ -10,7 +10,7 @@ pERG, with a confidence per joint, 0 where a joint could not be observed) into s
 
 1. **Bone lengths**: the weighted median over confident frames of each bone's observed length
    (robust to mis-fitted frames), measured on zero-phase smoothed targets (noise makes observed
-   lengths too long).
+   lengths too long); mirrored bones (left and right) pool their observations into one length.
 2. **Gap filling**: observations that jump away from both temporal neighbours for one frame
    (second-difference spikes, e.g. a mis-deformed incoherent frame) are set aside; a bone
    direction not observed in a frame is slerped in time between its nearest observed frames
@@ -244,7 +244,7 @@ def _weighted_median(values, weights):
     return np.where(tot > 0, out, np.nan)
 
 
-def bone_lengths(parents, targets, weights) -> np.ndarray:
+def bone_lengths(parents, targets, weights, mirror=()) -> np.ndarray:
     """Robust segment lengths: weighted median of the observed lengths over confident frames.
 
     A segment's weight in a frame is the smaller of its two end joints' weights. (Noise on the
@@ -256,6 +256,9 @@ def bone_lengths(parents, targets, weights) -> np.ndarray:
     parents : (J,) ints
     targets : (F, J, 3) array
     weights : (F, J) array, >= 0
+    mirror : sequence of (j, k)
+        Joints whose segments mirror each other (a body's left and right limbs): both take
+        the weighted median of the two segments' observations together.
 
     Returns
     -------
@@ -280,6 +283,14 @@ def bone_lengths(parents, targets, weights) -> np.ndarray:
         raise InputError(f"weights: joint {int(nr[np.flatnonzero(bad)[0]])} is never observed "
                          "together with its parent")
     L[nr] = med
+    column = {j: c for c, j in enumerate(nr)}
+    for a, b in mirror:
+        if a in column and b in column:
+            ca, cb = column[a], column[b]
+            both = _weighted_median(np.concatenate([seg[:, ca], seg[:, cb]])[:, None],
+                                    np.concatenate([w[:, ca], w[:, cb]])[:, None])[0]
+            if np.isfinite(both):
+                L[a] = L[b] = both
     return L
 
 
@@ -894,7 +905,7 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
                polyorder: int = 2, prior: float = 1e-2, robust: Optional[float] = 3.0,
                iterations: int = 8, samples=(0.25, 0.5, 0.75, 1.0), inside_weight: float = 4.0,
                inside_step: Optional[float] = None, margin: float = 0.0,
-               twist=None, despike: Optional[float] = 4.0) -> MotionFit:
+               twist=None, despike: Optional[float] = 4.0, mirror=()) -> MotionFit:
     """Fit one skeleton with fixed bone lengths to every frame (module docstring, steps 1-5).
 
     Parameters
@@ -939,6 +950,9 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
         Observations that jump away from both neighbours for one frame (second difference above
         this many times the joint's typical one and 20% of the median bone length, see
         :func:`temporal_outliers`) are treated as missing; None keeps them all.
+    mirror : sequence of (j, k)
+        Joints whose bones mirror each other (left and right): one length for both
+        (:func:`bone_lengths`).
 
     Returns
     -------
@@ -1000,7 +1014,7 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
         Ts, _ = smooth_zero_phase(Tf, smoothing, window, polyorder)
     else:
         Ts = T
-    L = bone_lengths(parents, Ts, W)
+    L = bone_lengths(parents, Ts, W, mirror)
     wmean = float(W[W > 0].mean()) if np.any(W > 0) else 1.0
 
     # 2. gap filling of directions and root

@@ -403,3 +403,29 @@ def test_bend_twist_follows_the_elbow_plane_and_carries_it_through_straight_fram
     bone = P[:, 1] - P[:, 0]
     assert np.allclose(np.sum(twist[:, 0] * bone, axis=1), 0.0)
     assert np.all(twist[:, 1] == 0.0) and np.all(twist[:, 3] == 0.0)
+
+
+def test_mirrored_bones_take_one_length():
+    """Left and right forearms observed 0.26 and 0.30 long (the right one's frames less
+    trusted): with ``mirror`` both take the pooled weighted median, the left's length."""
+    from core.motion import bone_lengths
+    parents = [-1, 0, 1, 0, 3]                      # root, elbow.L, hand.L, elbow.R, hand.R
+    F = 10
+    T = np.zeros((F, 5, 3))
+    T[:, 1] = [0.3, 0.0, 0.0]
+    T[:, 2] = [0.3, -0.26, 0.0]
+    T[:, 3] = [-0.3, 0.0, 0.0]
+    T[:, 4] = [-0.3, -0.30, 0.0]
+    W = np.ones((F, 5))
+    W[:, 4] = 0.5
+    plain = bone_lengths(parents, T, W)
+    assert np.isclose(plain[2], 0.26) and np.isclose(plain[4], 0.30)
+    mirrored = bone_lengths(parents, T, W, mirror=[(2, 4), (1, 3)])
+    assert np.isclose(mirrored[2], 0.26) and np.isclose(mirrored[4], 0.26)
+    assert np.isclose(mirrored[1], 0.3) and np.isclose(mirrored[3], 0.3)
+
+
+def test_mirror_pairs_from_names():
+    from core.integrate import mirror_pairs
+    names = ["hips", "thigh.L", "thigh.R", "hand.L_end", "hand.R_end", "limb_0.L", "spine"]
+    assert sorted(mirror_pairs(names)) == [(1, 2), (3, 4)]
