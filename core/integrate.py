@@ -126,10 +126,10 @@ class IntervalModel:
         piece, named = self.piece, self.named
         rest_nodes = self.tracks[piece.reference]
         out = {}
-        limbs = {k for name, members in named.branches.items()
-                 if not name.startswith("axial") for k in members}
+        limb_joints = {k for name, members in named.branches.items()
+                       if not name.startswith("axial") for k in members}
         for k in np.nonzero(named.inserted)[0]:
-            if k not in limbs:
+            if k not in limb_joints:
                 continue
             path = self.node_path(int(piece.node[named.u[k]]), int(piece.node[named.v[k]]))
             if path is None:
@@ -207,8 +207,10 @@ class IntervalModel:
         for k in self.axial_places:
             self.axial_fixes.pop(k, None)
 
-    def prepare_named(self) -> None:
-        """Precompute the node-path insertions and the limb-root guides of the named skeleton."""
+    def prepare_named(self, structures) -> None:
+        """Precompute the named skeleton's placements: the node-path insertions, the limb-root
+        guides and shoulder paths, and the trunk joints from the shape
+        (:meth:`place_axial_by_shape`)."""
         self.insertions = self.path_insertions()
         self.root_guides = {}
         rest = self.named_joints_rest()
@@ -243,6 +245,7 @@ class IntervalModel:
                                           top)
                     if path is not None:
                         self.shoulder_paths[side] = path
+        self.place_axial_by_shape(structures)
 
     def named_joints_rest(self) -> np.ndarray:
         joints = self.named.positions(self.piece.rest[None])[0]
@@ -355,8 +358,7 @@ def settle_arms(models, mode, structures) -> None:
         if model.named.mode != "human":
             continue
         model.named = name_interval(model, mode, facing=model.named.facing, arm=arm)
-        model.prepare_named()
-        model.place_axial_by_shape(structures)
+        model.prepare_named(structures)
 
 
 def name_interval(model, mode, facing=None, arm=None):
@@ -476,8 +478,7 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
                        f"{model.piece.n_articulations} joints from motion")
     settle_naming(models, mode)
     for model in models:
-        model.prepare_named()
-        model.place_axial_by_shape(structures)
+        model.prepare_named(structures)
     settle_arms(models, mode, structures)
     close_stage("structure")
 

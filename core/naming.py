@@ -755,16 +755,17 @@ def _name_human(adj, X, P, up, roles, facing, links=None, arm=None):
                                        out_par)
         # a bent arm's straight line cuts its length short; trunk and legs keep their lines
         limb_links = links if kind == "arm" else None
-        anchors = {}
+        anchors, bends, weak_bend = {}, None, None
         if kind == "arm":
             anchors = dict(arm or {})
             elbow = elbow_of(P, X, chain, H, limb_links, anchors.get("upper_arm"))
             if elbow is not None:
                 arc = _arc(X, chain, limb_links)
                 anchors["forearm"] = elbows[side] = float(arc[-1] - arc[elbow])
-        bends = bend_ranges(P, chain) if kind == "arm" and len(P) >= 3 else None
-        weak_bend = _ELBOW_BEND if kind == "arm" and elbow is None and "forearm" in anchors \
-            else None
+            elif "forearm" in anchors:
+                weak_bend = _ELBOW_BEND         # the sequence's elbow, not this motion's
+            if len(P) >= 3:
+                bends = bend_ranges(P, chain)
         entries = complete_branch(X, chain, kind, H, side, limb_links, anchors, bends,
                                   weak_bend)
         parent = at[chain[0]]
