@@ -71,8 +71,19 @@ def _plane_basis(normal):
 
 
 def arc_lengths(points) -> np.ndarray:
-    """Cumulative arc lengths (P,) along a polyline (P, 3), 0 at its first point."""
-    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
+    """Cumulative arc lengths (..., P) along polylines (..., P, 3), 0 at their first point."""
+    points = np.asarray(points, float)
+    seg = np.linalg.norm(np.diff(points, axis=-2), axis=-1)
+    return np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)
+
+
+def segment_at(arc, s):
+    """Where arc distance ``s`` falls on a polyline with arc lengths ``arc`` (P,): the segment
+    ``e`` (between points ``e`` and ``e + 1``) and the fraction along it (clamped to the
+    polyline; 0 on a segment of no length)."""
+    e = int(np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(arc) - 2))
+    span = arc[e + 1] - arc[e]
+    return e, float(np.clip((s - arc[e]) / span, 0.0, 1.0)) if span > 0 else 0.0
 
 
 def points_at(points, arc, s) -> np.ndarray:

@@ -135,10 +135,7 @@ class IntervalModel:
             if path is None:
                 continue
             arc = axial.arc_lengths(rest_nodes[path])
-            s = float(named.t[k]) * arc[-1]
-            e = int(np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(path) - 2))
-            span = arc[e + 1] - arc[e]
-            w = float(np.clip((s - arc[e]) / span, 0.0, 1.0)) if span > 0 else 0.0
+            e, w = axial.segment_at(arc, float(named.t[k]) * arc[-1])
             out[int(k)] = (path[e], path[e + 1], w)
         return out
 

@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .axial import arc_lengths
+
 __all__ = ["LIMB_ROOTS", "LIMB_WAY_UP", "CLAVICLE", "sphere_entry", "ray_sphere",
            "shoulder_entries", "place_limb_roots", "place_pelvis", "arm_length"]
 
@@ -68,9 +70,8 @@ def sphere_entry(lines: np.ndarray, centres: np.ndarray, radius: float):
     f = np.arange(n)
     i = np.argmax(enter, axis=1)
     w = (d[f, i] - radius) / np.maximum(d[f, i] - d[f, i + 1], 1e-12)
-    seg = np.linalg.norm(np.diff(lines, axis=1), axis=2)
-    arc = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)
-    s = arc[f, i] + w * seg[f, i]
+    arc = arc_lengths(lines)
+    s = arc[f, i] + w * (arc[f, i + 1] - arc[f, i])
     points = lines[f, i] + w[:, None] * (lines[f, i + 1] - lines[f, i])
     s[~has] = np.nan
     points[~has] = np.nan

@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .axial import segment_at
 from .errors import InputError
 
 __all__ = ["NamedSkeleton", "name_joints", "complete_branch", "align_to_template",
@@ -409,9 +410,7 @@ def complete_branch(X, chain, kind, height, side="", links=None, anchors=None, b
             deltas *= limit / deltas.max()
         for (name, _), delta in zip(missing, deltas):
             pos = arc[ib] - delta                                         # arc position on chain
-            e = int(np.clip(np.searchsorted(arc, pos, side="right") - 1, 0, len(chain) - 2))
-            seg = arc[e + 1] - arc[e]
-            tt = float(np.clip((pos - arc[e]) / seg, 0.0, 1.0)) if seg > 0 else 0.0
+            e, tt = segment_at(arc, pos)
             entries.append([total - pos, name, chain[e], chain[e + 1], tt])
     entries.sort(key=lambda en: -en[0])
     out = []
