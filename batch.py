@@ -200,12 +200,11 @@ class Outputs:
         self.pending.clear()
 
 
-def demo_source(pkg, output_dir: Path, out=None, jobs=None):
+def demo_source(output_dir: Path, out=None, jobs=None):
     """Generate the built-in demo capture (``core.synthetic.demo_capture``) into ``output_dir``.
 
     Returns the mesh folder and the ground-truth file.
     """
-    from importlib import import_module
     synthetic = core_module("synthetic")
     output_dir.mkdir(parents=True, exist_ok=True)
     summary = synthetic.demo_capture(output_dir / "capture", jobs=jobs or 1)
@@ -233,7 +232,7 @@ def run(args, out=None, err=None) -> int:
         source, kind = args.meshes or args.multiview, "multiview" if args.multiview else "meshes"
         if args.demo:
             out_dir = Path(args.output_dir or ROOT / "demo_output").resolve()
-            mesh_dir, gt = demo_source(pkg, out_dir, out, jobs=args.jobs)
+            mesh_dir, gt = demo_source(out_dir, out, jobs=args.jobs)
             source, kind = str(mesh_dir), "meshes"
             ground_truth = gt if gt.exists() else None
             for option, name in (("json", "result.json"), ("bvh", "result.bvh")):

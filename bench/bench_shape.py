@@ -69,10 +69,6 @@ def stages(params):
         rows, tops = [], []
         for f in (2, 6, 10):
             mesh = decimate(Body(motion.height, voxel=voxel).mesh(motion.positions[f]), target)
-            t = {}
-            for n in names:
-                t[n] = 0.0
-            fs = None
             # CPU time per stage: analyse_mesh reports wall time; measure CPU around each call.
             c0 = time.process_time()
             w0 = time.perf_counter()

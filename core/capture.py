@@ -26,8 +26,8 @@ import trimesh
 from .errors import InputError
 from .surface import clean_mesh
 
-__all__ = ["MESH_SUFFIXES", "frame_number", "parse_frames", "MeshDirectoryCapture",
-           "MeshArraysCapture", "open_capture", "convert_up"]
+__all__ = ["MESH_SUFFIXES", "frame_number", "parse_frames", "select_frames",
+           "MeshDirectoryCapture", "MeshArraysCapture", "open_capture", "convert_up"]
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 _DIGITS = re.compile(r"(\d+)")
@@ -56,7 +56,8 @@ def parse_frames(frames):
     return set(int(f) for f in frames)
 
 
-def _select(frames, selection):
+def select_frames(frames, selection):
+    """The frame numbers of ``frames`` that a :func:`parse_frames` selection keeps, in order."""
     if selection is None:
         return list(frames)
     if isinstance(selection, tuple):
@@ -143,7 +144,7 @@ class MeshDirectoryCapture(_CaptureBase):
                 raise InputError(f"{f}: frame {k} also given by {by_frame[k].name}")
             by_frame[k] = f
         order = sorted(by_frame)
-        chosen = _select(order, parse_frames(frames))
+        chosen = select_frames(order, parse_frames(frames))
         if not chosen:
             raise InputError(f"--frames: no frames of {path} in {frames!r}")
         self.path = str(path)

@@ -245,12 +245,11 @@ def _project_points(kind, fn, pts, anchors, margin, eps):
     idx = np.nonzero(out)[0]
     if kind == "sd":
         offsets = np.concatenate([np.eye(3), -np.eye(3)]) * eps
+        s = val[idx]                 # the signed distance where the points are now
         for _ in range(2):  # Newton steps along the numerical gradient of the signed distance
             p = pts[idx]
             k = len(p)
-            probe = np.asarray(fn(np.concatenate([p, (p[None] + offsets[:, None]).reshape(-1, 3)])),
-                               float)
-            s, sh = probe[:k], probe[k:].reshape(6, k)
+            sh = np.asarray(fn((p[None] + offsets[:, None]).reshape(-1, 3)), float).reshape(6, k)
             g = ((sh[:3] - sh[3:]) / (2 * eps)).T
             gn = np.linalg.norm(g, axis=1, keepdims=True)
             ok = gn[:, 0] > 1e-9
@@ -258,7 +257,8 @@ def _project_points(kind, fn, pts, anchors, margin, eps):
             p[ok] -= step[ok]
             pts[idx] = p
             s = np.asarray(fn(pts[idx]), float)
-            idx = idx[s > -margin]
+            still = s > -margin
+            idx, s = idx[still], s[still]
             if len(idx) == 0:
                 return pts
     # containment only (or gradient failed): bisect towards the nearest anchor (inside points)
@@ -394,16 +394,15 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
     sigma_end = p.sigma_end * scale
     m_ends = t_ends = None
     cloud = target
-    if target_edges is not None and p.densify > 0:
-        te = np.asarray(target_edges, int).reshape(-1, 2)
+    te = None if target_edges is None else np.asarray(target_edges, int).reshape(-1, 2)
+    if te is not None and p.densify > 0:
         if len(te) and (te.min() < 0 or te.max() >= len(target)):
             raise InputError("target_edges: node index out of range")
         ts = np.arange(1, p.densify + 1) / (p.densify + 1)
         extra = target[te[:, 0], None] + ts[None, :, None] * (target[te[:, 1]] - target[te[:, 0]])[:, None]
         cloud = np.vstack([target, extra.reshape(-1, 3)])
     tree = cKDTree(cloud)
-    if target_edges is not None and p.end_gain > 0 and len(edges):
-        te = np.asarray(target_edges, int).reshape(-1, 2)
+    if te is not None and p.end_gain > 0 and len(edges):
         tdeg = np.bincount(te.ravel(), minlength=len(target))
         mdeg = np.bincount(edges.ravel(), minlength=n)
         anchors = [(np.nonzero(mdeg == 1)[0], target[tdeg == 1])]

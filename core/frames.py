@@ -160,8 +160,8 @@ def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame
     occ = occupancy_from_mesh(work, pitch)
     t["occupancy"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    perg, labels, nodes = build_perg(mrg, occ, base_level=params.base_level,
-                                     refine_limbs=params.refine_limbs)
+    perg, labels, _ = build_perg(mrg, occ, base_level=params.base_level,
+                                 refine_limbs=params.refine_limbs)
     genus = max(0, (2 - int(work.euler_number)) // 2)
     top = topology_of(perg, genus=genus)
     summary = mrg.summary()

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from .cameras import read_cameras_json
-from .capture import frame_number  # the last run of digits of a file name (DESIGN.md)
+# frame_number: the last run of digits of a file name (DESIGN.md)
+from .capture import frame_number, parse_frames, select_frames
 from .errors import InputError
 from .silhouette import load_image, silhouette_from_array
 from .visual_hull import carve, cone_volume, decimate_hull, hull_mesh
@@ -46,21 +47,6 @@ def _list_frames(folder: Path) -> dict[int, Path]:
             raise InputError(f"{folder}: frame {n} twice ({found[n].name} and {entry.name})")
         found[n] = Path(entry.path)
     return found
-
-
-def _frame_filter(frames):
-    """A predicate for the ``frames`` option, read as ``core.capture.parse_frames`` does: None,
-    ``"FIRST:LAST"`` or a ``(first, last)`` tuple (inclusive; either end may be None), or an
-    iterable of frame numbers."""
-    from .capture import parse_frames
-
-    selection = parse_frames(frames)
-    if selection is None:
-        return None
-    if isinstance(selection, tuple):
-        first, last = selection
-        return lambda n: (first is None or n >= first) and (last is None or n <= last)
-    return lambda n: n in selection
 
 
 class MultiViewCapture:
@@ -170,8 +156,7 @@ class MultiViewCapture:
         every = sorted(set().union(*(set(v) for v in listing.values())))
         if not every:
             raise InputError(f"{path}: no images with frame numbers in the camera folders")
-        keep = _frame_filter(frames)
-        selected = [n for n in every if keep is None or keep(n)]
+        selected = select_frames(every, parse_frames(frames))
         if not selected:
             raise InputError(f"--frames: no frame of {path} in {frames!r} "
                              f"(it has {every[0]}..{every[-1]})")

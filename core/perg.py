@@ -477,17 +477,14 @@ def build_perg(mrg: MultiResolutionReeb, occ: Occupancy, base_level: int = 3,
         ok = segments_inside(occ, np.array([h.pos(a) for a, _ in elist]).reshape(-1, 3),
                              np.array([h.pos(b) for _, b in elist]).reshape(-1, 3),
                              tol=-0.25 * margin)
-        edge_out = {}
-        for (a, b), good in zip(elist, ok):
-            if not good:
-                edge_out[a] = edge_out[b] = True
+        edge_out = {x for (a, b), good in zip(elist, ok) if not good for x in (a, b)}
         for node in pending:
             if node not in g or node[0] >= R:
                 continue
             children = h.children.get(node, [])
             if not children:
                 continue
-            must = bool(node_out.get(node, False)) or edge_out.get(node, False)
+            must = bool(node_out[node]) or node in edge_out
             if must or (refine_limbs and _is_subdivision(g, node, children, h, cut)):
                 for c in children:
                     for f in _descendants_fine(h, c):

@@ -397,7 +397,7 @@ class MultiResolutionReeb:
                 if area >= self.prune_area and span >= self.prune_mu and not descending:
                     continue
                 if descending:
-                    span, area = -1.0, area
+                    span = -1.0
                 if best is None or (span, area) < best[0]:
                     best = ((span, area), chain, cur)
             if best is None:

@@ -405,7 +405,8 @@ def decimate_hull(mesh, vertex_budget: int):
         out = trimesh.Trimesh(vertices=dv.astype(float), faces=df, process=False)
         if (len(out.vertices) <= vertex_budget and out.is_watertight
                 and out.is_winding_consistent and out.volume > 0
-                and len(out.split(only_watertight=False)) == 1):
+                and len(trimesh.graph.connected_components(
+                    out.face_adjacency, nodes=np.arange(len(out.faces)))) == 1):
             return out
     return mesh
 
