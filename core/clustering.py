@@ -70,8 +70,6 @@ class ClusterParams:
     merge_factor : float
         ``"split"``: adjacent segments are merged back only when their union explains both
         within this fraction of the tolerances.
-    merge_relax : float
-        Internal (the merge pass's hysteresis on the relative test); leave at 1.
     relative_tol : float
         A cut is also significant when a part's misfit under the union exceeds ``min_tol`` and
         this many times the parts' own rigid misfits (clean data, joints that move little);
@@ -116,7 +114,6 @@ class ClusterParams:
     split_candidates: int = 40
     split_rounds: int = 3
     merge_factor: float = 1.0
-    merge_relax: float = 1.0
     relative_tol: float = 3.0
     min_tol: float = 0.006
     relative_min_nodes: int = 5
@@ -476,7 +473,8 @@ def _explained(ref, x, a, b, p):
     res = rigid_fit(ref[nodes], x[:, nodes])[2]
     worst = max(_rms(res[:, :len(a)]), _rms(res[:, len(a):]))
     ok = worst <= p.rigid_tol and np.sqrt((res ** 2).mean(0)).max() <= p.node_tol
-    ok = ok and not _relative_cut(ref, x, a, b, worst / p.merge_relax, p)
+    # the merge pass's hysteresis on the relative test (its tolerances are already scaled)
+    ok = ok and not _relative_cut(ref, x, a, b, worst / p.merge_factor, p)
     if ok:
         small, big = (a, b) if len(a) <= len(b) else (b, a)
         r, t, _ = rigid_fit(ref[big], x[:, big])
@@ -492,8 +490,7 @@ def _merge_pass(ref, x, tedges, p, labels):
     when the union is clearly rigid (hysteresis; at the margin decisions would flip-flop).
     """
     labels = labels.copy()
-    p = replace(p, rigid_tol=p.rigid_tol * p.merge_factor, node_tol=p.node_tol * p.merge_factor,
-                merge_relax=p.merge_factor)
+    p = replace(p, rigid_tol=p.rigid_tol * p.merge_factor, node_tol=p.node_tol * p.merge_factor)
     while True:
         ls = labels[tedges]
         pairs = {tuple(sorted(q)) for q in ls[ls[:, 0] != ls[:, 1]].tolist()}
@@ -796,8 +793,10 @@ def _core_nodes(segments, labels, tedges, p, rest):
     stay in when the rest would be much more line-like than the whole segment (a line's roll
     about itself is free, which would spoil the relative rotation of a joint).
     """
-    def rest_of(nodes):
-        return rest[nodes]
+    def flatness(points):
+        """Second over first singular value of centred points (0 for a line)."""
+        sv = np.linalg.svd(points - points.mean(0), compute_uv=False)
+        return sv[1] / max(sv[0], 1e-12)
 
     border = np.zeros(len(labels), bool)
     cut = labels[tedges[:, 0]] != labels[tedges[:, 1]]
@@ -808,9 +807,7 @@ def _core_nodes(segments, labels, tedges, p, rest):
         ok = len(core) >= max(3, p.min_segment_nodes)
         if ok and len(seg) > len(core):
             # a line-like core leaves the roll about itself free; keep the border nodes then
-            sv_core = np.linalg.svd(rest_of(core) - rest_of(core).mean(0), compute_uv=False)
-            sv_all = np.linalg.svd(rest_of(seg) - rest_of(seg).mean(0), compute_uv=False)
-            ok = sv_core[1] / max(sv_core[0], 1e-12) >= 0.5 * sv_all[1] / max(sv_all[0], 1e-12)
+            ok = flatness(rest[core]) >= 0.5 * flatness(rest[seg])
         out.append(core if ok else seg)
     return out
 
@@ -873,10 +870,11 @@ def _chain_from(sub, labels, start, prev, hops):
 
 def _path_through(sub, labels, u, v, hops):
     """Tree path through the boundary edge (u, v): up to ``hops`` nodes into either segment."""
-    def far(start, block, label):
-        h = sub.copy()
-        h.remove_edge(start, block)
-        reach = nx.single_source_shortest_path(h, start, cutoff=hops)
+    cut = sub.copy()
+    cut.remove_edge(u, v)
+
+    def far(start, label):
+        reach = nx.single_source_shortest_path(cut, start, cutoff=hops)
         reach = {w: pth for w, pth in reach.items() if all(labels[q] == label for q in pth)}
         return max(reach.values(), key=len)
-    return far(u, v, labels[u])[::-1] + far(v, u, labels[v])
+    return far(u, labels[u])[::-1] + far(v, labels[v])
