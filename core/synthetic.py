@@ -585,9 +585,11 @@ def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: 
                           watertight=all(r["watertight"] for r in results))
 
 
-def demo_capture(out_dir, cameras: int = 0, jobs: int = 1, progress=None) -> CaptureSummary:
-    """The built-in demo: 60 frames of the procedural walk at default settings."""
-    return write_capture(out_dir, walk(), cameras=cameras, jobs=jobs, progress=progress)
+def demo_capture(out_dir, cameras: int = 0, jobs: int = 1, progress=None,
+                 frames: int = 60) -> CaptureSummary:
+    """The built-in demo: the procedural walk (60 frames) at default settings."""
+    return write_capture(out_dir, walk(frames=frames), cameras=cameras, jobs=jobs,
+                         progress=progress)
 
 
 # --------------------------------------------------------------------------------------------

@@ -29,9 +29,9 @@ class REEBRIG_OT_demo_capture(bpy.types.Operator):
         folder = bpy.path.abspath(self.directory) if self.directory else os.path.join(
             tempfile.gettempdir(), "reebrig_demo")
         try:
-            motion = synthetic.walk(frames=self.frames)
-            summary = synthetic.write_capture(folder, motion, jobs=1)
-            collection = import_sequence(context, os.path.join(str(summary.out_dir), "meshes"))
+            summary = synthetic.demo_capture(folder, jobs=1, frames=self.frames)
+            meshes = os.path.join(str(summary.out_dir), "meshes")
+            collection = import_sequence(context, meshes)
         except (ReebRigError, OSError) as exc:
             self.report({"ERROR"}, f"{folder}: {exc}" if isinstance(exc, OSError) else str(exc))
             return {"CANCELLED"}
@@ -39,7 +39,7 @@ class REEBRIG_OT_demo_capture(bpy.types.Operator):
         if settings is not None:
             settings.collection = collection
             settings.kind = "meshes"
-            settings.source = os.path.join(str(summary.out_dir), "meshes")
+            settings.source = meshes
         self.report({"INFO"}, f"{summary.out_dir}: {len(summary.frames)} frames written and "
                     "imported")
         return {"FINISHED"}

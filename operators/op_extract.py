@@ -48,24 +48,19 @@ def user_errors() -> tuple:
     return tuple(classes)
 
 
-ReebRigError = _errors.ReebRigError
-
-
-def pipeline_options(context):
-    """PipelineOptions from the scene's ReebRig settings (the sidebar)."""
-    pipeline = pipeline_module()
+def pipeline_options(context, pipeline):
+    """PipelineOptions from the scene's ReebRig settings (the sidebar), for the ``pipeline``
+    module that will run them (:func:`pipeline_module`)."""
     PipelineOptions = pipeline.PipelineOptions
     InputError = _errors.InputError
     s = context.scene.reebrig
     source, up, scale = s.source, s.up, s.scale
     if s.collection is not None and s.kind == "meshes":
-        from .sequence import SOURCE_KEY, capture_from_scene
-        folder = s.collection.get(SOURCE_KEY)
-        if folder and Path(folder).is_dir():
+        from .sequence import capture_from_scene, folder_source
+        folder = folder_source(s.collection)
+        if folder is not None:
             # The pipeline reads the files itself (lazily, in its worker processes).
-            source = folder
-            up = s.collection.get("reebrig_up", "Z")
-            scale = float(s.collection.get("reebrig_scale", 1.0))
+            source, up, scale = folder
         else:
             frames = (s.frame_start, s.frame_end) if s.use_frame_range else None
             capture = import_module(pipeline.__name__.rpartition(".")[0] + ".capture")
@@ -106,6 +101,13 @@ def apply_output(context, output):
     return objects
 
 
+def report_done(operator, objects, result):
+    """The finished run's one-line report; the operator's ``{'FINISHED'}``."""
+    operator.report({"INFO"}, f"{objects['armature'].name}: {result.n_joints} joints on "
+                    f"{result.n_frames} frames")
+    return {"FINISHED"}
+
+
 class REEBRIG_OT_extract(bpy.types.Operator):
     """Find the kinematic structure of the capture and create an animated, bound armature"""
 
@@ -122,20 +124,20 @@ class REEBRIG_OT_extract(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            output = pipeline_module().run_pipeline(pipeline_options(context))
+            pipeline = pipeline_module()
+            output = pipeline.run_pipeline(pipeline_options(context, pipeline))
             objects = apply_output(context, output)
         except user_errors() as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self.report({"INFO"}, f"{objects['armature'].name}: {output.result.n_joints} joints on "
-                    f"{output.result.n_frames} frames")
-        return {"FINISHED"}
+        return report_done(self, objects, output.result)
 
     def invoke(self, context, event):
         if context.window is None or bpy.app.background:
             return self.execute(context)
         try:
-            self._generator = pipeline_module().iter_pipeline(pipeline_options(context))
+            pipeline = pipeline_module()
+            self._generator = pipeline.iter_pipeline(pipeline_options(context, pipeline))
         except user_errors() as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -161,10 +163,7 @@ class REEBRIG_OT_extract(bpy.types.Operator):
             except user_errors() as exc:
                 self.report({"ERROR"}, str(exc))
                 return {"CANCELLED"}
-            result = stop.value.result
-            self.report({"INFO"}, f"{objects['armature'].name}: {result.n_joints} joints on "
-                        f"{result.n_frames} frames")
-            return {"FINISHED"}
+            return report_done(self, objects, stop.value.result)
         except user_errors() as exc:
             self._finish(context)
             self.report({"ERROR"}, str(exc))

@@ -192,6 +192,16 @@ def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frame
     return collection
 
 
+def folder_source(collection):
+    """``(folder, up, scale)`` of a sequence imported from a mesh folder that still exists, else
+    None."""
+    source = collection.get(SOURCE_KEY)
+    if source and Path(source).is_dir():
+        return (source, collection.get("reebrig_up", "Z"),
+                float(collection.get("reebrig_scale", 1.0)))
+    return None
+
+
 def capture_from_scene(context, collection, frames=None, capture_module=None):
     """A capture for the pipeline from an imported sequence.
 
@@ -201,11 +211,10 @@ def capture_from_scene(context, collection, frames=None, capture_module=None):
     """
     if capture_module is None:
         from ..core import capture as capture_module
-    source = collection.get(SOURCE_KEY)
-    if source and Path(source).is_dir():
-        return capture_module.open_capture(
-            source, up=collection.get("reebrig_up", "Z"),
-            scale=float(collection.get("reebrig_scale", 1.0)), frames=frames)
+    folder = folder_source(collection)
+    if folder is not None:
+        source, up, scale = folder
+        return capture_module.open_capture(source, up=up, scale=scale, frames=frames)
     MeshArraysCapture = capture_module.MeshArraysCapture
     scene = context.scene
     meshes = [o for o in collection.all_objects if o.type == "MESH"]

@@ -14,7 +14,7 @@ bpy = pytest.importorskip("bpy")
 
 import batch  # noqa: E402
 from test_blender_armature import HEIGHT, walking_result  # noqa: E402
-from test_blender_workflow import _body_mesh  # noqa: E402
+from test_blender_workflow import _body_mesh, assert_mesh_follows_capture  # noqa: E402
 
 
 @pytest.fixture
@@ -167,7 +167,6 @@ def _pipeline_complete():
 @pytest.mark.skipif(not _pipeline_complete(), reason="core.integrate not written yet")
 def test_import_extract_bind_export_on_a_synthetic_walk(ctx, tmp_path):
     """The whole user path: import the folder, Extract (bound mesh), export BVH and FBX."""
-    from scipy.spatial import cKDTree
     pkg = batch.package()
     synthetic = import_module(pkg.__name__ + ".core.synthetic")
     evaluate = import_module(pkg.__name__ + ".core.evaluate")
@@ -191,13 +190,7 @@ def test_import_extract_bind_export_on_a_synthetic_walk(ctx, tmp_path):
     # The bound rest mesh follows the capture on every frame.
     mesh = [c for c in arm.children if c.type == "MESH"][0]
     capture = capture_mod.open_capture(tmp_path / "walk" / "meshes", vertex_budget=None)
-    for i, frame in enumerate(result.frames):
-        ctx.scene.frame_set(frame)
-        deformed, _ = writers.mesh_arrays(mesh, ctx.evaluated_depsgraph_get())
-        target = capture.load(i).vertices
-        dist = 0.5 * (cKDTree(target).query(deformed)[0].mean()
-                      + cKDTree(deformed).query(target)[0].mean())
-        assert dist < 0.02 * height, (frame, dist / height)
+    assert_mesh_follows_capture(ctx, mesh, capture, result.frames, height)
     ctx.view_layer.objects.active = arm
     bvh, fbx = tmp_path / "walk.bvh", tmp_path / "walk.fbx"
     assert bpy.ops.reebrig.export_bvh(filepath=str(bvh)) == {"FINISHED"}

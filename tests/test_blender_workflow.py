@@ -52,6 +52,20 @@ def _body_mesh(result):
     return trimesh.util.concatenate(parts)
 
 
+def assert_mesh_follows_capture(ctx, obj, capture, frames, height):
+    """On every frame the evaluated mesh of ``obj`` is within 0.02 ``height`` (mean symmetric
+    surface distance) of the capture's mesh of that frame."""
+    from scipy.spatial import cKDTree
+    writers = _mod("operators.writers")
+    for i, frame in enumerate(frames):
+        ctx.scene.frame_set(frame)
+        deformed, _ = writers.mesh_arrays(obj, ctx.evaluated_depsgraph_get())
+        target = capture.load(i).vertices
+        dist = 0.5 * (cKDTree(target).query(deformed)[0].mean()
+                      + cKDTree(deformed).query(target)[0].mean())
+        assert dist < 0.02 * height, (frame, dist / height)
+
+
 def test_import_sequence_plays_back(ctx, tmp_path):
     for i, frame in enumerate((3, 4, 5, 6)):
         mesh = trimesh.creation.icosphere(subdivisions=1 + (i % 2), radius=0.5)
@@ -177,7 +191,6 @@ def test_bound_capture_mesh_follows_a_synthetic_walk(ctx, tmp_path):
     """Rig the ground-truth skeleton of a synthetic walk, bind the rest-frame capture mesh with
     ReebRig weights: on every frame the deformed mesh is within 0.02 H (mean symmetric surface
     distance) of that frame's capture."""
-    from scipy.spatial import cKDTree
     from core import evaluate, synthetic
     from core.capture import open_capture
     from core.result import KinematicResult
@@ -185,10 +198,8 @@ def test_bound_capture_mesh_follows_a_synthetic_walk(ctx, tmp_path):
     armature = _mod("operators.armature")
     summary = synthetic.write_capture(tmp_path / "walk", synthetic.walk(frames=10), jobs=1)
     truth = evaluate.read_ground_truth(tmp_path / "walk" / "ground_truth.json")
-    names = list(truth.joint_names)
-    parents = [p if isinstance(p, int) else (-1 if p is None else names.index(p))
-               for p in truth.parents]
-    result = KinematicResult(truth.frames, names, parents, truth.positions)
+    result = KinematicResult(truth.frames, list(truth.joint_names), truth.parent_indices(),
+                             truth.positions)
     arm = armature.build_armature(ctx, result, name="Walker")
     capture = open_capture(tmp_path / "walk" / "meshes", vertex_budget=None)
     rest = capture.load(0)
@@ -196,14 +207,7 @@ def test_bound_capture_mesh_follows_a_synthetic_walk(ctx, tmp_path):
                                                                  rest.faces))
     ctx.scene.collection.objects.link(body)
     assert writers.bind_mesh(ctx, body, arm) == "REEBRIG"
-    height = summary.height
-    for i, frame in enumerate(result.frames):
-        ctx.scene.frame_set(frame)
-        deformed, _ = writers.mesh_arrays(body, ctx.evaluated_depsgraph_get())
-        target = capture.load(i).vertices
-        dist = 0.5 * (cKDTree(target).query(deformed)[0].mean()
-                      + cKDTree(deformed).query(target)[0].mean())
-        assert dist < 0.02 * height, (frame, dist / height)
+    assert_mesh_follows_capture(ctx, body, capture, result.frames, summary.height)
 
 
 def test_automatic_weights_or_fallback(ctx):

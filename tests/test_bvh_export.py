@@ -5,6 +5,7 @@ import pytest
 
 from core import bvh_export
 from core.result import KinematicResult
+from stick_figure import _rot
 
 NAMES = ["hips", "spine", "head", "head_end", "thigh.L", "shin.L", "shin.L_end",
          "thigh.R", "shin.R", "shin.R_end"]
@@ -12,12 +13,6 @@ PARENTS = [-1, 0, 1, 2, 0, 4, 5, 0, 7, 8]
 REST = np.array([[0, 0, 1.0], [0, 0, 1.3], [0, 0, 1.6], [0, 0, 1.8], [0.1, 0, 0.95],
                  [0.1, 0, 0.5], [0.1, 0, 0.05], [-0.1, 0, 0.95], [-0.1, 0, 0.5],
                  [-0.1, 0, 0.05]])
-
-
-def _rot(axis, angle):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
 def _result(n=25, seed=0):
