@@ -115,12 +115,13 @@ def test_summary_attributes(body_mrg):
     mesh, mu, mrg = body_mrg
     s = mrg.summary()
     assert s.resolution == 5
-    for r, g in enumerate(s.graphs):
+    graphs = s.graphs                      # built once: the property rebuilds every level
+    for r, g in enumerate(graphs):
         for key, d in g.nodes(data=True):
             assert key[0] == r and d["level"] == r
             assert 0 < d["area"] <= 1 + 1e-9 and d["mu"][0] <= d["mu"][1]
             assert (d["parent"] is None) == (r == 0)
             if r:
-                assert d["parent"] in s.graphs[r - 1]
+                assert d["parent"] in graphs[r - 1]
     kids = s.children((0, 0))
-    assert sum(s.graphs[1].nodes[k]["area"] for k in kids) == pytest.approx(1.0)
+    assert sum(graphs[1].nodes[k]["area"] for k in kids) == pytest.approx(1.0)
