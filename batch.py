@@ -60,18 +60,13 @@ def script_argv(argv: list[str]) -> list[str]:
 
 
 def core_module(name: str):
-    """A ``core`` module for the pipeline side of the batch run.
+    """A module of the extension's ``core`` (``core_module("output.evaluate")``).
 
-    From a source tree this is the top-level ``core`` package (the folder of this file on
-    ``sys.path``), so the per-frame worker processes, which re-import by name, can unpickle its
-    objects; inside an installed extension it is the extension's own ``core``.
+    The pipeline imports itself relatively inside the package, never as a top-level ``core``,
+    and its worker processes register the package under the same name (``core.workers``).
     """
     from importlib import import_module
-    if __package__:
-        return import_module(f"{__package__}.core.{name}")
-    if str(ROOT) not in sys.path:
-        sys.path.insert(0, str(ROOT))
-    return import_module(f"core.{name}")
+    return import_module(f"{package().__name__}.core.{name}")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -201,11 +196,11 @@ class Outputs:
 
 
 def demo_source(output_dir: Path, out=None, jobs=None):
-    """Generate the built-in demo capture (``core.synthetic.demo_capture``) into ``output_dir``.
+    """Generate the built-in demo capture (``core.synthetic.captures.demo_capture``) into ``output_dir``.
 
     Returns the mesh folder and the ground-truth file.
     """
-    synthetic = core_module("synthetic")
+    synthetic = core_module("synthetic.captures")
     output_dir.mkdir(parents=True, exist_ok=True)
     summary = synthetic.demo_capture(output_dir / "capture", jobs=jobs or 1)
     print(f"demo capture: {summary}", file=out, flush=True)
@@ -219,9 +214,7 @@ def run(args, out=None, err=None) -> int:
     err = err or sys.stderr
     pkg = package()
     from importlib import import_module
-    # Errors may come from the top-level core (pipeline) or the package's (scene writers).
-    user_errors = (core_module("errors").ReebRigError,
-                   import_module(f"{pkg.__name__}.core.errors").ReebRigError)
+    user_errors = core_module("errors").ReebRigError
     outputs = Outputs()
     try:
         if args.demo:
@@ -253,7 +246,7 @@ def run(args, out=None, err=None) -> int:
               f"{sum(1 for i in result.intervals if i.get('coherent'))} coherent interval(s)",
               file=out)
         if ground_truth is not None:
-            evaluate = core_module("evaluate")
+            evaluate = core_module("output.evaluate")
             score = evaluate.score_sequence(result, evaluate.read_ground_truth(ground_truth))
             print(score.report(), file=out)
         return 0
@@ -288,8 +281,7 @@ def alembic_capture(pkg, path: str, frames):
     sequence = import_module(f"{pkg.__name__}.operators.sequence")
     bpy.ops.wm.read_factory_settings(use_empty=True)
     collection = sequence.import_sequence(bpy.context, path)
-    return sequence.capture_from_scene(bpy.context, collection, frames=frames,
-                                       capture_module=core_module("capture"))
+    return sequence.capture_from_scene(bpy.context, collection, frames=frames)
 
 
 def write_outputs(pkg, output, args, outputs: Outputs) -> None:
@@ -297,9 +289,9 @@ def write_outputs(pkg, output, args, outputs: Outputs) -> None:
     from importlib import import_module
     result = output.result
     if args.json:
-        core_module("result").write_result(result, outputs.temp(args.json))
+        core_module("formats.result").write_result(result, outputs.temp(args.json))
     if args.bvh:
-        core_module("bvh_export").write_bvh(
+        core_module("output.bvh_export").write_bvh(
             result, outputs.temp(args.bvh), fps=args.fps, naming=args.naming)
     if args.blend or args.fbx or args.render:
         import bpy

@@ -21,9 +21,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import numpy as np  # noqa: E402
 
-from core import geodesic, synthetic  # noqa: E402
-from core.body import Body  # noqa: E402
-from core.surface import decimate  # noqa: E402
+from core.shape import geodesic
+from core.synthetic import captures as synthetic  # noqa: E402
+from core.synthetic.body import Body  # noqa: E402
+from core.capture.surface import decimate  # noqa: E402
 
 
 def body_mesh(n, pose, height):

@@ -29,7 +29,7 @@ TARGETS = {"r_detection": 0.90, "e_dist": 0.030, "chamfer": 0.035, "joints": 24,
 
 
 def motion_for(case: str, frames: int):
-    from core import synthetic
+    from core.synthetic import captures as synthetic
     if case.startswith("cmu_"):
         return synthetic.bvh_motion(ROOT / "tests" / "data" / f"{case}.bvh", height=1.75,
                                     stride=4, start=120, count=frames)
@@ -38,7 +38,9 @@ def motion_for(case: str, frames: int):
 
 
 def run_case(case: str, frames: int, out: Path, jobs: int, reuse_shape: bool) -> dict:
-    from core import evaluate, pipeline, synthetic
+    from core.output import evaluate
+    from core import pipeline
+    from core.synthetic import captures as synthetic
     capture_dir = out / case
     gt_path = capture_dir / "ground_truth.json"
     if not gt_path.exists() or len(evaluate.read_ground_truth(gt_path).frames) != frames:

@@ -27,10 +27,11 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from core import synthetic, topology  # noqa: E402
-from core.body import Body  # noqa: E402
-from core.frames import ShapeParams, analyse_mesh, analyse_sequence  # noqa: E402
-from core.surface import decimate  # noqa: E402
+from core.synthetic import captures as synthetic
+from core.shape import topology  # noqa: E402
+from core.synthetic.body import Body  # noqa: E402
+from core.shape.frames import ShapeParams, analyse_mesh, analyse_sequence  # noqa: E402
+from core.capture.surface import decimate  # noqa: E402
 
 
 class MotionCapture:

@@ -1,6 +1,6 @@
-"""Speed of the synthetic-capture generator (core.synthetic) at the default resolution.
+"""Speed of the synthetic-capture generator (core.synthetic.captures) at the default resolution.
 
-Prints frames per second of :func:`core.synthetic.write_capture` on one and two worker
+Prints frames per second of :func:`core.synthetic.captures.write_capture` on one and two worker
 processes, the time of each per-frame stage (distance field, marching cubes, contact flag, PLY
 export), and the meshes' vertex counts.
 
@@ -19,9 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core import body as B  # noqa: E402
-from core import synthetic as S  # noqa: E402
-from core.surface import mesh_from_field  # noqa: E402
+from core.synthetic import body as B  # noqa: E402
+from core.synthetic import captures as S  # noqa: E402
+from core.capture.surface import mesh_from_field  # noqa: E402
 
 
 def main(argv=None):

@@ -1,6 +1,6 @@
 """Benchmark: multi-view silhouettes -> visual hull -> surface (paper steps 1-2).
 
-15 cameras at 320 x 320 (``core.cameras.ring_rig``, as in the paper's experiment) around a
+15 cameras at 320 x 320 (``core.capture.cameras.ring_rig``, as in the paper's experiment) around a
 moving synthetic body. The silhouettes are rendered into the DESIGN.md capture contract in a
 temporary directory; then for each effective resolution the script times, per frame, the
 reading of the 15 PNGs, the coarse-to-fine carving and the surface (marching cubes, largest
@@ -11,7 +11,7 @@ surfaces' genus.
 With ``--end-to-end`` it also runs the whole pipeline on the multi-view capture and on the
 same capture's meshes and prints R_detection / E_dist of both (Eq. 7-9).
 
-The body comes from ``core.synthetic`` when that module offers a walk, else from a union of
+The body comes from ``core.synthetic.captures`` when that module offers a walk, else from a union of
 capsules swinging its limbs (``--capsules`` forces it).
 
     .venv/bin/python bench/bench_visual_hull.py [--frames 8] [--resolutions 128 256]
@@ -31,11 +31,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from core.cameras import ring_rig, ring_volume, write_cameras_json  # noqa: E402
-from core.multiview import MultiViewCapture  # noqa: E402
-from core.silhouette import render_silhouette, write_silhouette_png  # noqa: E402
-from core.surface import mesh_from_field  # noqa: E402
-from core.visual_hull import carve, cone_volume, decimate_hull, hull_mesh  # noqa: E402
+from core.capture.cameras import ring_rig, ring_volume, write_cameras_json  # noqa: E402
+from core.capture.multiview import MultiViewCapture  # noqa: E402
+from core.capture.silhouette import render_silhouette, write_silhouette_png  # noqa: E402
+from core.capture.surface import mesh_from_field  # noqa: E402
+from core.capture.visual_hull import carve, cone_volume, decimate_hull, hull_mesh  # noqa: E402
 
 
 def capsule_walk(n_frames: int, height: float = 1.75, pitch: float = 0.006):
@@ -86,10 +86,10 @@ def capsule_walk(n_frames: int, height: float = 1.75, pitch: float = 0.006):
 
 
 def synthetic_capture(root: Path, n_frames: int):
-    """core.synthetic's procedural walk written with 15 ring cameras at 320 x 320:
-    (capture dir, true meshes, H, label), or None when core.synthetic is missing."""
+    """core.synthetic.captures's procedural walk written with 15 ring cameras at 320 x 320:
+    (capture dir, true meshes, H, label), or None when core.synthetic.captures is missing."""
     try:
-        from core import synthetic
+        from core.synthetic import captures as synthetic
     except ImportError:
         return None
     import trimesh
@@ -99,7 +99,7 @@ def synthetic_capture(root: Path, n_frames: int):
     meshes = [trimesh.load(root / "meshes" / f"frame_{int(f):04d}.ply", process=False)
               for f in summary.frames]
     return (root / "multiview", meshes, float(summary.height),
-            f"core.synthetic.walk({n_frames}), written by write_capture in "
+            f"core.synthetic.captures.walk({n_frames}), written by write_capture in "
             f"{summary.seconds / n_frames:.2f} s/frame")
 
 
@@ -211,7 +211,7 @@ def main(argv=None):
 def end_to_end(mv_dir: Path, resolutions, jobs):
     """Whole pipeline on the multi-view capture (each resolution) and on its meshes."""
     from core.errors import ReebRigError
-    from core.evaluate import read_ground_truth, score_sequence
+    from core.output.evaluate import read_ground_truth, score_sequence
     from core.pipeline import PipelineOptions, run_pipeline
 
     truth = read_ground_truth(mv_dir.parent / "ground_truth.json")

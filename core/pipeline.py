@@ -3,16 +3,16 @@
 ``iter_pipeline(options)`` yields :class:`Progress` items (stage, frame counts, a message and the
 overall fraction) and returns a :class:`PipelineOutput`; the Blender operator steps it on a timer
 so the interface redraws and Esc cancels, the batch command and ``execute()`` drain it with
-``run_pipeline``. Stages:
+``run_pipeline``. The pipeline calls the stages; no stage imports it:
 
-1-2. capture -> watertight surface per frame (``capture`` / ``multiview`` + ``visual_hull``),
-3.   integral geodesic, multiresolution Reeb graph and pERG per frame (``frames``; parallel),
-4.   topologically coherent intervals (``topology``),
-5.   per interval: initial model, graph deformation, correlation clustering
-     (``similarity``, ``deform``, ``clustering``),
-6.   integration of the piecewise structures (``integrate``),
-7.   the integrated structure fitted to every frame (``motion``), named for retargeting
-     (``naming``), with skinning weights for the rest frame (``skinning``).
+1-2. capture -> watertight surface per frame (:mod:`core.capture`),
+3.   integral geodesic, multiresolution Reeb graph and pERG per frame
+     (:mod:`core.shape.frames`; worker processes),
+4.   topologically coherent intervals (:mod:`core.shape.topology`),
+5-7. per interval the initial model, graph deformation and correlation clustering, their
+     integration, and the integrated structure fitted to every frame and named for
+     retargeting (:mod:`core.kinematics.integrate`, with :mod:`core.human`),
+     then skinning weights of the rest frame (:mod:`core.output.skinning`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from typing import Callable, Generator
 import numpy as np
 
 from .errors import InputError
-from .result import KinematicResult
+from .formats.result import KinematicResult
 
 # Relative weight of each stage in the overall progress fraction.
 STAGE_WEIGHTS = {"shape": 0.70, "intervals": 0.02, "structure": 0.18, "motion": 0.08,
@@ -84,11 +84,11 @@ def open_source(options: PipelineOptions):
     if hasattr(options.source, "load") and hasattr(options.source, "frames"):
         return options.source
     if options.kind == "meshes":
-        from .capture import open_capture
+        from .capture.meshes import open_capture
         return open_capture(options.source, up=options.up, scale=options.scale,
                             frames=options.frames)
     if options.kind == "multiview":
-        from .multiview import MultiViewCapture
+        from .capture.multiview import MultiViewCapture
         return MultiViewCapture(options.source, frames=options.frames,
                                 **options.extra.get("multiview", {}))
     raise InputError(f"--kind: unknown source kind {options.kind!r} (meshes or multiview)")
@@ -96,8 +96,10 @@ def open_source(options: PipelineOptions):
 
 def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, PipelineOutput]:
     """Run every stage, yielding progress; the generator's return value is the output."""
-    from . import frames as frames_stage
-    from . import integrate, topology
+    from .kinematics import integrate
+    from .output import skinning
+    from .shape import frames as frames_stage
+    from .shape import topology
 
     fraction = _Fraction()
     capture = open_source(options)
@@ -121,12 +123,24 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
                    fraction("intervals", 1, 1))
     fraction.close("intervals")
 
-    output = yield from integrate.kinematic_structure(
-        capture, structures, coherent, intervals, options, params,
+    result, rest_index = yield from integrate.kinematic_structure(
+        structures, coherent, intervals, options, params,
         lambda stage, done, total, message: Progress(stage, done, total, message,
                                                      fraction(stage, done, total)),
         fraction.close)
-    return output
+
+    rest_mesh = capture.load(rest_index)
+    bones = result.bones()
+    rest = result.positions[rest_index]
+    weights = skinning.skin_weights(rest_mesh.vertices, rest_mesh.faces,
+                                    np.array([rest[a] for a, _ in bones]),
+                                    np.array([rest[b] for _, b in bones]))
+    yield Progress("skinning", 1, 1, "skinning weights of the rest frame",
+                   fraction("skinning", 1, 1))
+    fraction.close("skinning")
+    return PipelineOutput(result=result, rest_mesh=rest_mesh, skin_weights=weights,
+                          bone_names=[result.joint_names[a] for a, _ in bones],
+                          structures=structures)
 
 
 def run_pipeline(options: PipelineOptions,

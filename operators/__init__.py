@@ -1,14 +1,13 @@
 """Operators of the ReebRig extension: thin classes over ``core`` and the scene adapters.
 
-Each ``op_*`` module (and the multi-view engineer's modules, when present) exposes ``CLASSES``
-and optionally ``MENUS`` ((menu class name, draw function) pairs); ``register`` collects them.
+Each module of ``MODULES`` exposes ``CLASSES`` and optionally ``MENUS`` ((menu class name,
+draw function) pairs); ``register`` collects them.
 """
 
 from importlib import import_module
 
 MODULES = ("op_import", "op_demo", "op_extract", "op_bind", "op_export", "op_structure",
            "import_multiview", "render_silhouettes", "blender_cameras")
-OPTIONAL = {"import_multiview", "render_silhouettes", "blender_cameras"}
 
 _classes = []
 _menus = []
@@ -16,12 +15,7 @@ _menus = []
 
 def _modules():
     for name in MODULES:
-        try:
-            yield import_module(f"{__name__}.{name}")
-        except ModuleNotFoundError as exc:
-            if name in OPTIONAL and exc.name == f"{__name__}.{name}":
-                continue
-            raise
+        yield import_module(f"{__name__}.{name}")
 
 
 def register():

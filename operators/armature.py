@@ -2,7 +2,7 @@
 
 ``build_armature`` creates the armature object: a ``root`` bone lying on the floor under the
 pelvis, edit bones from the rest pose (heads and tails from the result's joints, rolls from the
-consistent rule or the observed twist of :func:`core.bvh_export.solve_pose`), the result's
+consistent rule or the observed twist of :func:`core.output.bvh_export.solve_pose`), the result's
 hierarchy and names, and keys on every frame -- the root's location and every bone's quaternion
 rotation -- written in bulk (Blender 5.0 action slot + channelbag, ``keyframe_points.foreach_set``).
 ``joint_positions`` reads the joints back from the posed armature (used by tests and checks).
@@ -14,7 +14,7 @@ import bpy
 import numpy as np
 from bpy_extras import anim_utils
 
-from ..core.bvh_export import solve_pose
+from ..core.output.bvh_export import solve_pose
 
 ROOT_BONE = "root"
 _LINEAR = 1  # index of 'LINEAR' in FCurve keyframe interpolation items
@@ -49,7 +49,7 @@ def build_armature(context, result, name: str = "ReebRig", rest_frame: int | Non
     Parameters
     ----------
     context : bpy.types.Context
-    result : core.result.KinematicResult
+    result : core.formats.result.KinematicResult
     name : str
         Name of the armature object and data.
     rest_frame : int, optional

@@ -1,4 +1,4 @@
-"""Blender cameras <-> OpenCV cameras (``core.cameras.Camera``: K, R, t; DESIGN.md).
+"""Blender cameras <-> OpenCV cameras (``core.capture.cameras.Camera``: K, R, t; DESIGN.md).
 
 Blender's camera looks down its local -Z with +Y up in the image; OpenCV's looks down +Z with
 +Y down, so ``R_cv = diag(1, -1, -1) R_world->blender`` and ``t_cv = -R_cv C``. The intrinsics
@@ -17,7 +17,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from ..core.cameras import Camera
+from ..core.capture.cameras import Camera
 from ..core.errors import InputError
 
 _FLIP = np.diag([1.0, -1.0, -1.0])
@@ -52,7 +52,7 @@ def opencv_from_blender(obj, scene=None) -> Camera:
 
     Returns
     -------
-    core.cameras.Camera
+    core.capture.cameras.Camera
         Named after the object.
     """
     scene = scene or bpy.context.scene

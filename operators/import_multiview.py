@@ -4,7 +4,7 @@ sequence in the scene (paper steps 1-2), ready for Extract.
 The source is a multi-view capture folder of DESIGN.md (``cameras.json`` + one image folder per
 camera), or -- with *Scene Cameras* -- the scene's cameras (converted to OpenCV by
 ``blender_cameras``) plus one image sequence per camera in ``<folder>/<camera name>/``. Each
-frame's hull is carved by ``core.multiview.MultiViewCapture`` and becomes one mesh object whose
+frame's hull is carved by ``core.capture.multiview.MultiViewCapture`` and becomes one mesh object whose
 visibility is keyed to its frame (one collection, like *Import Mesh Sequence*).
 """
 
@@ -22,7 +22,7 @@ MULTIVIEW_KEY = "reebrig_multiview"
 def open_multiview(context, directory, use_scene_cameras: bool = False, **options):
     """The ``MultiViewCapture`` of a folder, with cameras from ``cameras.json`` or from the
     scene (``use_scene_cameras``: images in ``<directory>/<camera name>/``)."""
-    from ..core.multiview import MultiViewCapture
+    from ..core.capture.multiview import MultiViewCapture
     from .blender_cameras import opencv_from_blender, scene_cameras
 
     path = Path(bpy.path.abspath(str(directory)))

@@ -1,4 +1,4 @@
-"""Operator: Demo Capture -- write the built-in synthetic walk (core.synthetic) and import it."""
+"""Operator: Demo Capture -- write the built-in synthetic walk (core.synthetic.captures) and import it."""
 
 import os
 import tempfile
@@ -24,7 +24,7 @@ class REEBRIG_OT_demo_capture(bpy.types.Operator):
                         description="Number of frames of the synthetic walk")
 
     def execute(self, context):
-        from ..core import synthetic
+        from ..core.synthetic import captures as synthetic
         from .sequence import import_sequence
         folder = bpy.path.abspath(self.directory) if self.directory else os.path.join(
             tempfile.gettempdir(), "reebrig_demo")

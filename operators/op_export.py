@@ -42,7 +42,7 @@ class REEBRIG_OT_export_bvh(bpy.types.Operator, ExportHelper):
         return _armature(context) is not None
 
     def execute(self, context):
-        from ..core.bvh_export import write_bvh
+        from ..core.output.bvh_export import write_bvh
         from .writers import stored_result
         try:
             result = stored_result(_armature(context))

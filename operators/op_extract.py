@@ -6,53 +6,14 @@ window redraws, the progress bar and status text follow each stage and frame, an
 once the pipeline has finished, so an error or a cancel leaves it as it was.
 """
 
-import sys
-from importlib import import_module
-from pathlib import Path
-
 import bpy
 
-from ..core import errors as _errors
+from ..core import pipeline
+from ..core.errors import InputError, ReebRigError
 
 
-def pipeline_module():
-    """``core.pipeline`` imported as a top-level package when that is safe.
-
-    The per-frame stage runs in worker processes (spawn), which re-import pickled objects by
-    module name; they can import a top-level ``core`` from the extension's folder but not this
-    package's dynamic name (``bl_ext.<repo>.reebrig``). If another top-level ``core`` is
-    already loaded, the package's own copy is used (the workers then fall back to one process).
-    """
-    root = Path(__file__).resolve().parent.parent
-    loaded = sys.modules.get("core")
-    if loaded is not None and Path(getattr(loaded, "__file__", "")).resolve().parent != \
-            root / "core":
-        return import_module(f"{__package__.rpartition('.')[0]}.core.pipeline")
-    if loaded is None:
-        spec_path = root / "core" / "__init__.py"
-        if str(root) not in sys.path:
-            sys.path.insert(0, str(root))
-        import importlib.util
-        found = importlib.util.find_spec("core")
-        if found is None or Path(found.origin).resolve() != spec_path:
-            return import_module(f"{__package__.rpartition('.')[0]}.core.pipeline")
-    return import_module("core.pipeline")
-
-
-def user_errors() -> tuple:
-    """Error classes shown as one-line reports (the package's and the top-level core's)."""
-    classes = [_errors.ReebRigError]
-    top = sys.modules.get("core.errors")
-    if top is not None and top.ReebRigError is not _errors.ReebRigError:
-        classes.append(top.ReebRigError)
-    return tuple(classes)
-
-
-def pipeline_options(context, pipeline):
-    """PipelineOptions from the scene's ReebRig settings (the sidebar), for the ``pipeline``
-    module that will run them (:func:`pipeline_module`)."""
-    PipelineOptions = pipeline.PipelineOptions
-    InputError = _errors.InputError
+def pipeline_options(context):
+    """PipelineOptions from the scene's ReebRig settings (the sidebar)."""
     s = context.scene.reebrig
     source, up, scale = s.source, s.up, s.scale
     if s.collection is not None and s.kind == "meshes":
@@ -63,14 +24,12 @@ def pipeline_options(context, pipeline):
             source, up, scale = folder
         else:
             frames = (s.frame_start, s.frame_end) if s.use_frame_range else None
-            capture = import_module(pipeline.__name__.rpartition(".")[0] + ".capture")
-            source = capture_from_scene(context, s.collection, frames=frames,
-                                        capture_module=capture)
+            source = capture_from_scene(context, s.collection, frames=frames)
             up, scale = "Z", 1.0
     elif not source:
         raise InputError("Source: choose a mesh-sequence folder, an .abc file or a "
                          "multi-view folder (ReebRig tab > Capture)")
-    return PipelineOptions(
+    return pipeline.PipelineOptions(
         source=source, kind=s.kind,
         frames=(s.frame_start, s.frame_end) if s.use_frame_range else None,
         topology=s.topology, ends=s.ends or None, up=up, scale=scale,
@@ -124,10 +83,9 @@ class REEBRIG_OT_extract(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            pipeline = pipeline_module()
-            output = pipeline.run_pipeline(pipeline_options(context, pipeline))
+            output = pipeline.run_pipeline(pipeline_options(context))
             objects = apply_output(context, output)
-        except user_errors() as exc:
+        except ReebRigError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         return report_done(self, objects, output.result)
@@ -136,9 +94,8 @@ class REEBRIG_OT_extract(bpy.types.Operator):
         if context.window is None or bpy.app.background:
             return self.execute(context)
         try:
-            pipeline = pipeline_module()
-            self._generator = pipeline.iter_pipeline(pipeline_options(context, pipeline))
-        except user_errors() as exc:
+            self._generator = pipeline.iter_pipeline(pipeline_options(context))
+        except ReebRigError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         wm = context.window_manager
@@ -160,11 +117,11 @@ class REEBRIG_OT_extract(bpy.types.Operator):
             self._finish(context)
             try:
                 objects = apply_output(context, stop.value)
-            except user_errors() as exc:
+            except ReebRigError as exc:
                 self.report({"ERROR"}, str(exc))
                 return {"CANCELLED"}
             return report_done(self, objects, stop.value.result)
-        except user_errors() as exc:
+        except ReebRigError as exc:
             self._finish(context)
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

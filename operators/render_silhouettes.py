@@ -4,7 +4,7 @@ camera), so a CG character can be run through the multi-view pipeline (paper ste
 
 Rendering uses Workbench (it runs headless): flat white on a transparent film, anti-aliasing
 off, so a pixel's alpha is 255 when the surface covers its centre and 0 otherwise, the
-silhouette rule of ``core.silhouette``. Every render setting touched is restored afterwards.
+silhouette rule of ``core.capture.silhouette``. Every render setting touched is restored afterwards.
 """
 
 from __future__ import annotations
@@ -157,7 +157,7 @@ def render_silhouettes(context, directory, frames=None, selected_only: bool = Fa
     dict
         ``cameras`` (names), ``frames`` (numbers), ``directory`` and ``volume`` ((2, 3)).
     """
-    from ..core.cameras import Camera, write_cameras_json
+    from ..core.capture.cameras import Camera, write_cameras_json
     from .blender_cameras import opencv_from_blender, scene_cameras
 
     scene = context.scene

@@ -1,6 +1,6 @@
 """Mesh sequences in the scene: import a folder (or Alembic file) and read it back for the core.
 
-A folder is opened with ``core.capture.open_capture`` (frame numbers from file names, any
+A folder is opened with ``core.capture.meshes.open_capture`` (frame numbers from file names, any
 topology per frame). A short sequence becomes one collection with one object per frame whose
 visibility is keyed (constant interpolation). A long one (more than ``STREAM_FRAMES`` frames of
 ``.ply``/``.obj``/``.stl``) is streamed instead: one object whose Geometry Nodes modifier picks
@@ -83,7 +83,7 @@ def add_frame_objects(collection, numbers, prefix: str, arrays_of, progress=None
 def _raw_mesh(file: str, up: str, scale: float):
     """A frame's file as it is (no repair: the viewport shows the data), Z-up metres."""
     import trimesh
-    from ..core.capture import convert_up
+    from ..core.capture.meshes import convert_up
     try:
         mesh = trimesh.load(file, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for unreadable files
@@ -167,7 +167,7 @@ def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frame
         collection[SOURCE_KEY] = str(source)
         return collection
 
-    from ..core.capture import open_capture
+    from ..core.capture.meshes import open_capture
     capture = open_capture(str(source), up=up, scale=scale, frames=frames)
     numbers = list(capture.frames)
     if not numbers:
@@ -202,20 +202,17 @@ def folder_source(collection):
     return None
 
 
-def capture_from_scene(context, collection, frames=None, capture_module=None):
+def capture_from_scene(context, collection, frames=None):
     """A capture for the pipeline from an imported sequence.
 
     A folder import is re-read from its files (``open_capture``); other sequences (Alembic,
-    hand-made) are evaluated frame by frame into a ``core.capture.MeshArraysCapture``.
-    ``capture_module`` is the ``core.capture`` to build it with (default: this package's).
+    hand-made) are evaluated frame by frame into a ``core.capture.meshes.MeshArraysCapture``.
     """
-    if capture_module is None:
-        from ..core import capture as capture_module
+    from ..core.capture.meshes import MeshArraysCapture, open_capture
     folder = folder_source(collection)
     if folder is not None:
         source, up, scale = folder
-        return capture_module.open_capture(source, up=up, scale=scale, frames=frames)
-    MeshArraysCapture = capture_module.MeshArraysCapture
+        return open_capture(source, up=up, scale=scale, frames=frames)
     scene = context.scene
     meshes = [o for o in collection.all_objects if o.type == "MESH"]
     if not meshes:

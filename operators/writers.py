@@ -12,10 +12,10 @@ import json
 import bpy
 import numpy as np
 
-from ..core import skinning
-from ..core.bvh_export import preset_names
+from ..core.output import skinning
+from ..core.output.bvh_export import preset_names
 from ..core.errors import InputError
-from ..core.result import result_from_dict
+from ..core.formats.result import result_from_dict
 from .armature import ROOT_BONE, build_armature
 
 RESULT_TEXT_KEY = "reebrig_result_text"
@@ -70,7 +70,7 @@ def store_result(obj, result) -> None:
 def structure_graphs(structures) -> list:
     """Per-frame pERG node positions and edges from the pipeline's per-frame structures.
 
-    Accepts ``core.frames.FrameStructure`` objects (``perg`` graphs with ``pos``) or dicts
+    Accepts ``core.shape.frames.FrameStructure`` objects (``perg`` graphs with ``pos``) or dicts
     with ``frame``, ``nodes`` (N, 3) and ``edges`` (E, 2); others are skipped.
     """
     graphs = []

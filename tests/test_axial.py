@@ -1,9 +1,11 @@
-"""Tests of core.axial: the neck's waist on the axial path places the head and neck joints."""
+"""Tests of core.human.axial: the neck's waist on the axial path places the head and neck joints."""
 
 import numpy as np
 import trimesh
 
-from core import axial, body, perg
+from core.human import axial
+from core.synthetic import body
+from core.shape import perg
 
 
 def _occupancy(mesh, pitch):

@@ -55,7 +55,7 @@ def fake_pipeline(monkeypatch):
     from test_blender_armature import walking_result
     pkg = batch.package()
     pipeline = batch.core_module("pipeline")
-    result_mod = batch.core_module("result")
+    result_mod = batch.core_module("formats.result")
     base = walking_result(n_frames=15, seed=8)
     result = result_mod.KinematicResult(base.frames, base.joint_names, base.parents,
                                         base.positions, base.intervals)
@@ -106,7 +106,7 @@ def test_structure_error_exits_3_without_files(fake_pipeline, tmp_path, capsys):
 def test_failure_while_writing_leaves_no_partial_file(fake_pipeline, tmp_path, monkeypatch,
                                                       capsys):
     pkg, _, _ = fake_pipeline
-    bvh_export = batch.core_module("bvh_export")
+    bvh_export = batch.core_module("output.bvh_export")
 
     def broken(result, path, **kw):
         Path(path).write_text("HIERARCHY\nROOT half")

@@ -7,7 +7,7 @@ pytestmark = pytest.mark.blender
 bpy = pytest.importorskip("bpy")
 
 import batch  # noqa: E402  (loads the repository as the ``reebrig`` package)
-from core.result import KinematicResult  # noqa: E402
+from core.formats.result import KinematicResult  # noqa: E402
 
 NAMES = ["hips", "spine", "chest", "neck", "head", "head_end",
          "thigh.L", "shin.L", "foot.L", "toe.L", "thigh.R", "shin.R", "foot.R", "toe.R",
@@ -123,7 +123,7 @@ def test_consistent_rolls_and_twist(clean_scene):
         z = np.array(bones[f"shin.{side}"].matrix_local)[:3, 2]
         assert z[1] < -0.9, (side, z)
     # With observed twist, each bone's Z axis follows it on every frame.
-    pose_mod = __import__("core.bvh_export", fromlist=["solve_pose"])
+    pose_mod = __import__("core.output.bvh_export", fromlist=["solve_pose"])
     pose = pose_mod.solve_pose(result)
     twist = np.zeros_like(result.positions)
     twist[:] = [0.0, -1.0, 0.0]

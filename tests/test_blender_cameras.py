@@ -8,7 +8,7 @@ pytestmark = pytest.mark.blender
 bpy = pytest.importorskip("bpy")
 
 import batch  # noqa: E402
-from core.cameras import look_at, ring_rig  # noqa: E402
+from core.capture.cameras import look_at, ring_rig  # noqa: E402
 
 
 def _mod(name):
@@ -91,7 +91,7 @@ def test_opencv_camera_round_trips_through_blender(scene):
 
 
 def test_principal_point_and_pixel_aspect_round_trip(scene):
-    from core.cameras import Camera
+    from core.capture.cameras import Camera
     cams = _mod("operators.blender_cameras")
     c0 = look_at("c", (0, -4, 1), (0, 0, 1), focal_px=300, width=200, height=150)
     K = c0.K.copy()
@@ -107,7 +107,7 @@ def test_principal_point_and_pixel_aspect_round_trip(scene):
 
 
 def test_orthographic_and_skew_are_refused(scene):
-    from core.cameras import Camera
+    from core.capture.cameras import Camera
     cams = _mod("operators.blender_cameras")
     ReebRigError = _mod("core.errors").ReebRigError  # the package's own class
     data = bpy.data.cameras.new("Ortho")
@@ -141,8 +141,8 @@ def _animated_sphere_scene(scene, rig):
 
 
 def test_render_silhouettes_writes_the_capture_contract(scene, tmp_path):
-    from core.cameras import read_cameras_json
-    from core.silhouette import read_silhouette, render_silhouette
+    from core.capture.cameras import read_cameras_json
+    from core.capture.silhouette import read_silhouette, render_silhouette
     render = _mod("operators.render_silhouettes")
     rig = ring_rig(6, width=160, height=160)
     sphere, cube = _animated_sphere_scene(scene, rig)

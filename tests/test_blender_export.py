@@ -6,7 +6,7 @@ import pytest
 pytestmark = pytest.mark.blender
 bpy = pytest.importorskip("bpy")
 
-from core import bvh_export  # noqa: E402
+from core.output import bvh_export  # noqa: E402
 from test_blender_armature import HEIGHT, walking_result  # noqa: E402
 
 

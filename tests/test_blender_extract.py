@@ -1,7 +1,7 @@
 """Extract Kinematic Structure: execute() drains the pipeline; errors leave the scene unchanged.
 
 The end-to-end run on a synthetic capture is at the bottom; it runs once the whole pipeline
-(core.integrate) exists.
+(core.kinematics.integrate) exists.
 """
 
 from importlib import import_module
@@ -36,7 +36,7 @@ def _snapshot():
 def fake(monkeypatch, tmp_path):
     pkg = batch.package()
     pipeline = import_module(pkg.__name__ + ".core.pipeline")
-    result_mod = import_module(pkg.__name__ + ".core.result")
+    result_mod = import_module(pkg.__name__ + ".core.formats.result")
     errors = import_module(pkg.__name__ + ".core.errors")
     base = walking_result(n_frames=16, seed=9)
     result = result_mod.KinematicResult(base.frames, base.joint_names, base.parents,
@@ -54,7 +54,7 @@ def fake(monkeypatch, tmp_path):
         body = _body_mesh(base)
         graphs = [{"frame": f, "nodes": base.positions[i, :3], "edges": [[0, 1], [1, 2]]}
                   for i, f in enumerate(base.frames)]
-        from core import skinning
+        from core.output import skinning
         bones = result.bones()
         rest = result.rest_positions()
         weights = skinning.skin_weights(body.vertices, body.faces, rest[[a for a, _ in bones]],
@@ -74,10 +74,8 @@ def fake(monkeypatch, tmp_path):
             if on_progress:
                 on_progress(p)
 
-    # The operator runs the top-level core.pipeline (worker processes can import it).
-    for module in (pipeline, import_module("core.pipeline")):
-        monkeypatch.setattr(module, "iter_pipeline", iter_pipeline)
-        monkeypatch.setattr(module, "run_pipeline", run_pipeline)
+    monkeypatch.setattr(pipeline, "iter_pipeline", iter_pipeline)
+    monkeypatch.setattr(pipeline, "run_pipeline", run_pipeline)
     (tmp_path / "cap").mkdir()
     return result, state, errors, str(tmp_path / "cap")
 
@@ -157,20 +155,13 @@ def test_extract_without_source_names_the_option(ctx):
     assert _snapshot() == before
 
 
-def _pipeline_complete():
-    root = batch.ROOT / "core"
-    return all((root / f"{m}.py").exists() for m in ("integrate", "frames", "topology",
-                                                      "capture", "synthetic", "motion"))
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(not _pipeline_complete(), reason="core.integrate not written yet")
 def test_import_extract_bind_export_on_a_synthetic_walk(ctx, tmp_path):
     """The whole user path: import the folder, Extract (bound mesh), export BVH and FBX."""
     pkg = batch.package()
-    synthetic = import_module(pkg.__name__ + ".core.synthetic")
-    evaluate = import_module(pkg.__name__ + ".core.evaluate")
-    capture_mod = import_module(pkg.__name__ + ".core.capture")
+    synthetic = import_module(pkg.__name__ + ".core.synthetic.captures")
+    evaluate = import_module(pkg.__name__ + ".core.output.evaluate")
+    capture_mod = import_module(pkg.__name__ + ".core.capture.meshes")
     summary = synthetic.write_capture(tmp_path / "walk", synthetic.walk(frames=16))
     height = summary.height
     assert bpy.ops.reebrig.import_sequence(directory=str(tmp_path / "walk" / "meshes")) == {
@@ -239,7 +230,7 @@ def _modal_harness(generator):
 
 def test_modal_steps_show_progress_and_finish(ctx, fake):
     from types import SimpleNamespace
-    pipeline = import_module("core.pipeline")
+    pipeline = import_module(batch.package().__name__ + ".core.pipeline")
     result, state, _, source = fake
     cls, op, fctx, reports = _modal_harness(pipeline.iter_pipeline(None))
     timer = SimpleNamespace(type="TIMER")
@@ -256,7 +247,7 @@ def test_modal_steps_show_progress_and_finish(ctx, fake):
 
 def test_modal_escape_cancels_and_leaves_scene_unchanged(ctx, fake):
     from types import SimpleNamespace
-    pipeline = import_module("core.pipeline")
+    pipeline = import_module(batch.package().__name__ + ".core.pipeline")
     generator = pipeline.iter_pipeline(None)
     cls, op, fctx, reports = _modal_harness(generator)
     before = _snapshot()
@@ -270,7 +261,7 @@ def test_modal_escape_cancels_and_leaves_scene_unchanged(ctx, fake):
 
 def test_modal_error_reports_and_changes_nothing(ctx, fake):
     from types import SimpleNamespace
-    pipeline = import_module("core.pipeline")
+    pipeline = import_module(batch.package().__name__ + ".core.pipeline")
     _, state, errors, _ = fake
     state["raise"] = errors.StructureError("cap: no coherent interval")
     cls, op, fctx, reports = _modal_harness(pipeline.iter_pipeline(None))

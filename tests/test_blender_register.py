@@ -41,7 +41,7 @@ def test_core_and_package_import_without_bpy(tmp_path):
             "import batch\n"
             "pkg = batch.package()\n"
             "import importlib\n"
-            "for m in ('core.result', 'core.bvh_export', 'core.skinning', 'core.pipeline'):\n"
+            "for m in ('core.formats.result', 'core.output.bvh_export', 'core.output.skinning', 'core.pipeline'):\n"
             "    importlib.import_module(pkg.__name__ + '.' + m)\n"
             "print('ok')\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=batch.ROOT, capture_output=True,

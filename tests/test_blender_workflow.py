@@ -8,7 +8,7 @@ pytestmark = pytest.mark.blender
 bpy = pytest.importorskip("bpy")
 
 import batch  # noqa: E402
-from core import bvh_export  # noqa: E402
+from core.output import bvh_export  # noqa: E402
 from test_blender_armature import HEIGHT, walking_result  # noqa: E402
 
 
@@ -133,7 +133,7 @@ def test_bind_deforms_the_mesh_with_the_armature(ctx):
     assert sorted(g.name for g in mesh_obj.vertex_groups) == sorted(names)
     pose = bvh_export.solve_pose(result)
     # Vertices near the middle of a bone follow that bone rigidly.
-    from core import skinning
+    from core.output import skinning
     d = skinning.segment_distances(body.vertices, pose.rest_head, pose.rest_tail)
     owner = d.argmin(axis=1)
     for f in (5, 13):
@@ -191,9 +191,10 @@ def test_bound_capture_mesh_follows_a_synthetic_walk(ctx, tmp_path):
     """Rig the ground-truth skeleton of a synthetic walk, bind the rest-frame capture mesh with
     ReebRig weights: on every frame the deformed mesh is within 0.02 H (mean symmetric surface
     distance) of that frame's capture."""
-    from core import evaluate, synthetic
-    from core.capture import open_capture
-    from core.result import KinematicResult
+    from core.output import evaluate
+    from core.synthetic import captures as synthetic
+    from core.capture.meshes import open_capture
+    from core.formats.result import KinematicResult
     writers = _mod("operators.writers")
     armature = _mod("operators.armature")
     summary = synthetic.write_capture(tmp_path / "walk", synthetic.walk(frames=10), jobs=1)

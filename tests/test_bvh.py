@@ -1,14 +1,14 @@
-"""BVH reader, forward kinematics, Y-up -> Z-up, and the limb mapper (core.bvh)."""
+"""BVH reader, forward kinematics, Y-up -> Z-up, and the limb mapper (core.synthetic.bvh)."""
 
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from core import bvh
-from core.body import J, JOINTS, SCORED
+from core.synthetic import bvh
+from core.synthetic.body import J, JOINTS, SCORED
 from core.errors import InputError
-from core.synthetic import bvh_motion
+from core.synthetic.captures import bvh_motion
 
 DATA = Path(__file__).parent / "data"
 CLIPS = sorted(DATA.glob("cmu_131_0*.bvh"))

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from core import bvh_export
-from core.result import KinematicResult
+from core.output import bvh_export
+from core.formats.result import KinematicResult
 from stick_figure import _rot
 
 NAMES = ["hips", "spine", "head", "head_end", "thigh.L", "shin.L", "shin.L_end",

@@ -7,7 +7,7 @@ import pickle
 import numpy as np
 import pytest
 
-from core import cameras as cm
+from core.capture import cameras as cm
 from core.errors import InputError
 
 

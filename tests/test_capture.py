@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.capture import MeshArraysCapture, frame_number, open_capture, parse_frames
+from core.capture.meshes import MeshArraysCapture, frame_number, open_capture, parse_frames
 from core.errors import InputError
 
 

@@ -1,11 +1,11 @@
-"""Tests of core.clustering: Eq. 5-6 correlation, rigid segments, functional joints, the tree."""
+"""Tests of core.kinematics.clustering: Eq. 5-6 correlation, rigid segments, functional joints, the tree."""
 
 import networkx as nx
 import numpy as np
 import pytest
 
-from core import clustering
-from core.clustering import (ClusterParams, PiecewiseStructure, functional_joint,
+from core.kinematics import clustering
+from core.kinematics.clustering import (ClusterParams, PiecewiseStructure, functional_joint,
                              node_velocities, piecewise_structure, rigid_fit, segment_nodes,
                              velocity_correlation)
 from core.errors import InputError

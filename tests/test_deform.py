@@ -1,11 +1,11 @@
-"""Tests of core.deform: Burr's external force, springs, backward Euler, inside projection, order."""
+"""Tests of core.kinematics.deform: Burr's external force, springs, backward Euler, inside projection, order."""
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from core.clustering import ClusterParams, piecewise_structure
-from core.deform import (DeformParams, deform_graph, deform_interval, deformation_order,
+from core.kinematics.clustering import ClusterParams, piecewise_structure
+from core.kinematics.deform import (DeformParams, deform_graph, deform_interval, deformation_order,
                          external_force, pose_similarity, project_inside, spring_pairs)
 from core.errors import InputError
 

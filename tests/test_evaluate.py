@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from core import evaluate
+from core.output import evaluate
 from core.errors import InputError
-from core.result import KinematicResult, write_result
+from core.formats.result import KinematicResult, write_result
 
 NAMES = ["hips", "spine", "chest", "neck", "head", "head_end",
          "thigh.L", "shin.L", "foot.L", "toe.L", "thigh.R", "shin.R", "foot.R", "toe.R",

@@ -112,29 +112,53 @@ zip_path, work = sys.argv[1], sys.argv[2]
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",
                                          enable_on_install=True)
 import importlib
-synthetic = importlib.import_module("bl_ext.user_default.reebrig.core.synthetic")
+root = "bl_ext.user_default.reebrig"
+synthetic = importlib.import_module(root + ".core.synthetic.captures")
+frames = importlib.import_module(root + ".core.shape.frames")
 summary = synthetic.write_capture(work + "/walk", synthetic.walk(frames=14))
-bpy.context.scene.reebrig.source = work + "/walk/meshes"
+
+# count the frames the worker processes analysed (the pool falls back to one process when a
+# worker cannot unpickle what it is sent)
+made, finished = [], []
+real_pool = frames.process_pool
+def counting_pool(*args, **kwargs):
+    executor = real_pool(*args, **kwargs)
+    made.append(executor._max_workers)
+    submit = executor.submit
+    def counted(*a, **k):
+        future = submit(*a, **k)
+        future.add_done_callback(lambda f: finished.append(f.exception() is None))
+        return future
+    executor.submit = counted
+    return executor
+frames.process_pool = counting_pool
+
+settings = bpy.context.scene.reebrig
+settings.source = work + "/walk/meshes"
+settings.jobs = 2
 status = bpy.ops.reebrig.extract()
-arm = bpy.context.scene.reebrig.armature
+arm = settings.armature
 out = {"status": sorted(status), "armature": arm.name if arm else None,
        "bones": len(arm.data.bones) if arm else 0,
-       "module": type(bpy.context.scene.reebrig).__module__}
+       "module": type(settings).__module__, "pools": made, "worker_frames": finished,
+       "dummy_core": sys.modules["core"].__file__ if "core" in sys.modules else None,
+       "sys_path_has_extension": any("reebrig" in p for p in sys.path)}
 print("RESULT " + json.dumps(out))
 """
 
 
-def _pipeline_complete():
-    core = ROOT / "core"
-    return all((core / f"{m}.py").exists() for m in ("integrate", "frames", "topology",
-                                                      "capture", "synthetic", "motion"))
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(not _pipeline_complete(), reason="core.integrate not written yet")
-def test_installed_extension_runs_extract(linux_zip, tmp_path):
+def test_installed_extension_runs_extract_in_two_workers(linux_zip, tmp_path):
+    """The installed zip's Extract runs its per-frame stage in two worker processes, which
+    import the extension under Blender's name, while another add-on's top-level ``core``
+    package is importable (and never touched)."""
     pytest.importorskip("bpy")
-    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
+    dummy = tmp_path / "other_addon" / "core"
+    dummy.mkdir(parents=True)
+    (dummy / "__init__.py").write_text("raise ImportError('the other top-level core was "
+                                       "imported')\n")
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"),
+               PYTHONPATH=str(dummy.parent))
     out = subprocess.run([sys.executable, "-c", EXTRACT_SCRIPT, str(linux_zip), str(tmp_path)],
                          env=env, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     lines = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -143,5 +167,9 @@ def test_installed_extension_runs_extract(linux_zip, tmp_path):
     assert info["status"] == ["FINISHED"]
     assert info["armature"] and info["bones"] >= 10
     assert info["module"].startswith("bl_ext.user_default.reebrig")
-    # The per-frame worker processes could import what they were sent (no serial fallback).
-    assert "ModuleNotFoundError" not in out.stderr, out.stderr[-2000:]
+    assert info["pools"] == [2]
+    assert len(info["worker_frames"]) == 14 and all(info["worker_frames"]), info
+    assert info["dummy_core"] is None
+    assert not info["sys_path_has_extension"]
+    assert "ImportError" not in out.stderr and "ModuleNotFoundError" not in out.stderr, \
+        out.stderr[-2000:]

@@ -8,9 +8,11 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from core import synthetic, topology
-from core.capture import MeshArraysCapture, open_capture
-from core.frames import FrameStructure, ShapeParams, analyse_mesh, analyse_sequence, cache_key
+from core.synthetic import captures as synthetic
+from core.shape import topology
+from core.formats.ground_truth import read_ground_truth
+from core.capture.meshes import MeshArraysCapture, open_capture
+from core.shape.frames import FrameStructure, ShapeParams, analyse_mesh, analyse_sequence, cache_key
 
 
 def _run(capture, **kw):
@@ -24,7 +26,7 @@ def walk(tmp_path_factory):
     capture = open_capture(out / "meshes")
     cache = str(out / "cache")
     structures = _run(capture, jobs=2, cache=cache)
-    gt = synthetic.read_ground_truth(out / "ground_truth.json")
+    gt = read_ground_truth(out / "ground_truth.json")
     return capture, structures, gt, cache
 
 
@@ -33,7 +35,7 @@ def contact(tmp_path_factory):
     out = tmp_path_factory.mktemp("contact")
     synthetic.write_capture(out, synthetic.self_contact(frames=14), jobs=1)
     capture = open_capture(out / "meshes")
-    gt = synthetic.read_ground_truth(out / "ground_truth.json")
+    gt = read_ground_truth(out / "ground_truth.json")
     return capture, _run(capture, jobs=1), gt
 
 
@@ -70,7 +72,7 @@ def test_structure_fields(walk):
 
 
 def test_contact_frames_have_loops(contact):
-    from core.body import Body
+    from core.synthetic.body import Body
 
     capture, structures, gt = contact
     flags = topology.classify(structures)
@@ -152,12 +154,12 @@ def test_structures_pickle_small(walk):
 
 
 def test_pool_failure_falls_back_to_one_process(walk, monkeypatch):
-    import core.frames as frames_mod
+    import core.shape.frames as frames_mod
 
     def broken(*a, **k):
         raise OSError("no processes here")
 
-    monkeypatch.setattr(frames_mod, "ProcessPoolExecutor", broken)
+    monkeypatch.setattr(frames_mod, "process_pool", broken)
     capture, structures, _, _ = walk
     sub = MeshArraysCapture(capture.frames[:2], [capture.load(i).vertices for i in range(2)],
                             [capture.load(i).faces for i in range(2)])

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from core import geodesic, synthetic
-from core.body import Body
+from core.shape import geodesic
+from core.synthetic import captures as synthetic
+from core.synthetic.body import Body
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +27,7 @@ def test_matches_reference_on_body(body_mesh):
 
 def tube(pitch):
     """A capsule of length 1.2 m and radius 0.1 m by marching cubes of its distance."""
-    from core.surface import mesh_from_field
+    from core.capture.surface import mesh_from_field
     ax = [np.arange(-0.15, 0.15, pitch), np.arange(-0.15, 0.15, pitch), np.arange(-0.65, 0.65, pitch)]
     p = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
     q = p.copy()

@@ -1,10 +1,11 @@
-"""Tests of core.integrate's settling of names across intervals (facing, arm proportions)."""
+"""Tests of core.kinematics.integrate's settling of names across intervals (facing, arm proportions)."""
 
 from types import SimpleNamespace
 
 import numpy as np
 
-from core import integrate, naming
+from core.kinematics import integrate
+from core.human import naming
 from test_naming import figure
 
 

@@ -1,11 +1,11 @@
-"""Tests of core.limbs: the shoulder where the arm's path meets the clavicles' sphere and the
+"""Tests of core.human.limbs: the shoulder where the arm's path meets the clavicles' sphere and the
 body's arm length over intervals."""
 
 from types import SimpleNamespace
 
 import numpy as np
 
-from core import limbs
+from core.human import limbs
 
 NAMES = ["neck", "head_end", "upper_arm.L", "forearm.L", "hand.L", "hand.L_end",
          "upper_arm.R", "forearm.R", "hand.R", "hand.R_end"]

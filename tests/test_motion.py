@@ -1,10 +1,10 @@
-"""Tests of core.motion: one fixed skeleton fitted to every frame (sec. 2.5)."""
+"""Tests of core.kinematics.motion: one fixed skeleton fitted to every frame (sec. 2.5)."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core import motion
+from core.kinematics import motion
 from core.errors import InputError
 
 BVH = "tests/data/cmu_131_01.bvh"
@@ -307,7 +307,7 @@ def test_bones_kept_inside_the_body():
     held_s = motion.fit_motion(parents, targets, w, inside=inside)
     assert np.linalg.norm(held_s.positions[10:, 1] - truth[10:, 1], axis=-1).max() < 0.04
     # a voxel occupancy (the pipeline's body test): its distance fields are released after use
-    from core.frames import Occupancy
+    from core.shape.frames import Occupancy
     pitch = 0.01
     origin = np.array([-0.1, -0.25, -0.25])
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in (70, 50, 50)], indexing="ij"), -1)
@@ -388,7 +388,7 @@ def test_local_rotations_compose_to_the_world_ones(noisy_fit, clip):
 
 
 def test_bend_twist_follows_the_elbow_plane_and_carries_it_through_straight_frames():
-    from core.motion import bend_twist
+    from core.kinematics.motion import bend_twist
     parents = [-1, 0, 1, 2]                       # shoulder -> elbow -> wrist -> hand tip
     frames = 10
     P = np.zeros((frames, 4, 3))
@@ -408,7 +408,7 @@ def test_bend_twist_follows_the_elbow_plane_and_carries_it_through_straight_fram
 def test_mirrored_bones_take_one_length():
     """Left and right forearms observed 0.26 and 0.30 long (the right one's frames less
     trusted): with ``mirror`` both take the pooled weighted median, the left's length."""
-    from core.motion import bone_lengths
+    from core.kinematics.motion import bone_lengths
     parents = [-1, 0, 1, 0, 3]                      # root, elbow.L, hand.L, elbow.R, hand.R
     F = 10
     T = np.zeros((F, 5, 3))
@@ -426,6 +426,6 @@ def test_mirrored_bones_take_one_length():
 
 
 def test_mirror_pairs_from_names():
-    from core.integrate import mirror_pairs
+    from core.kinematics.integrate import mirror_pairs
     names = ["hips", "thigh.L", "thigh.R", "hand.L_end", "hand.R_end", "limb_0.L", "spine"]
     assert sorted(mirror_pairs(names)) == [(1, 2), (3, 4)]

@@ -9,10 +9,10 @@ import pytest
 import trimesh
 from PIL import Image
 
-from core.cameras import ring_rig, ring_volume, write_cameras_json
+from core.capture.cameras import ring_rig, ring_volume, write_cameras_json
 from core.errors import InputError
-from core.multiview import MultiViewCapture, frame_number
-from core.silhouette import render_silhouette, write_silhouette_png
+from core.capture.multiview import MultiViewCapture, frame_number
+from core.capture.silhouette import render_silhouette, write_silhouette_png
 
 
 def _write_capture(root, n_cams=6, frames=(1, 2, 3), size=96, volume=True):
@@ -219,8 +219,8 @@ def test_end_to_end_multiview_matches_mesh_input(tmp_path):
     """Issue 5: from 15-view synthetic silhouettes (320 x 320), the whole pipeline gives
     E_dist within 0.01 of the mesh-input result on the same capture and R_detection within
     0.05 (a 12-frame walk keeps the test short)."""
-    from core import synthetic
-    from core.evaluate import read_ground_truth, score_sequence
+    from core.synthetic import captures as synthetic
+    from core.output.evaluate import read_ground_truth, score_sequence
     from core.pipeline import PipelineOptions, run_pipeline
 
     synthetic.write_capture(tmp_path, synthetic.walk(frames=12), cameras=15, image_size=320)

@@ -1,12 +1,12 @@
-"""Tests of core.naming: retargeting names, facing, human template completion."""
+"""Tests of core.human.naming: retargeting names, facing, human template completion."""
 
 import numpy as np
 import pytest
 
-from core import naming
+from core.human import naming
 from core.errors import InputError
 
-#: A T-pose stick figure of height 1 facing -Y (left at +X), as in core.body's proportions.
+#: A T-pose stick figure of height 1 facing -Y (left at +X), as in core.synthetic.body's proportions.
 _FIGURE = {
     "hips": ((0, 0, 0.57), None), "spine": ((0, 0, 0.65), "hips"),
     "spine.001": ((0, 0, 0.74), "spine"), "neck": ((0, 0, 0.83), "spine.001"),
@@ -256,7 +256,8 @@ def test_cmu_walk_labels_follow_the_body_not_the_file():
 
 @pytest.mark.parametrize("turn", [0.0, np.pi / 2, np.pi])
 def test_synthetic_walk_named_as_its_ground_truth(turn):
-    from core import body, synthetic
+    from core.synthetic import body
+    from core.synthetic import captures as synthetic
     m = synthetic.walk(frames=40)
     c, s = np.cos(turn), np.sin(turn)
     P = m.positions @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
@@ -337,7 +338,7 @@ def test_arms_hang_from_the_chest_when_their_junction_is_low():
 def test_links_measure_a_bent_arm_along_the_body():
     """With a bent arm the straight line from its one found joint to the hand tip is short;
     measured along the body (``links``) the found joint is the shoulder, not the elbow."""
-    from core.naming import complete_branch
+    from core.human.naming import complete_branch
     H = 1.75
     # chest (attachment), the shoulder found by motion, hand tip folded back to the hip
     X = np.array([[0.0, 0.0, 1.30], [0.20, 0.0, 1.42], [0.15, 0.0, 0.95]])

@@ -7,8 +7,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from core import geodesic, perg, reeb, synthetic
-from core.body import Body
+from core.shape import geodesic
+from core.shape import perg
+from core.shape import reeb
+from core.synthetic import captures as synthetic
+from core.synthetic.body import Body
 
 
 def test_occupancy_of_sphere():
@@ -112,7 +115,7 @@ def test_contact_frame_has_loop(contact_frame):
 
 def test_coarse_outside_nodes_are_refined():
     # A U-shaped tube: the coarse node of the bend lies outside, so it must be refined.
-    from core.surface import mesh_from_field
+    from core.capture.surface import mesh_from_field
     pitch = 0.015
     ax = [np.arange(-0.45, 0.45, pitch), np.arange(-0.15, 0.15, pitch), np.arange(-0.2, 0.9, pitch)]
     p = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)

@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from core import evaluate, pipeline, synthetic
-from core.capture import MeshArraysCapture
+from core.output import evaluate
+from core import pipeline
+from core.synthetic import captures as synthetic
+from core.capture.meshes import MeshArraysCapture
 from core.errors import StructureError
 
 

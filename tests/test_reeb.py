@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from core import geodesic, reeb, synthetic
-from core.body import Body
+from core.shape import geodesic
+from core.shape import reeb
+from core.synthetic import captures as synthetic
+from core.synthetic.body import Body
 
 
 def test_area_below_linear_triangle():
@@ -96,7 +98,7 @@ def test_prunes_small_bump():
     mesh = trimesh.boolean.union([tube, bump], engine="manifold") \
         if "manifold" in trimesh.boolean.engines_available else None
     if mesh is None:
-        from core.surface import mesh_from_field
+        from core.capture.surface import mesh_from_field
         pitch = 0.01
         ax = [np.arange(-0.2, 0.2, pitch), np.arange(-0.2, 0.2, pitch), np.arange(-0.7, 0.7, pitch)]
         p = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)

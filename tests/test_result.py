@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from core.errors import InputError
-from core.result import KinematicResult, read_result, write_result
+from core.formats.result import KinematicResult, read_result, write_result
 
 
 def small_result():

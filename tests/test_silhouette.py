@@ -5,9 +5,9 @@ import pytest
 import trimesh
 from PIL import Image
 
-from core.cameras import Camera, look_at, ring_rig
+from core.capture.cameras import Camera, look_at, ring_rig
 from core.errors import InputError
-from core.silhouette import (rasterise_triangles, read_silhouette, render_silhouette,
+from core.capture.silhouette import (rasterise_triangles, read_silhouette, render_silhouette,
                              write_silhouette_png)
 
 

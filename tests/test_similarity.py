@@ -1,4 +1,4 @@
-"""Tests of core.similarity: multiresolution Reeb graph description, matching, initial model."""
+"""Tests of core.kinematics.similarity: multiresolution Reeb graph description, matching, initial model."""
 
 from types import SimpleNamespace
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from core.errors import InputError
-from core.similarity import (MRGDescriptor, describe, initial_model_frame, similarity,
+from core.kinematics.similarity import (MRGDescriptor, describe, initial_model_frame, similarity,
                              similarity_matrix)
 
 from stick_figure import (pose_joints, stick_graph, X_AXIS, Y_AXIS)

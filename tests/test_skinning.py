@@ -3,7 +3,7 @@
 import numpy as np
 import trimesh
 
-from core import skinning
+from core.output import skinning
 
 
 def _arm_mesh():

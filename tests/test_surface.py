@@ -5,7 +5,7 @@ import pytest
 import trimesh
 
 from core.errors import InputError
-from core.surface import (clean_mesh, decimate, fill_small_holes, largest_component,
+from core.capture.surface import (clean_mesh, decimate, fill_small_holes, largest_component,
                           mesh_from_field, voxel_remesh)
 
 

@@ -1,4 +1,4 @@
-"""Synthetic captures: body meshes, contact flags, motions, ground_truth.json (core.synthetic)."""
+"""Synthetic captures: body meshes, contact flags, motions, ground_truth.json (core.synthetic.captures)."""
 
 import json
 from pathlib import Path
@@ -8,9 +8,10 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from core import body as B
-from core import synthetic as S
+from core.synthetic import body as B
+from core.synthetic import captures as S
 from core.errors import InputError
+from core.formats.ground_truth import read_ground_truth
 
 S_BVH = Path(__file__).parent / "data" / "cmu_131_01.bvh"
 
@@ -169,7 +170,7 @@ def test_write_capture_and_round_trip(tmp_path):
     assert files == ["frame_0001.ply", "frame_0002.ply", "frame_0003.ply"]
     mesh = trimesh.load(tmp_path / "cap" / "meshes" / "frame_0002.ply", process=False)
     assert mesh.is_watertight and len(mesh.vertices) == summary.vertices[1]
-    gt = S.read_ground_truth(tmp_path / "cap" / "ground_truth.json")
+    gt = read_ground_truth(tmp_path / "cap" / "ground_truth.json")
     assert gt.joint_names == B.SCORED and gt.parents == B.SCORED_PARENTS
     assert gt.frames == [1, 2, 3] and gt.height == 1.75
     np.testing.assert_allclose(gt.positions, m.positions[:, :22], atol=2e-6)
@@ -201,15 +202,15 @@ def test_two_workers_write_the_same_capture(tmp_path):
 
 
 def test_multiview_silhouettes(tmp_path):
-    pytest.importorskip("core.silhouette")
-    from core.cameras import read_cameras_json
-    from core.silhouette import read_silhouette
+    pytest.importorskip("core.capture.silhouette")
+    from core.capture.cameras import read_cameras_json
+    from core.capture.silhouette import read_silhouette
     m = S.walk(frames=2)
     S.write_capture(tmp_path / "mv", m, voxel=0.03, cameras=3, image_size=96)
     mv = tmp_path / "mv" / "multiview"
     cams = read_cameras_json(mv / "cameras.json")
     assert [c.name for c in cams] == ["cam00", "cam01", "cam02"]
-    gt = S.read_ground_truth(tmp_path / "mv" / "ground_truth.json")
+    gt = read_ground_truth(tmp_path / "mv" / "ground_truth.json")
     assert gt.parameters["cameras"] == 3 and gt.parameters["image_size"] == 96
     for c in cams:
         mask = read_silhouette(mv / c.name / "0002.png")
@@ -224,7 +225,7 @@ def test_bvh_capture_records_stride(tmp_path):
     m = S.bvh_motion(S_BVH, height=1.7, stride=8, start=100, count=2)
     assert m.fps == 15.0 and len(m) == 2
     S.write_capture(tmp_path / "b", m, voxel=0.025)
-    gt = S.read_ground_truth(tmp_path / "b" / "ground_truth.json")
+    gt = read_ground_truth(tmp_path / "b" / "ground_truth.json")
     assert gt.parameters["stride"] == 8 and gt.parameters["fps"] == 15.0
     assert gt.parameters["source"].endswith("cmu_131_01.bvh") and gt.height == 1.7
     with pytest.raises(InputError, match="start frame 5000"):
@@ -254,22 +255,22 @@ def test_read_ground_truth_validation(tmp_path, edit, problem):
     path = tmp_path / "gt.json"
     doc = _good_doc()
     path.write_text(json.dumps(doc))
-    gt = S.read_ground_truth(path)  # the good one reads
+    gt = read_ground_truth(path)  # the good one reads
     assert gt.positions.shape == (1, 2, 3) and gt.parent_indices() == [-1, 0]
     edit(doc)
     path.write_text(json.dumps(doc))
     with pytest.raises(InputError) as e:
-        S.read_ground_truth(path)
+        read_ground_truth(path)
     msg = str(e.value)
     assert msg.startswith(f"{path}: ") and problem in msg and "\n" not in msg
 
 
 def test_read_ground_truth_bad_files(tmp_path):
     with pytest.raises(InputError, match="no such ground-truth file"):
-        S.read_ground_truth(tmp_path / "missing.json")
+        read_ground_truth(tmp_path / "missing.json")
     (tmp_path / "bad.json").write_text("{not json")
     with pytest.raises(InputError, match="bad.json: not valid JSON"):
-        S.read_ground_truth(tmp_path / "bad.json")
+        read_ground_truth(tmp_path / "bad.json")
 
 
 def test_parameter_errors():
@@ -285,7 +286,7 @@ def test_command_line(tmp_path, capsys):
     assert S.main([str(tmp_path / "c"), "--motion", "arm_swing", "--frames", "2",
                    "--voxel", "0.03", "--height", "1.6"]) == 0
     assert "2 frames (H 1.600 m" in capsys.readouterr().out
-    gt = S.read_ground_truth(tmp_path / "c" / "ground_truth.json")
+    gt = read_ground_truth(tmp_path / "c" / "ground_truth.json")
     assert gt.parameters["motion"] == "arm_swing" and gt.height == 1.6
     assert S.main([str(tmp_path / "d"), "--bvh", str(tmp_path / "none.bvh")]) == 2
     err = capsys.readouterr().err

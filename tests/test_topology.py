@@ -3,7 +3,7 @@
 import networkx as nx
 import pytest
 
-from core import topology
+from core.shape import topology
 from core.errors import StructureError
 
 

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.cameras import look_at, ring_rig, ring_volume
+from core.capture.cameras import look_at, ring_rig, ring_volume
 from core.errors import InputError
-from core.silhouette import render_silhouette
-from core.surface import mesh_from_field
-from core.visual_hull import (carve, cone_volume, decimate_hull, grid_for_volume, hull_mesh,
+from core.capture.silhouette import render_silhouette
+from core.capture.surface import mesh_from_field
+from core.capture.visual_hull import (carve, cone_volume, decimate_hull, grid_for_volume, hull_mesh,
                               visual_hull)
 
 

@@ -15,7 +15,7 @@ labels the tree:
 - **Left and right** come from the facing direction, estimated from the motion: the feet point
   forward (the last leg segment's horizontal direction), else the knees bend forward and the
   elbows backward, else the direction of travel of the pelvis, else Blender's convention
-  (facing -Y); a caller may pass the facing instead (:func:`core.integrate.settle_naming` gives
+  (facing -Y); a caller may pass the facing instead (:func:`core.kinematics.integrate.settle_naming` gives
   an interval without an anatomical cue its neighbour's). The lateral axis
   comes from the two hip joints (and the arms' from the shoulders) frame by frame, so a body
   that turns around keeps its labels.
@@ -29,10 +29,10 @@ labels the tree:
   the 22 scored joints of DESIGN.md. The arm's template is warped (:func:`template_warp`)
   through what this body shows: the elbow where the motion shows it (the hinge nearest the
   hand that bends through a wide range, :func:`elbow_of`), else the sequence's elbow, and the
-  shoulder at the arm's length measured on the shape (:mod:`core.limbs`), so a short or long
+  shoulder at the arm's length measured on the shape (:mod:`core.human.limbs`), so a short or long
   arm is named in its own proportions rather than the table's. An arm joint that hardly bends
   near the hand is weak evidence: it takes a role only near the template's place. Segment
-  proportions follow Winter's anthropometric table, as in ``core.body``: thigh 0.245 H, shin
+  proportions follow Winter's anthropometric table, as in ``core.synthetic.body``: thigh 0.245 H, shin
   0.246 H, upper arm 0.186 H, forearm 0.146 H, hand 0.108 H, head 0.12 H, neck 0.05 H. Found
   joints are never moved or dropped; those the template has no place for keep numbered names
   (``forearm.L.001``). An arm whose trunk junction lies far from the chest (a graph split near
@@ -53,7 +53,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .axial import segment_at
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["NamedSkeleton", "name_joints", "complete_branch", "align_to_template",
            "estimate_facing", "TEMPLATES"]
@@ -333,7 +333,7 @@ def complete_branch(X, chain, kind, height, side="", links=None, anchors=None, b
     anchors : dict, optional
         Template name -> this body's distance of that joint from the tip (metres along the
         branch), where the motion (the elbow, :func:`elbow_of`) or the shape (the shoulder,
-        :mod:`core.limbs`) settled it: the template is warped piecewise linearly through these
+        :mod:`core.human.limbs`) settled it: the template is warped piecewise linearly through these
         distances, so the other joints are placed in this body's proportions of them.
     bends : (len(chain) - 2,) array, optional
         Bend range of each interior joint over the motion (:func:`bend_ranges`). A joint that
@@ -641,7 +641,7 @@ def name_joints(parents, rest, positions=None, mode="human", roles=None, up=(0.0
     arm : dict, optional
         The body's arm measured over the whole sequence: arm template name -> metres from the
         hand's tip along the arm (``upper_arm``: the shoulder, from the shape,
-        :func:`core.limbs.arm_length`; ``forearm``: the elbow, from the intervals whose motion
+        :func:`core.human.limbs.arm_length`; ``forearm``: the elbow, from the intervals whose motion
         shows it). The arms' templates are warped to it, so a short or long arm is named in
         its own proportions; an elbow this motion shows (:func:`elbow_of`) overrides
         ``forearm``.

@@ -51,7 +51,7 @@ from scipy.ndimage import median_filter
 from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["MotionFit", "fit_motion", "forward_kinematics", "bone_lengths", "fill_directions",
            "smooth_zero_phase", "bone_rotations", "local_rotations", "topological_order",
@@ -723,7 +723,7 @@ def _solve_in_chunks(prob, r, d, T, W, G, lam, r0, lam_r, iterations, chunk=48):
     """Solve with the body test a few frames at a time, releasing their distance fields.
 
     Returns (r, d, worst outside distance per frame). Distance fields that an ``inside`` object
-    (e.g. ``core.perg.Occupancy``) builds here are released after their chunk, so memory stays
+    (e.g. ``core.shape.perg.Occupancy``) builds here are released after their chunk, so memory stays
     bounded on long sequences; fields the caller had built before are kept.
     """
     F = len(r)
@@ -919,7 +919,7 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
         (incoherent or contact frames). Default: all 1.
     inside : sequence of F callables (or None entries), or one callable, optional
         Per-frame body test: a signed distance ``f(points (N,3)) -> (N,)`` (negative inside),
-        an object with ``signed_distance`` (e.g. ``core.frames.Occupancy``) or a containment test
+        an object with ``signed_distance`` (e.g. ``core.shape.frames.Occupancy``) or a containment test
         returning booleans. Bone sample points that fall outside are pulled back in.
     rest_frame : int, optional
         Index (0-based) of the rest pose; default the frame with the highest total confidence.

@@ -4,11 +4,11 @@ marching cubes).
 
 A capture directory follows DESIGN.md ("Multi-view capture directory")::
 
-    cameras.json              OpenCV cameras (core.cameras), optional "volume"
+    cameras.json              OpenCV cameras (core.capture.cameras), optional "volume"
     cam00/0001.png ...        one folder per camera, named as in cameras.json
     cam01/0001.png ...        frame number = last run of digits of the image name
 
-:class:`MultiViewCapture` has the capture protocol of ``core.capture`` (``frames``,
+:class:`MultiViewCapture` has the capture protocol of ``core.capture.meshes`` (``frames``,
 ``name(i)``, ``fingerprint(i)``, ``load(i)`` with ``i`` the index into ``frames``). It checks the
 directory when opened (cameras, folders, that every camera has every frame) and reads images
 lazily, one frame at a time, when ``load`` carves that frame. It holds only paths, cameras and
@@ -26,8 +26,8 @@ import numpy as np
 
 from .cameras import read_cameras_json
 # frame_number: the last run of digits of a file name (DESIGN.md)
-from .capture import frame_number, parse_frames, select_frames
-from .errors import InputError
+from .meshes import frame_number, parse_frames, select_frames
+from ..errors import InputError
 from .silhouette import load_image, silhouette_from_array
 from .visual_hull import carve, cone_volume, decimate_hull, hull_mesh
 
@@ -72,7 +72,7 @@ class MultiViewCapture:
         of the cameras' view cones.
     frames : optional
         ``(first, last)`` tuple or ``"FIRST:LAST"`` (inclusive), or an iterable of frame
-        numbers (as ``core.capture.open_capture``).
+        numbers (as ``core.capture.meshes.open_capture``).
     up : "Z" or "Y"
         The cameras' world up axis; Y-up worlds are turned to ReebRig's Z-up.
     scale : float
@@ -86,7 +86,7 @@ class MultiViewCapture:
         Camera name -> image folder, instead of ``path / name``.
     vertex_budget : int or None
         Surfaces with more vertices are decimated to it (as mesh captures are; see
-        ``core.visual_hull.decimate_hull``); None keeps the marching-cubes surface.
+        ``core.capture.visual_hull.decimate_hull``); None keeps the marching-cubes surface.
     pitch : float, optional
         Voxel size (world units) instead of ``resolution``: the same detail whatever the
         volume's size (e.g. a long walk).
@@ -277,7 +277,7 @@ class MultiViewCapture:
         return self._background_cache[cam.name]
 
     def carve(self, i: int, masks=None):
-        """The visual hull of frame index ``i`` as a ``core.visual_hull.VoxelHull`` in the
+        """The visual hull of frame index ``i`` as a ``core.capture.visual_hull.VoxelHull`` in the
         cameras' world coordinates."""
         masks = self.masks(i) if masks is None else masks
         region = None

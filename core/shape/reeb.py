@@ -1,7 +1,7 @@
 """Multiresolution Reeb graph of the integral geodesic function (paper section 2.1, step 3).
 
 For every resolution r = 0..R the range [0, 1] of the normalised function mu (Eq. 1, see
-:mod:`core.geodesic`) is cut into 2**r equal intervals. A node of the level-r Reeb graph is a
+:mod:`core.shape.geodesic`) is cut into 2**r equal intervals. A node of the level-r Reeb graph is a
 connected surface region whose mu lies in one interval; two nodes are joined by one edge per
 boundary loop (iso-line of mu at an interval border) they share. Each node is linked to its parent,
 the node of resolution r - 1 that contains it (Hilaga et al.'s multiresolution Reeb graph, the
@@ -15,7 +15,7 @@ region of its own, and a finer region always lies inside exactly one coarser reg
 
 Boundary loops are the connected iso-lines of mu at the interval borders (mesh-edge crossings
 joined through the triangles that straddle the border); their centroids place the nodes of the
-pseudo-endoskeleton Reeb graph (:mod:`core.perg`). Tiny tip branches (a run of nodes from an end
+pseudo-endoskeleton Reeb graph (:mod:`core.shape.perg`). Tiny tip branches (a run of nodes from an end
 to the first branch point holding less than ``prune_area`` of the surface or spanning less than
 ``prune_mu``), and branches that descend to a minimum of mu (the middle of the torso, never a
 tip), are merged into their branch point.
@@ -88,7 +88,7 @@ class Level:
     n_regions : int
     interval, area, mu, centroid, parent, pos, radius : arrays over regions
         Interval k, share of the total area, (lo, hi) of mu, surface centroid, region at r - 1
-        (-1 at r = 0), inside position and radius (set by :mod:`core.perg`).
+        (-1 at r = 0), inside position and radius (set by :mod:`core.shape.perg`).
     vertex_region : (N,) int array
         Region of every vertex.
     edges : dict

@@ -50,7 +50,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from scipy.sparse.csgraph import dijkstra
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["DeformParams", "spring_pairs", "external_force", "project_inside", "deform_graph",
            "pose_similarity",
@@ -507,7 +507,7 @@ def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start
     targets : sequence of (M_f, 3) arrays
         Every frame's pERG node positions (``targets[start]`` is not used).
     similarity : (F, F) array
-        Pairwise similarity of the frames (``core.similarity.similarity_matrix``).
+        Pairwise similarity of the frames (``core.kinematics.similarity.similarity_matrix``).
     start : int
         Index of the initial model's frame in ``targets``.
     inside : sequence of callables/objects or None, optional
@@ -545,7 +545,7 @@ def pose_similarity(targets: Sequence, scale: float | None = None) -> np.ndarray
 
     The paper deforms from the most similar already-deformed frame "to avoid the need to
     correlate a node to a very distant position"; the MRG similarity of
-    :mod:`core.similarity` is pose-invariant by design (geodesic ``mu``), so multiplying it by
+    :mod:`core.kinematics.similarity` is pose-invariant by design (geodesic ``mu``), so multiplying it by
     this pose term makes the deformation order follow small pose changes.
 
     Parameters

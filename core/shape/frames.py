@@ -1,9 +1,9 @@
 """Per-frame shape structure (paper section 2.1, steps 2-3; inputs of section 2.2).
 
 ``analyse_mesh`` turns one closed surface into a :class:`FrameStructure`: the integral geodesic
-function (Eq. 1, :mod:`core.geodesic`), the multiresolution Reeb graph (:mod:`core.reeb`), the
-occupancy grid and the pseudo-endoskeleton Reeb graph (:mod:`core.perg`) and its topology
-(:mod:`core.topology`). ``analyse_sequence`` does it for every frame of a capture: frames are
+function (Eq. 1, :mod:`core.shape.geodesic`), the multiresolution Reeb graph (:mod:`core.shape.reeb`), the
+occupancy grid and the pseudo-endoskeleton Reeb graph (:mod:`core.shape.perg`) and its topology
+(:mod:`core.shape.topology`). ``analyse_sequence`` does it for every frame of a capture: frames are
 independent, so they run in a process pool (spawn start method, as Blender needs; a
 single-process fallback), results come back in frame order, only the structures are kept (never
 the meshes), and each can be cached on disk under a key of the frame's content and the
@@ -13,12 +13,11 @@ parameters.
 from __future__ import annotations
 
 import hashlib
-import multiprocessing
+import logging
 import os
 import pickle
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 
@@ -26,12 +25,15 @@ import networkx as nx
 import numpy as np
 import trimesh
 
-from .errors import InputError, ReebRigError
+from ..capture.surface import decimate
+from ..errors import InputError, ReebRigError
+from ..workers import process_pool
 from .geodesic import integral_geodesic
 from .perg import Occupancy, build_perg, occupancy_from_mesh
 from .reeb import MultiResolutionSummary, build_mrg
-from .surface import decimate
 from .topology import Topology, topology_of
+
+_log = logging.getLogger(__name__)
 
 __all__ = ["ShapeParams", "FrameStructure", "analyse_mesh", "analyse_sequence", "cache_key",
            "SHAPE_VERSION"]
@@ -50,7 +52,7 @@ class ShapeParams:
         Frames above this many vertices are decimated first.
     n_base : int or None
         Base vertices of the integral geodesic (Hilaga et al.); None: by mesh size
-        (:func:`core.geodesic.base_count`, 32 for frames of 9.4k vertices and more).
+        (:func:`core.shape.geodesic.base_count`, 32 for frames of 9.4k vertices and more).
     resolution : int
         Finest Reeb-graph resolution R (2**R intervals of mu).
     base_level : int
@@ -237,23 +239,6 @@ def _analyse_index(i, capture=None, params=None):
     return fs
 
 
-def _spawn_context():
-    """The spawn context, pointed at a Python interpreter (inside Blender ``sys.executable`` may
-    be the Blender binary on old builds; the bundled interpreter lives under ``sys.prefix``)."""
-    import glob
-    import sys
-
-    ctx = multiprocessing.get_context("spawn")
-    exe = sys.executable or ""
-    if "blender" in os.path.basename(exe).lower():
-        found = sorted(glob.glob(os.path.join(sys.prefix, "bin", "python3*")))
-        found = [f for f in found if os.access(f, os.X_OK) and not f.endswith("-config")]
-        if not found:
-            raise OSError("no Python interpreter for worker processes")
-        ctx.set_executable(found[0])
-    return ctx
-
-
 def _resolve_jobs(jobs, n):
     if jobs is None or jobs <= 0:
         jobs = os.cpu_count() or 1
@@ -301,10 +286,10 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
     executor = None
     if jobs > 1 and len(todo) > 1:
         try:
-            ctx = _spawn_context()
-            executor = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
-                                           initializer=_init_worker, initargs=(capture, params))
-        except (OSError, ValueError, ImportError, NotImplementedError):
+            executor = process_pool(jobs, _init_worker, (capture, params))
+        except (OSError, ValueError, ImportError, NotImplementedError) as exc:
+            _log.warning("no worker processes (%s): the per-frame stage runs in one process",
+                         exc)
             executor = None
     futures = {}
     window = 2 * jobs
@@ -334,6 +319,8 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
                     fs = futures.pop(i).result()
                 except (BrokenProcessPool, pickle.PicklingError, EOFError, OSError):
                     # The pool could not run (e.g. no usable interpreter): finish here.
+                    _log.warning("the worker processes failed: the per-frame stage goes on "
+                                 "in one process")
                     if executor is not None:
                         executor.shutdown(wait=False, cancel_futures=True)
                     executor = None

@@ -11,7 +11,7 @@ import numpy as np
 import trimesh
 from skimage import measure
 
-from .errors import InputError
+from ..errors import InputError
 
 
 def mesh_from_field(field: np.ndarray, origin, pitch: float, level: float = 0.0,

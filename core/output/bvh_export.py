@@ -2,7 +2,7 @@
 
 The paper's last step describes the motion of the integrated kinematic structure on every frame
 as joint positions (sec. 2.5). Animation tools want rotations: this module turns a
-:class:`~core.result.KinematicResult` into one rotation per bone and frame, shared by the Blender
+:class:`~core.formats.result.KinematicResult` into one rotation per bone and frame, shared by the Blender
 armature writer (``operators/armature.py``) and the BVH writer here, so the JSON, the armature
 and the BVH agree.
 
@@ -35,8 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
-from .result import write_text_atomic
+from ..errors import InputError
+from ..formats.result import write_text_atomic
 
 # ---------------------------------------------------------------------------------------------
 # Naming presets

@@ -6,7 +6,7 @@ per joint, position channels on any joint, ``End Site`` leaves), runs forward ki
 all frames at once, converts BVH's Y-up to ReebRig's Z-up metres (DESIGN.md, "Space, units,
 time": ``(x, y, z)_Yup -> (x, -z, y)``, a +90 degree turn about X, so a subject facing +Z faces
 -Y and its left stays +X), and maps the standard limbs onto the 22 scored joints of
-:data:`core.body.SCORED` by name patterns plus structure, so both the 3ds Max naming of the
+:data:`core.synthetic.body.SCORED` by name patterns plus structure, so both the 3ds Max naming of the
 CMU conversion (``LeftHip/LeftKnee/LeftAnkle``, ``LeftShoulder`` = upper arm) and the common
 naming (``LeftUpLeg/LeftLeg/LeftFoot``, ``LeftShoulder`` = clavicle, optional ``mixamorig:``
 prefixes) work.
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -339,7 +339,7 @@ def _is_elbow(low):
 
 @dataclass
 class LimbMap:
-    """Where each canonical joint of :data:`core.body.JOINTS` comes from in a BVH skeleton.
+    """Where each canonical joint of :data:`core.synthetic.body.JOINTS` comes from in a BVH skeleton.
 
     ``index[name]`` is a BVH joint index; ``extend`` lists synthesised points
     ``name -> (from_joint_index, to_joint_index, factor)`` meaning

@@ -3,7 +3,7 @@ multi-viewpoint video"; Laurentini, "How far 3D shapes can be understood from 2D
 
 The visual hull is the largest shape whose silhouettes agree with the input: the intersection
 of the silhouette cones of all calibrated cameras. On a voxel grid, a voxel is kept when its
-centre projects (``core.cameras``, OpenCV convention) into a foreground pixel of every view;
+centre projects (``core.capture.cameras``, OpenCV convention) into a foreground pixel of every view;
 a centre projecting outside an image counts as background.
 
 Carving is coarse to fine (an octree without the tree): cells of ``2^L`` voxels are first
@@ -14,7 +14,7 @@ foreground pixel in some view, *full* if it is all foreground in every view, oth
 level voxel centres are tested exactly. The result equals carving every voxel of the fine
 grid, while the work grows with the hull's surface area rather than the grid's volume, so an
 effective 256^3 grid costs little more than 64^3. Step 2 (marching cubes) then gives the
-surface (:func:`hull_mesh`, ``core.surface.mesh_from_field``).
+surface (:func:`hull_mesh`, ``core.capture.surface.mesh_from_field``).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=float)
 
@@ -149,7 +149,7 @@ def carve(cameras, masks, volume=None, resolution: int = 128, coarse: int = 16,
 
     Parameters
     ----------
-    cameras : sequence of core.cameras.Camera
+    cameras : sequence of core.capture.cameras.Camera
     masks : sequence of (height, width) bool arrays
         One silhouette per camera, in camera order.
     volume : (2, 3) array-like, optional
@@ -343,7 +343,7 @@ def hull_mesh(hull: VoxelHull, source: str = "visual hull", smooth: float = 0.0)
     """The hull's surface (paper step 2): marching cubes at level 0.5 of the occupancy grid,
     largest connected component kept.
 
-    Same result as ``core.surface.mesh_from_field(grid, origin, pitch, level=0.5,
+    Same result as ``core.capture.surface.mesh_from_field(grid, origin, pitch, level=0.5,
     inside_is_low=False)`` (watertight, outward normals, world coordinates), with the component
     search done by ``scipy.sparse.csgraph`` on the vertex graph, which is several times faster
     than ``trimesh.Trimesh.split`` at these sizes.

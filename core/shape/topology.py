@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import networkx as nx
 
-from .errors import StructureError
+from ..errors import StructureError
 
 __all__ = ["Topology", "Interval", "topology_of", "is_human", "classify", "coherent_intervals",
            "segment", "expected_ends"]

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 #: Half extents (metres) of the capture volume every camera of :func:`ring_rig` sees:
 #: 2 m x 2 m x 2.1 m around the rig's centre.

@@ -9,7 +9,7 @@ heights as fractions of H: knee 0.285 H, ankle 0.039 H, thigh 0.245 H, shin 0.24
 0.186 H, forearm 0.146 H, hand 0.108 H, shoulder height 0.818 H, foot length 0.152 H), and the
 body's surface as the zero set of a signed-distance field: a smooth union (polynomial smooth
 minimum) of tapered capsules (round cones) per segment, surfaced by marching cubes
-(:func:`core.surface.mesh_from_field`, paper step 2).
+(:func:`core.capture.surface.mesh_from_field`, paper step 2).
 
 Torso segments (pelvis, abdomen, thorax) are pairs of round cones side by side along the
 body's left-right axis, so the trunk is wider than deep. The head's top surface lies at
@@ -26,7 +26,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 from scipy.spatial.distance import cdist
 
-from .errors import InputError
+from ..errors import InputError
 
 #: The 22 scored joints, in the order of DESIGN.md / TEAM_NOTES.
 SCORED = ["hips", "spine", "chest", "neck", "head", "head_end",
@@ -364,7 +364,7 @@ class Body:
 
     def mesh(self, pose: np.ndarray, source: str = "synthetic body"):
         """Watertight surface (trimesh) of the body in a pose, by marching cubes."""
-        from .surface import mesh_from_field
+        from ..capture.surface import mesh_from_field
         field, origin = self.field(pose)
         return mesh_from_field(field, origin, self.voxel, source=source)
 

@@ -3,12 +3,12 @@
 A capture is a directory of trimesh-loadable files (``.obj .ply .stl .off .glb``), one per frame;
 the frame number is the last run of digits in the file name (DESIGN.md, "Mesh sequence"). Every
 capture object has the protocol the per-frame stages use, shared with
-``core.multiview.MultiViewCapture``:
+``core.capture.multiview.MultiViewCapture``:
 
 * ``frames`` - frame numbers in order; ``name(i)`` - the file shown in messages;
 * ``fingerprint(i)`` - a digest of the file's content and the reading options (cache key);
 * ``load(i)`` - the frame as one closed ``trimesh.Trimesh``, Z-up metres, cleaned by
-  :func:`core.surface.clean_mesh` (repaired or rejected, decimated to the vertex budget).
+  :func:`core.capture.surface.clean_mesh` (repaired or rejected, decimated to the vertex budget).
 
 Objects hold only paths, options or arrays, so they pickle cheaply into a spawn process pool.
 """
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .errors import InputError
+from ..errors import InputError
 from .surface import clean_mesh
 
 __all__ = ["MESH_SUFFIXES", "frame_number", "parse_frames", "select_frames",

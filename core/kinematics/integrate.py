@@ -1,18 +1,18 @@
 """From per-frame shape structures to one named skeleton moving on every frame (paper steps 5-7).
 
 Sec. 2.3: in every topologically coherent interval the initial model (the pERG most similar to
-all others, :mod:`core.similarity`) is deformed onto every frame (:mod:`core.deform`, Eq. 2-4, in
+all others, :mod:`core.kinematics.similarity`) is deformed onto every frame (:mod:`core.kinematics.deform`, Eq. 2-4, in
 the paper's order), which gives the interval's nodes a correspondence over time, and the nodes are
-clustered by their motion (:mod:`core.clustering`, Eq. 5-6) into a piecewise kinematic structure.
+clustered by their motion (:mod:`core.kinematics.clustering`, Eq. 5-6) into a piecewise kinematic structure.
 
-Sec. 2.4: the piecewise structures are integrated. Each is labelled (:mod:`core.naming`: the
+Sec. 2.4: the piecewise structures are integrated. Each is labelled (:mod:`core.human.naming`: the
 branches head/arms/legs, left and right from the body's facing, completed to the human template
 where motion could not show a joint), branches are matched across intervals by those labels, and
 for each branch the structure whose motion shows the most joints gives the branch's joint
 placement; trunk variants (4, 3) and (3, 3, 3) meet in the same named trunk. Where motion shows
 no joint the shape does: the head, neck and spine joints from the neck's waist on the axial
-path (:mod:`core.axial`), the hips on the thigh's axis and the shoulders where the arm's path
-meets the clavicles' sphere around the neck (:mod:`core.limbs`). The arms are then named again
+path (:mod:`core.human.axial`), the hips on the thigh's axis and the shoulders where the arm's path
+meets the clavicles' sphere around the neck (:mod:`core.human.limbs`). The arms are then named again
 in the body's own proportions, settled over all intervals: the arm's length from the shape and
 the elbow's place from the intervals whose motion shows it.
 
@@ -20,7 +20,7 @@ Sec. 2.5: the integrated structure is fitted to every frame. Frames of coherent 
 their joints from the interval's deformed model; frames outside (self-contact, loops, wrong end
 counts) are reached by deforming the nearest interval's model on from its last fitted frame, kept
 inside the body, with a lower confidence; the model's ends are pulled to the frame's ends only
-where one lies near (a hand in contact has no end of its own). :mod:`core.motion` then fits one
+where one lies near (a hand in contact has no end of its own). :mod:`core.kinematics.motion` then fits one
 skeleton with one fixed length per bone to all frames and smooths it without lag, so the
 result's positions are exactly that skeleton's forward kinematics.
 """
@@ -32,14 +32,16 @@ from dataclasses import dataclass, replace
 import networkx as nx
 import numpy as np
 
-from . import axial, clustering, deform, limbs, motion, naming, similarity, skinning, topology
-from .errors import StructureError
-from .result import KinematicResult
+from ..errors import StructureError
+from ..formats.result import KinematicResult
+from ..human import axial, limbs, naming
+from ..shape import topology
+from . import clustering, deform, motion, similarity
 
 #: Confidence of joints in frames reached by deformation outside a coherent interval.
 INCOHERENT_WEIGHT = 0.5
 #: Outside the coherent intervals, the farthest (in median edge lengths) a model end is pulled
-#: to one of the frame's ends (:class:`core.deform.DeformParams` ``end_reach``).
+#: to one of the frame's ends (:class:`core.kinematics.deform.DeformParams` ``end_reach``).
 INCOHERENT_END_REACH = 3.0
 
 
@@ -158,7 +160,7 @@ class IntervalModel:
         return joints
 
     def place_axial_by_shape(self, structures) -> None:
-        """Head, neck and spine joints from the neck's waist on the axial path (:mod:`core.axial`).
+        """Head, neck and spine joints from the neck's waist on the axial path (:mod:`core.human.axial`).
 
         Sets ``axial_path`` (model nodes from the head top's node down to the hips' node) and
         ``axial_places`` (joint -> fraction of that path's length, the head top's surface point
@@ -341,9 +343,9 @@ def settle_naming(models, mode) -> None:
 
 def settle_arms(models, mode, structures) -> None:
     """Name every interval's arms in the body's own proportions, keeping each interval's sides:
-    the arm's length from the shape (:func:`core.limbs.arm_length`, over all intervals) and
+    the arm's length from the shape (:func:`core.human.limbs.arm_length`, over all intervals) and
     the elbow's distance from the hand's tip (the median over the intervals whose motion shows
-    an elbow, :func:`core.naming.elbow_of`)."""
+    an elbow, :func:`core.human.naming.elbow_of`)."""
     length = limbs.arm_length(models) if mode == "human" else None
     if length is None:
         return
@@ -359,7 +361,7 @@ def settle_arms(models, mode, structures) -> None:
 
 
 def name_interval(model, mode, facing=None, arm=None):
-    """Names of an interval's piecewise structure (:func:`core.naming.name_joints`), its
+    """Names of an interval's piecewise structure (:func:`core.human.naming.name_joints`), its
     bent limbs measured along the model's node paths."""
     piece = model.piece
     return naming.name_joints(piece.parents, piece.rest, piece.positions, mode=mode,
@@ -449,11 +451,10 @@ def _distance_order(n_frames: int, solved: np.ndarray) -> list:
     return order
 
 
-def kinematic_structure(capture, structures, coherent, intervals, options, params, progress,
+def kinematic_structure(structures, coherent, intervals, options, params, progress,
                         close_stage):
-    """Steps 5-7 of the paper; a generator of progress returning a ``PipelineOutput``."""
-    from .pipeline import PipelineOutput
-
+    """Steps 5-7 of the paper; a generator of progress returning the ``KinematicResult`` and
+    the index of its rest frame."""
     frames = [s.frame for s in structures]
     n = len(structures)
     mode = options.topology
@@ -538,16 +539,7 @@ def kinematic_structure(capture, structures, coherent, intervals, options, param
                 "residuals": fit.residuals, "facing": reference.named.facing,
                 "twist": motion.bend_twist(parents, fit.positions)})
 
-    rest_mesh = capture.load(fit.rest_frame)
-    bones = result.bones()
-    rest = fit.positions[fit.rest_frame]
-    heads = np.array([rest[a] for a, _ in bones])
-    tails = np.array([rest[b] for _, b in bones])
-    weights_v = skinning.skin_weights(rest_mesh.vertices, rest_mesh.faces, heads, tails)
-    yield progress("skinning", 1, 1, "skinning weights of the rest frame")
-    close_stage("skinning")
-    return PipelineOutput(result=result, rest_mesh=rest_mesh, skin_weights=weights_v,
-                          bone_names=[names[a] for a, _ in bones], structures=structures)
+    return result, fit.rest_frame
 
 
 def mirror_pairs(names) -> list:

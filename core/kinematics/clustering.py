@@ -1,7 +1,7 @@
 """Rigid segments and joints from node motion: the piecewise kinematic structure (paper step 5,
 sec. 2.3, Eq. 5-6).
 
-After :mod:`core.deform` the initial model's nodes correspond over a coherent interval, so each
+After :mod:`core.kinematics.deform` the initial model's nodes correspond over a coherent interval, so each
 node has a trajectory. This module
 
 1. takes the node velocities over the interval and the cross-correlation ``r(i, j)`` of
@@ -45,7 +45,7 @@ import scipy.sparse as sp
 from scipy.ndimage import gaussian_filter1d
 from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
 
-from .errors import InputError, StructureError
+from ..errors import InputError, StructureError
 
 __all__ = ["ClusterParams", "PiecewiseStructure", "node_velocities", "velocity_correlation",
            "rigid_fit", "segment_nodes", "functional_joint", "piecewise_structure"]
@@ -680,7 +680,7 @@ def piecewise_structure(positions, edges, params: ClusterParams = ClusterParams(
     Parameters
     ----------
     positions : (F, N, 3) array
-        Corresponded node trajectories (``core.deform.deform_interval``).
+        Corresponded node trajectories (``core.kinematics.deform.deform_interval``).
     edges : (E, 2) int array
         Model edges.
     params : ClusterParams

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 #: Candidate-grid sizes (pixels) of the vectorised rasteriser's triangle groups.
 _TIERS = (2, 4, 8, 16, 32, 64)
@@ -32,7 +32,7 @@ def render_silhouette(camera, vertices, faces) -> np.ndarray:
 
     Parameters
     ----------
-    camera : core.cameras.Camera
+    camera : core.capture.cameras.Camera
     vertices : (V, 3) array
         World coordinates; every vertex used by a face must lie in front of the camera.
     faces : (F, 3) int array

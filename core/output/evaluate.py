@@ -13,7 +13,7 @@ For one frame, with structure joints ``n_j`` and scored ground-truth joints ``m_
   the chamfer distance, so the two together with the joint count tell the whole story.
 
 Sequence figures are the means over frames, also over the coherent and the contact frames.
-Run ``python -m core.evaluate RESULT.json GROUND_TRUTH.json`` to print them.
+Run ``python -m core.output.evaluate RESULT.json GROUND_TRUTH.json`` to print them.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .errors import InputError, ReebRigError
-from .result import KinematicResult, read_result
-from .synthetic import GroundTruth, read_ground_truth
+from ..errors import InputError, ReebRigError
+from ..formats.result import KinematicResult, read_result
+from ..formats.ground_truth import GroundTruth, read_ground_truth
 
 
 @dataclass
@@ -116,7 +116,7 @@ def _in_coherent_interval(intervals, frame) -> bool:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m core.evaluate",
+        prog="python -m core.output.evaluate",
         description="Score a ReebRig result JSON against a ground_truth.json (paper Eq. 7-9).")
     parser.add_argument("result", help="result JSON written by batch.py --json")
     parser.add_argument("ground_truth", help="ground_truth.json beside a synthetic capture")

@@ -9,7 +9,7 @@ these joints. The shape does:
   from the neck's base (Winter's proportions 0.121 H; the CMU skeletons 0.117 H). Walking the
   model's node path from the hand's tip towards the head, the shoulder is where that path
   first enters the sphere of that radius around the neck joint (found on the shape by
-  :mod:`core.axial`), frame by frame. Where the path does not reach it, the shoulder goes on
+  :mod:`core.human.axial`), frame by frame. Where the path does not reach it, the shoulder goes on
   the upper arm's axis (elbow -> a node well inside the upper arm) at the clavicle's length
   from the neck, else at the template's length from the elbow.
 - **Hip**: on the thigh's axis (knee -> a node well inside the thigh) at the template's length
@@ -22,7 +22,7 @@ these joints. The shape does:
   arm's measure by what it shortens the other's, so each frame's measure is the mean of the
   two arms; a bent arm's node path cuts the elbow's corner, so the body's arm is a high
   percentile of these means over every frame of every interval. The naming
-  (:func:`core.naming.name_joints`) warps the arm template to it, so arms shorter than
+  (:func:`core.human.naming.name_joints`) warps the arm template to it, so arms shorter than
   Winter's (mocap skeletons end the hand at the knuckles) are named in their own proportions.
 """
 
@@ -46,7 +46,7 @@ LIMB_ROOTS = {("thigh", "shin", ("foot",)): 0.245 / 0.246,
 LIMB_WAY_UP = {"thigh": "hips", "upper_arm": "head_end"}
 
 #: Distance from the neck's base to the shoulder joint, in body heights (Winter's proportions
-#: in :mod:`core.body`: 0.121 H; the CMU skeletons: 0.117 H).
+#: in :mod:`core.synthetic.body`: 0.121 H; the CMU skeletons: 0.117 H).
 CLAVICLE = 0.12
 
 #: Percentile of the measured tip-to-shoulder arcs taken as the body's arm length.

@@ -127,7 +127,7 @@ def waist_arc(path_points, occupancies, height: float):
     path_points : list of (P, 3) arrays
         The axial path (head top first) on each sampled frame.
     occupancies : list
-        The frames' :class:`core.perg.Occupancy` (``signed_distance``, ``pitch``).
+        The frames' :class:`core.shape.perg.Occupancy` (``signed_distance``, ``pitch``).
     height : float
         Body height H.
 

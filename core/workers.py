@@ -1,0 +1,114 @@
+"""Worker processes that import ReebRig under the name it was given.
+
+Per-frame stages run in a process pool with the spawn start method (the one Blender supports).
+A spawned worker re-imports every pickled function and object by its module's name, and inside
+Blender that name is the extension's (``bl_ext.<repo>.reebrig.core...``), which a fresh
+interpreter cannot import: Blender creates the ``bl_ext`` packages at start-up. Instead of
+putting a top-level ``core`` on Blender's ``sys.path`` (where another add-on's ``core`` would
+collide with ours), each worker first runs this file by path (``runpy.run_path``, a standard
+library function, is the pool's initializer). Run that way, it registers the package under the
+parent's name from the parent's folder, and only then unpickles and calls the real
+initializer. The file imports nothing but the standard library, so it works both as a module of
+the package (in the parent) and as a plain script (in the worker).
+"""
+
+from __future__ import annotations
+
+import glob
+import importlib
+import importlib.util
+import multiprocessing
+import os
+import pickle
+import runpy
+import sys
+import types
+from concurrent.futures import ProcessPoolExecutor
+
+#: Where ReebRig's package sits in the parent: its name (``core``, ``reebrig``,
+#: ``bl_ext.user_default.reebrig``...) and folder. ``core`` itself is top-level in tests and
+#: benchmarks, where ``sys.path`` (passed on to spawned children) already finds it.
+_CORE = __name__.rpartition(".")[0] if __name__ not in ("__main__", "<run_path>") else ""
+
+
+def _package() -> tuple[str, str] | None:
+    """(name, folder) of the package that holds ``core``; None when ``core`` is top-level."""
+    root, _, _ = _CORE.rpartition(".")
+    if not root:
+        return None
+    module = sys.modules[root]
+    return root, os.path.dirname(os.path.abspath(module.__file__))
+
+
+def register_package(name: str, folder: str) -> None:
+    """Import the package at ``folder`` as ``name``, creating empty parent packages
+    (``bl_ext``, ``bl_ext.user_default``) that this interpreter does not have."""
+    if name in sys.modules:
+        return
+    parts = name.split(".")
+    for i in range(1, len(parts)):
+        parent = ".".join(parts[:i])
+        if parent in sys.modules:
+            continue
+        try:
+            importlib.import_module(parent)
+        except ImportError:
+            module = types.ModuleType(parent)
+            module.__path__ = []
+            sys.modules[parent] = module
+    spec = importlib.util.spec_from_file_location(
+        name, os.path.join(folder, "__init__.py"), submodule_search_locations=[folder])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+
+
+def _spawn_context():
+    """The spawn context, pointed at a Python interpreter (inside Blender ``sys.executable`` may
+    be the Blender binary on old builds; the bundled interpreter lives under ``sys.prefix``)."""
+    ctx = multiprocessing.get_context("spawn")
+    exe = sys.executable or ""
+    if "blender" in os.path.basename(exe).lower():
+        found = sorted(glob.glob(os.path.join(sys.prefix, "bin", "python3*")))
+        found = [f for f in found if os.access(f, os.X_OK) and not f.endswith("-config")]
+        if not found:
+            raise OSError("no Python interpreter for worker processes")
+        ctx.set_executable(found[0])
+    return ctx
+
+
+def bootstrap_args(initializer=None, initargs=()) -> tuple:
+    """``runpy.run_path`` arguments that make a fresh interpreter import the package, then call
+    ``initializer(*initargs)``: this file's path and its globals (plain strings and bytes, which
+    unpickle before the package exists)."""
+    package = _package()
+    return (os.path.abspath(__file__),
+            {"PACKAGE": package, "INIT": pickle.dumps((initializer, tuple(initargs)))})
+
+
+def process_pool(jobs: int, initializer=None, initargs=()) -> ProcessPoolExecutor:
+    """A spawn process pool of ``jobs`` workers that can unpickle ReebRig's objects.
+
+    Raises OSError, ValueError, ImportError or NotImplementedError where no pool can be made
+    (callers then run in this process).
+    """
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=_spawn_context(),
+                               initializer=runpy.run_path,
+                               initargs=bootstrap_args(initializer, initargs))
+
+
+def _boot(globals_: dict) -> None:
+    """In a worker: register the package, then run the pickled initializer."""
+    if globals_.get("PACKAGE"):
+        register_package(*globals_["PACKAGE"])
+    initializer, initargs = pickle.loads(globals_["INIT"])
+    if initializer is not None:
+        initializer(*initargs)
+
+
+if __name__ == "<run_path>":
+    _boot(globals())
