@@ -105,6 +105,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--naming", choices=("blender", "mixamo", "unreal"), default="blender",
                         help="bone naming preset of the BVH/FBX")
     parser.add_argument("--output-dir", metavar="DIR", help="--demo: where to write (default demo_output/)")
+    guards = parser.add_argument_group(
+        "size guards", "a larger input stops with exit status 2 naming the size; 0: no guard")
+    guards.add_argument("--max-vertices", type=int, metavar="N",
+                        help="vertices of one frame's surface (default 1,000,000)")
+    guards.add_argument("--max-total-vertices", type=int, metavar="N",
+                        help="frames x vertices of a mesh sequence (default 20,000,000)")
+    guards.add_argument("--max-voxels", type=int, metavar="N",
+                        help="voxels of a frame's visual-hull grid (default 64,000,000)")
+    guards.add_argument("--max-graph", type=int, metavar="N",
+                        help="regions of a frame's finest Reeb graph (default 1,000)")
     return parser
 
 
@@ -129,6 +139,11 @@ def check_args(args) -> None:
         raise UsageError(f"--ends: must be at least 1, got {args.ends}")
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs: must be at least 1, got {args.jobs}")
+    for option in ("max_vertices", "max_total_vertices", "max_voxels", "max_graph"):
+        value = getattr(args, option)
+        if value is not None and value < 0:
+            raise UsageError(f"--{option.replace('_', '-')}: must be 0 (no guard) or more, "
+                             f"got {value}")
     for option in ("json", "blend", "bvh", "fbx", "render"):
         value = getattr(args, option)
         if value is not None:
@@ -237,7 +252,9 @@ def run(args, out=None, err=None) -> int:
         options = pipeline.PipelineOptions(
             source=source, kind=kind, frames=frames, topology=args.topology, ends=args.ends,
             up=args.up, scale=args.scale, fps=args.fps, jobs=args.jobs, cache=args.cache,
-            rest_frame=args.rest_frame)
+            rest_frame=args.rest_frame, max_vertices=args.max_vertices,
+            max_total_vertices=args.max_total_vertices, max_voxels=args.max_voxels,
+            max_graph=args.max_graph)
         output = pipeline.run_pipeline(options, on_progress=Reporter(args.progress, err))
         write_outputs(pkg, output, args, outputs)
         outputs.commit()

@@ -45,7 +45,19 @@ class PipelineOptions:
     jobs: int | None = None
     cache: str | None = None
     rest_frame: int | None = None
+    # Size guards (core.capture.limits; None: the default, 0: no guard).
+    max_vertices: int | None = None
+    max_total_vertices: int | None = None
+    max_voxels: int | None = None
+    max_graph: int | None = None
     extra: dict = field(default_factory=dict)
+
+    def limits(self):
+        """The size guards of these options (:class:`core.capture.limits.Limits`)."""
+        from .capture.limits import Limits
+        return Limits.from_options(max_vertices=self.max_vertices,
+                                   max_total_vertices=self.max_total_vertices,
+                                   max_voxels=self.max_voxels, max_graph=self.max_graph)
 
 
 @dataclass
@@ -80,18 +92,26 @@ class _Fraction:
 
 
 def open_source(options: PipelineOptions):
-    """The capture object for the options: a given object, a mesh folder or a multi-view folder."""
+    """The capture object for the options: a given object, a mesh folder or a multi-view folder,
+    with the frames x vertices guard checked (``check_size``) before any frame is analysed."""
+    limits = options.limits()
     if hasattr(options.source, "load") and hasattr(options.source, "frames"):
-        return options.source
-    if options.kind == "meshes":
+        capture = options.source
+        if hasattr(capture, "limits"):
+            capture.limits = limits
+    elif options.kind == "meshes":
         from .capture.meshes import open_capture
-        return open_capture(options.source, up=options.up, scale=options.scale,
-                            frames=options.frames)
-    if options.kind == "multiview":
+        capture = open_capture(options.source, up=options.up, scale=options.scale,
+                               frames=options.frames, limits=limits)
+    elif options.kind == "multiview":
         from .capture.multiview import MultiViewCapture
-        return MultiViewCapture(options.source, frames=options.frames,
-                                **options.extra.get("multiview", {}))
-    raise InputError(f"--kind: unknown source kind {options.kind!r} (meshes or multiview)")
+        capture = MultiViewCapture(options.source, frames=options.frames, limits=limits,
+                                   **options.extra.get("multiview", {}))
+    else:
+        raise InputError(f"--kind: unknown source kind {options.kind!r} (meshes or multiview)")
+    if hasattr(capture, "check_size"):
+        capture.check_size()
+    return capture
 
 
 def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, PipelineOutput]:
@@ -103,7 +123,8 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
 
     fraction = _Fraction()
     capture = open_source(options)
-    params = frames_stage.ShapeParams(**options.extra.get("shape", {}))
+    params = frames_stage.ShapeParams(**{"max_graph": options.limits().max_graph,
+                                         **options.extra.get("shape", {})})
     structures = []
     for _, done, total, structure in frames_stage.analyse_sequence(
             capture, params, jobs=options.jobs, cache=options.cache):

@@ -24,6 +24,7 @@ import numpy as np
 import trimesh
 
 from ..errors import InputError
+from .limits import Limits, check_total_vertices, check_vertices, header_vertex_count
 from .surface import clean_mesh
 
 __all__ = ["MESH_SUFFIXES", "frame_number", "parse_frames", "select_frames",
@@ -80,7 +81,8 @@ def convert_up(vertices: np.ndarray, up: str = "Z", scale: float = 1.0) -> np.nd
 class _CaptureBase:
     """Shared loading options: axis conversion, scale, repair and vertex budget."""
 
-    def __init__(self, up="Z", scale=1.0, repair=True, vertex_budget=20000):
+    def __init__(self, up="Z", scale=1.0, repair=True, vertex_budget=20000, limits=None):
+        self.limits = limits if limits is not None else Limits()
         up = str(up).upper()
         if up not in ("Z", "Y"):
             raise InputError(f"--up: expected Z or Y, got {up!r}")
@@ -98,6 +100,7 @@ class _CaptureBase:
         return f"up={self.up};scale={self.scale!r};repair={self.repair};budget={self.vertex_budget}"
 
     def _finish(self, vertices, faces, name):
+        check_vertices(len(vertices), len(faces), self.limits, name)
         v = convert_up(vertices, self.up, self.scale)
         mesh = trimesh.Trimesh(vertices=v, faces=np.asarray(faces, dtype=np.int64), process=False)
         return clean_mesh(mesh, repair=self.repair, vertex_budget=self.vertex_budget, source=name)
@@ -119,10 +122,13 @@ class MeshDirectoryCapture(_CaptureBase):
         Repair broken frames (default) instead of rejecting them.
     vertex_budget : int or None
         Decimate frames above this many vertices.
+    limits : core.capture.limits.Limits, optional
+        Size guards (default: :class:`~core.capture.limits.Limits`).
     """
 
-    def __init__(self, path, up="Z", scale=1.0, frames=None, repair=True, vertex_budget=20000):
-        super().__init__(up, scale, repair, vertex_budget)
+    def __init__(self, path, up="Z", scale=1.0, frames=None, repair=True, vertex_budget=20000,
+                 limits=None):
+        super().__init__(up, scale, repair, vertex_budget, limits)
         path = Path(path)
         if not path.exists():
             raise InputError(f"{path}: no such file or directory")
@@ -151,6 +157,13 @@ class MeshDirectoryCapture(_CaptureBase):
         self.frames = chosen
         self.files = [str(by_frame[k]) for k in chosen]
 
+    def check_size(self) -> None:
+        """The frames x vertices guard, from the headers of the first, middle and last files."""
+        n = len(self.files)
+        sample = sorted({0, n // 2, n - 1})
+        check_total_vertices([(self.files[i], header_vertex_count(self.files[i]))
+                              for i in sample], n, self.limits, self.path)
+
     def name(self, i: int) -> str:
         """The file of frame index ``i``."""
         return self.files[i]
@@ -174,6 +187,9 @@ class MeshDirectoryCapture(_CaptureBase):
             raise InputError(f"{f}: file not found")
         if os.path.getsize(f) == 0:
             raise InputError(f"{f}: the file is empty")
+        counted = header_vertex_count(f)
+        if counted is not None:
+            check_vertices(counted, 0, self.limits, f)
         try:
             mesh = trimesh.load(f, force="mesh", process=False)
         except Exception as e:  # trimesh raises many types for corrupt files
@@ -193,12 +209,12 @@ class MeshArraysCapture(_CaptureBase):
     vertices_list, faces_list : sequences of (V, 3) float and (F, 3) int arrays
     names : sequence of str, optional
         Shown in messages (default ``frame <n>``).
-    up, scale, repair, vertex_budget : as for :class:`MeshDirectoryCapture`.
+    up, scale, repair, vertex_budget, limits : as for :class:`MeshDirectoryCapture`.
     """
 
     def __init__(self, frames, vertices_list, faces_list, names=None, up="Z", scale=1.0,
-                 repair=True, vertex_budget=20000):
-        super().__init__(up, scale, repair, vertex_budget)
+                 repair=True, vertex_budget=20000, limits=None):
+        super().__init__(up, scale, repair, vertex_budget, limits)
         frames = [int(f) for f in frames]
         if not (len(frames) == len(vertices_list) == len(faces_list)):
             raise InputError("mesh arrays: frames, vertices and faces differ in length")
@@ -210,6 +226,11 @@ class MeshArraysCapture(_CaptureBase):
         self.faces = [np.ascontiguousarray(faces_list[i], dtype=np.int64) for i in order]
         names = list(names) if names is not None else [f"frame {f}" for f in frames]
         self.names = [names[i] for i in order]
+
+    def check_size(self) -> None:
+        """The frames x vertices guard over the arrays."""
+        check_total_vertices([(nm, len(v)) for nm, v in zip(self.names, self.vertices)],
+                             len(self.frames), self.limits, "mesh arrays")
 
     def name(self, i: int) -> str:
         return self.names[i]
@@ -232,7 +253,8 @@ class MeshArraysCapture(_CaptureBase):
         return self._finish(v, f, self.names[i])
 
 
-def open_capture(path, up="Z", scale=1.0, frames=None, repair=True, vertex_budget=20000):
+def open_capture(path, up="Z", scale=1.0, frames=None, repair=True, vertex_budget=20000,
+                 limits=None):
     """Open a mesh-sequence capture (a directory of mesh files, or one mesh file).
 
     Parameters
@@ -243,10 +265,11 @@ def open_capture(path, up="Z", scale=1.0, frames=None, repair=True, vertex_budge
     frames : None, "FIRST:LAST", (first, last) or an iterable of frame numbers
     repair : bool
     vertex_budget : int or None
+    limits : core.capture.limits.Limits, optional
 
     Returns
     -------
     MeshDirectoryCapture
     """
     return MeshDirectoryCapture(path, up=up, scale=scale, frames=frames, repair=repair,
-                                vertex_budget=vertex_budget)
+                                vertex_budget=vertex_budget, limits=limits)

@@ -25,11 +25,20 @@ from pathlib import Path
 import numpy as np
 
 from .cameras import read_cameras_json
+from .limits import Limits, check_voxels
 # frame_number: the last run of digits of a file name (DESIGN.md)
 from .meshes import frame_number, parse_frames, select_frames
 from ..errors import InputError
 from .silhouette import load_image, silhouette_from_array
-from .visual_hull import carve, cone_volume, decimate_hull, hull_mesh
+from .visual_hull import carve, cone_volume, decimate_hull, grid_for_volume, hull_mesh
+
+#: A silhouette covering this share of its image is the whole frame, not a body: a visual hull
+#: needs the body inside every view, and a body seen whole leaves background around it (the
+#: synthetic and Blender-rendered captures cover 2-15 %).
+FULL_SILHOUETTE = 0.99
+#: A hull filling this share of the capture volume is the volume itself, not a body (a body
+#: fills a few per cent of its capture volume; 3 % in the synthetic captures).
+FULL_HULL = 0.5
 
 #: Image files a camera folder may hold (anything Pillow reads without plug-ins).
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".tga")
@@ -109,7 +118,8 @@ class MultiViewCapture:
                  volume=None, frames=None, up: str = "Z", scale: float = 1.0,
                  tight: bool = False, cameras=None, folders=None,
                  vertex_budget: int | None = 20000, smooth: float = 0.4,
-                 pitch: float | None = None, opening: int | None = None):
+                 pitch: float | None = None, opening: int | None = None, limits=None):
+        self.limits = limits if limits is not None else Limits()
         path = Path(path)
         if path.name == "cameras.json" and path.is_file():
             path = path.parent
@@ -178,6 +188,8 @@ class MultiViewCapture:
         if volume is None:
             volume = cone_volume(cameras)
         self.volume = np.asarray(volume, dtype=float).reshape(2, 3)
+        self.grid_dims = grid_for_volume(self.volume, self.resolution, self.pitch)[2]
+        check_voxels(self.grid_dims, self.limits, str(path / "cameras.json"))
         self._cameras_digest = hashlib.sha1(json.dumps(
             [c.to_dict() for c in cameras], sort_keys=True).encode()).hexdigest()
 
@@ -266,6 +278,11 @@ class MultiViewCapture:
             if not m.any():
                 raise InputError(f"{p}: empty silhouette (no foreground pixel; camera "
                                  f"{cam.name!r}, frame {self.frames[i]})")
+            cover = float(m.mean())
+            if cover >= FULL_SILHOUETTE:
+                raise InputError(f"{p}: the silhouette covers {100 * cover:.0f}% of the image: "
+                                 f"is the background removed? (camera {cam.name!r}, frame "
+                                 f"{self.frames[i]})")
             out.append(m)
         return out
 
@@ -288,6 +305,10 @@ class MultiViewCapture:
                 region = None  # let carving report the empty hull
         hull = carve(self.cameras, masks, self.volume, resolution=self.resolution,
                      coarse=self.coarse, region=region, pitch=self.pitch)
+        fill = hull.count / float(np.prod(self.grid_dims))
+        if fill >= FULL_HULL:
+            raise InputError(f"{self.name(i)}: the visual hull fills {100 * fill:.0f}% of the "
+                             "capture volume: are the backgrounds removed from the silhouettes?")
         iterations = self.opening_iterations(hull.pitch)
         if iterations and hull.grid.any():
             from scipy import ndimage

@@ -65,6 +65,9 @@ class ShapeParams:
         Occupancy grid cells along the body's largest extent.
     refine_limbs : bool
         Take limbs to the finest resolution in the pERG.
+    max_graph : int or None
+        Size guard of the Reeb graph (regions at the finest resolution;
+        :class:`core.capture.limits.Limits`). Not part of the cache key: it changes no result.
     """
 
     vertex_budget: int = 20000
@@ -76,10 +79,12 @@ class ShapeParams:
     prune_minima: bool = True
     voxels: int = 128
     refine_limbs: bool = True
+    max_graph: int | None = 1000
 
     def key(self) -> str:
         """Stable text of the parameters and the code version."""
-        items = ";".join(f"{k}={v!r}" for k, v in sorted(asdict(self).items()))
+        items = ";".join(f"{k}={v!r}" for k, v in sorted(asdict(self).items())
+                         if k != "max_graph")
         return f"{SHAPE_VERSION};{items}"
 
 
@@ -155,7 +160,8 @@ def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame
     t["geodesic"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     mrg = build_mrg(work, mu, resolution=params.resolution, prune_area=params.prune_area,
-                    prune_mu=params.prune_mu, prune_minima=params.prune_minima)
+                    prune_mu=params.prune_mu, prune_minima=params.prune_minima,
+                    max_regions=params.max_graph, source=source)
     t["reeb"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     pitch = float(np.max(work.extents)) / params.voxels

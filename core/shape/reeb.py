@@ -31,6 +31,8 @@ import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from ..capture.limits import check_graph
+
 __all__ = ["Level", "MultiResolutionReeb", "MultiResolutionSummary", "build_mrg",
            "area_below"]
 
@@ -194,10 +196,16 @@ class MultiResolutionReeb:
     prune_minima : bool
         Merge branches that descend from their branch point to a minimum of mu (patches around
         the middle of the torso), whatever their size.
+    max_regions : int, optional
+        Size guard (:mod:`core.capture.limits`): more regions at the finest level stop the
+        build with an InputError naming ``source``, before the pruning.
+    source : str
+        Named in that message.
     """
 
     def __init__(self, mesh: trimesh.Trimesh, mu: np.ndarray, resolution: int = 5,
-                 prune_area: float = 0.002, prune_mu: float = 0.08, prune_minima: bool = True):
+                 prune_area: float = 0.002, prune_mu: float = 0.08, prune_minima: bool = True,
+                 max_regions: int | None = None, source: str = "mesh"):
         self.mesh = mesh
         self.R = int(resolution)
         n_fine = 2 ** self.R
@@ -229,6 +237,8 @@ class MultiResolutionReeb:
             if r > 0:
                 lvl.parent = self._parents(lvl, self.levels[r - 1])
             self.levels.append(lvl)
+        # The pruning's cost grows faster than quadratically with the regions: guard it.
+        check_graph(self.levels[-1].n_regions, self.R, max_regions, source)
         if self.prune_area > 0 or self.prune_mu > 0 or self.prune_minima:
             for lvl in self.levels:
                 self._prune(lvl)
@@ -489,7 +499,10 @@ class MultiResolutionReeb:
 
 def build_mrg(mesh: trimesh.Trimesh, mu: np.ndarray, resolution: int = 5,
               prune_area: float = 0.002, prune_mu: float = 0.08,
-              prune_minima: bool = True) -> MultiResolutionReeb:
-    """Build the multiresolution Reeb graph (see :class:`MultiResolutionReeb`)."""
+              prune_minima: bool = True, max_regions: int | None = None,
+              source: str = "mesh") -> MultiResolutionReeb:
+    """Build the multiresolution Reeb graph (see :class:`MultiResolutionReeb`); an InputError
+    naming ``source`` when the finest level has more than ``max_regions`` regions."""
     return MultiResolutionReeb(mesh, mu, resolution=resolution, prune_area=prune_area,
-                               prune_mu=prune_mu, prune_minima=prune_minima)
+                               prune_mu=prune_mu, prune_minima=prune_minima,
+                               max_regions=max_regions, source=source)
