@@ -137,7 +137,8 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
     coherent = topology.classify(structures, mode=options.topology, ends=options.ends)
     min_length = int(options.extra.get("min_interval", 5))
     intervals = topology.coherent_intervals(frame_numbers, coherent, min_length,
-                                           topologies=structures)
+                                           topologies=structures, mode=options.topology,
+                                           ends=options.ends)
     yield Progress("intervals", 1, 1,
                    f"{sum(coherent)} of {len(coherent)} frames topologically coherent, "
                    f"{sum(1 for i in intervals if i.coherent)} coherent intervals",

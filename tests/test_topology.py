@@ -74,7 +74,34 @@ def test_no_interval_is_structure_error():
         topology.coherent_intervals([1, 2, 3, 4], flags, min_length=2, topologies=tops)
     msg = str(e.value)
     assert e.value.exit_status == 3 and "\n" not in msg
-    assert "3 frames e5 b5 c0" in msg and "1 frame e0 b- c1" in msg
+    assert "frames 1-3: 5 end points, 1 branch point (degree 5)" in msg
+    assert "frame 4: 0 end points, no branch point, 1 loop" in msg
+    assert "a human needs 5 end points" in msg and "is this a body?" in msg
+
+
+def test_report_names_frames_topologies_and_pieces_in_words():
+    from types import SimpleNamespace
+    path = topology.topology_of(nx.path_graph(4))
+    star = topology.topology_of(nx.star_graph(3))
+    items = [SimpleNamespace(topology=path, pieces=1)] * 12 + \
+        [SimpleNamespace(topology=star, pieces=2)] * 3
+    frames = list(range(1, 16))
+    with pytest.raises(StructureError) as e:
+        topology.coherent_intervals(frames, topology.classify(items), 5, topologies=items)
+    msg = str(e.value)
+    assert msg.startswith("no topologically coherent interval of at least 5 frames in 15")
+    assert "frames 1-12: 2 end points, no branch point;" in msg
+    assert "frames 13-15: 3 end points, 1 branch point (degree 3)" in msg
+    assert "frames 13-15: the surface is in 2 separate pieces" in msg
+    # Auto mode and --ends say what they expected instead of the human class.
+    text = topology.topology_report(frames, items, mode="auto")
+    assert "most frequent loop-free end count (2)" in text and "human" not in text
+    assert "--ends 4 asks for 4 end points" in topology.topology_report(frames, items, ends=4)
+    # Interleaved runs are named as ranges; beyond three topologies the rest are counted.
+    tops = [topology.topology_of(nx.star_graph(k % 5 + 1)) for k in range(10)]
+    text = topology.topology_report(list(range(10)), tops)
+    assert "frames 0-1, 5-6: 2 end points" in text and "frames 2, 7: 3 end points" in text
+    assert "1 other topology in 2 frames" in text
 
 
 def test_genus_counts_as_a_loop():

@@ -333,8 +333,10 @@ class MultiViewCapture:
         """The visual-hull surface of frame index ``i``: a watertight ``trimesh.Trimesh``,
         Z-up, scaled by ``scale``, within the vertex budget."""
         mesh = hull_mesh(self.carve(i), source=self.name(i), smooth=self.smooth)
+        pieces = mesh.metadata.get("pieces", 1)
         if self.vertex_budget is not None:
             mesh = decimate_hull(mesh, self.vertex_budget)
+        mesh.metadata["pieces"] = pieces
         if self.up == "Y":
             v = mesh.vertices
             mesh.vertices = np.column_stack([v[:, 0], -v[:, 2], v[:, 1]])

@@ -61,6 +61,17 @@ def largest_component(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return max(parts, key=lambda m: len(m.faces))
 
 
+#: A separate piece counts (is named in messages) when its area is at least this share of the
+#: largest piece's; smaller ones are specks of a scan or of carving.
+PIECE_SHARE = 0.05
+
+
+def count_pieces(areas) -> int:
+    """Pieces whose area (or face count) is at least PIECE_SHARE of the largest's."""
+    areas = np.asarray(areas, dtype=float)
+    return int((areas >= PIECE_SHARE * areas.max()).sum()) if len(areas) else 0
+
+
 def _basic_cleanup(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """Merge duplicate vertices, drop degenerate and duplicate faces and unused vertices."""
     mesh = trimesh.Trimesh(vertices=np.asarray(mesh.vertices, dtype=float),
@@ -207,9 +218,11 @@ def clean_mesh(mesh: trimesh.Trimesh, repair: bool = True, vertex_budget: int | 
     if len(out.faces) == 0:
         raise InputError(f"{source}: the mesh has only degenerate faces")
     parts = out.split(only_watertight=False)
+    pieces = 1
     if len(parts) > 1:
         if not repair:
             raise InputError(f"{source}: the mesh has {len(parts)} separate parts")
+        pieces = count_pieces([m.area for m in parts])
         out = max(parts, key=lambda m: m.area)
     if not _is_closed(out):
         if not repair:
@@ -236,4 +249,5 @@ def clean_mesh(mesh: trimesh.Trimesh, repair: bool = True, vertex_budget: int | 
         out = _orient_outward(dec)
     if abs(out.volume) <= 0:
         raise InputError(f"{source}: the mesh encloses no volume")
+    out.metadata["pieces"] = pieces  # the largest was kept; named when no structure is found
     return out

@@ -375,14 +375,20 @@ def hull_mesh(hull: VoxelHull, source: str = "visual hull", smooth: float = 0.0)
     e = np.concatenate([faces[:, :2], faces[:, 1:]])
     ncomp, label = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])),
                                                    shape=(n, n)), directed=False)
+    pieces = 1
     if ncomp > 1:
-        big = np.argmax(np.bincount(label[faces[:, 0]], minlength=ncomp))
+        from .surface import count_pieces
+        sizes = np.bincount(label[faces[:, 0]], minlength=ncomp)
+        pieces = count_pieces(sizes[sizes > 0])
+        big = np.argmax(sizes)
         faces = faces[label[faces[:, 0]] == big]
         used = np.unique(faces)
         remap = np.full(n, -1, dtype=np.int64)
         remap[used] = np.arange(len(used))
         verts, faces = verts[used], remap[faces]
-    return trimesh.Trimesh(vertices=verts, faces=faces, process=False)
+    mesh = trimesh.Trimesh(vertices=verts, faces=faces, process=False)
+    mesh.metadata["pieces"] = pieces
+    return mesh
 
 
 def decimate_hull(mesh, vertex_budget: int):

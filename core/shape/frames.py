@@ -112,6 +112,9 @@ class FrameStructure:
         Vertices of the analysed surface.
     timings : dict
         Seconds per stage.
+    pieces : int
+        Separate pieces of the frame's surface before the largest was kept (named when no
+        structure is found).
     """
 
     frame: int
@@ -124,6 +127,7 @@ class FrameStructure:
     bounds: np.ndarray
     n_vertices: int = 0
     timings: dict = field(default_factory=dict)
+    pieces: int = 1
 
 
 def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame: int = 0,
@@ -178,7 +182,7 @@ def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame
     fs = FrameStructure(frame=int(frame), source=str(source), perg=perg, mrg=summary,
                         topology=top, occupancy=occ, area=float(work.area),
                         bounds=np.asarray(work.bounds, dtype=float), n_vertices=len(work.vertices),
-                        timings=t)
+                        timings=t, pieces=int(mesh.metadata.get("pieces", 1)))
     if not keep_regions:
         return fs
     # ``nodes`` is list(perg.nodes): labels already index the graph's node order.

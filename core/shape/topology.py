@@ -22,7 +22,7 @@ import networkx as nx
 from ..errors import StructureError
 
 __all__ = ["Topology", "Interval", "topology_of", "is_human", "classify", "coherent_intervals",
-           "segment", "expected_ends"]
+           "segment", "expected_ends", "describe", "topology_report"]
 
 
 @dataclass
@@ -171,7 +171,90 @@ def segment(frames, coherent, min_length: int = 1) -> list:
     return [Interval(frames[a], frames[b], c, b - a + 1) for a, b, c in merged]
 
 
-def coherent_intervals(frames, coherent, min_length: int = 1, topologies=None) -> list:
+def describe(top: Topology) -> str:
+    """A topology in words: ``"2 end points, no branch point"``, ``"5 end points, 2 branch
+    points (degrees 4, 3), 1 loop"``."""
+    top = _top(top)
+    n = len(top.ends)
+    words = [f"{n} end point{'s' if n != 1 else ''}"]
+    deg = top.branch_degrees
+    if not deg:
+        words.append("no branch point")
+    else:
+        words.append(f"{len(deg)} branch point{'s' if len(deg) != 1 else ''} "
+                     f"(degree{'s' if len(deg) != 1 else ''} {', '.join(map(str, deg))})")
+    if top.loops:
+        words.append(f"{top.loops} loop{'s' if top.loops != 1 else ''}")
+    return ", ".join(words)
+
+
+def _ranges(numbers) -> list:
+    """Consecutive runs of sorted frame numbers as ``"1-12"`` / ``"15"`` texts."""
+    out, start, prev = [], None, None
+    for f in numbers:
+        if start is not None and f == prev + 1:
+            prev = f
+            continue
+        if start is not None:
+            out.append(f"{start}-{prev}" if prev != start else f"{start}")
+        start = prev = f
+    if start is not None:
+        out.append(f"{start}-{prev}" if prev != start else f"{start}")
+    return out
+
+
+def _frames_text(numbers, most: int = 3) -> str:
+    runs = _ranges(numbers)
+    word = "frame" if len(runs) == 1 and "-" not in runs[0] else "frames"
+    text = ", ".join(runs[:most])
+    if len(runs) > most:
+        text += f" and {len(runs) - most} more runs"
+    return f"{word} {text}"
+
+
+def topology_report(frames, topologies, mode: str = "human", ends: int | None = None,
+                    most: int = 3) -> str:
+    """Which frames had which topology, in words, and what the expected class needs.
+
+    ``"frames 1-12: 2 end points, no branch point; a human needs 5 end points and 2 or 3 branch
+    points, no loop: is this a body?"``; at most ``most`` topologies (the most frequent) are
+    named, the rest counted. Frames whose surface came in several separate pieces (the
+    ``pieces`` of a FrameStructure) are named too.
+    """
+    frames = list(frames)
+    tops = [_top(t) for t in topologies]
+    by_kind: dict = {}
+    for f, t in zip(frames, tops):
+        by_kind.setdefault(describe(t), []).append(f)
+    kinds = sorted(by_kind.items(), key=lambda kv: (-len(kv[1]), kv[1][0]))
+    parts = [f"{_frames_text(fs)}: {kind}" for kind, fs in kinds[:most]]
+    if len(kinds) > most:
+        rest = sum(len(fs) for _, fs in kinds[most:])
+        k = len(kinds) - most
+        parts.append(f"{k} other topolog{'ies' if k != 1 else 'y'} in {rest} "
+                     f"frame{'s' if rest != 1 else ''}")
+    pieces: dict = {}
+    for f, item in zip(frames, topologies):
+        k = int(getattr(item, "pieces", 1) or 1)
+        if k > 1:
+            pieces.setdefault(k, []).append(f)
+    # Separate pieces come first: they, not the topology, are what the user must fix.
+    text = "; ".join([f"{_frames_text(fs)}: the surface is in {k} separate pieces (only the "
+                      "largest was analysed)" for k, fs in sorted(pieces.items())] + parts)
+    if ends is not None:
+        text += f"; --ends {int(ends)} asks for {int(ends)} end points and no loop"
+    elif mode == "human":
+        text += ("; a human needs 5 end points and 2 or 3 branch points, no loop: is this a "
+                 "body? (--topology auto for other shapes)")
+    else:
+        n = expected_ends(tops, mode, ends)
+        text += (f"; --topology auto expects the most frequent loop-free end count ({n})"
+                 if n else "; --topology auto found no frame without loops")
+    return text
+
+
+def coherent_intervals(frames, coherent, min_length: int = 1, topologies=None,
+                       mode: str = "human", ends: int | None = None) -> list:
     """Maximal runs of at least ``min_length`` coherent frames.
 
     Parameters
@@ -181,7 +264,8 @@ def coherent_intervals(frames, coherent, min_length: int = 1, topologies=None) -
     coherent : sequence of bool
     min_length : int
     topologies : sequence of Topology or FrameStructure, optional
-        Named in the error (how many frames had which topology).
+        Named in the error (which frames had which topology, :func:`topology_report`).
+    mode, ends : as for :func:`classify`; named in the error.
 
     Raises
     ------
@@ -191,13 +275,14 @@ def coherent_intervals(frames, coherent, min_length: int = 1, topologies=None) -
     out = [iv for iv in segment(frames, coherent, min_length) if iv.coherent]
     if not out:
         frames = list(frames)
+        n_ok = sum(map(bool, coherent))
+        head = (f"no topologically coherent interval of at least {min_length} frames in "
+                f"{len(frames)} frames")
+        if n_ok:
+            head += f" ({n_ok} coherent frames, in shorter runs)"
         if topologies is not None:
-            counts = Counter(_top(t).signature for t in topologies)
-            detail = ", ".join(f"{n} frame{'s' if n != 1 else ''} {sig}"
-                               for sig, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+            detail = topology_report(frames, topologies, mode, ends)
         else:
-            detail = f"{sum(map(bool, coherent))} coherent frames in runs shorter than {min_length}"
-        raise StructureError(
-            f"no topologically coherent interval of at least {min_length} frames in "
-            f"{len(frames)} frames ({detail})")
+            detail = f"{n_ok} coherent frames in runs shorter than {min_length}"
+        raise StructureError(f"{head}: {detail}")
     return out
