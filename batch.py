@@ -20,9 +20,12 @@ import argparse
 import importlib.util
 import json
 import os
+import signal
 import sys
 import tempfile
+import threading
 import traceback
+from contextlib import contextmanager
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent
@@ -76,6 +79,41 @@ class _Parser(argparse.ArgumentParser):
 
 class UsageError(Exception):
     pass
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, turned into the same clean path as Ctrl-C (temporary files removed)."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """SIGTERM raises :class:`Terminated` in the main thread while the block runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@contextmanager
+def signals_held():
+    """Ctrl-C and SIGTERM wait while the block runs (the outputs are renamed all or none)."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -184,6 +222,7 @@ class Outputs:
 
     def __init__(self):
         self.pending: list[tuple[str, str]] = []
+        self.committed = False
 
     def temp(self, final: str) -> str:
         final_path = Path(final).resolve()
@@ -197,17 +236,20 @@ class Outputs:
     def commit(self) -> None:
         umask = os.umask(0)
         os.umask(umask)
-        for tmp, final in self.pending:
-            os.chmod(tmp, 0o666 & ~umask)  # temporary files are private; results are not
-            os.replace(tmp, final)
-        self.pending.clear()
+        with signals_held():
+            for tmp, final in self.pending:
+                os.chmod(tmp, 0o666 & ~umask)  # temporary files are private; results are not
+                os.replace(tmp, final)
+            self.pending.clear()
+            self.committed = True
 
     def discard(self) -> None:
-        for tmp, _ in self.pending:
-            for path in (tmp, tmp + "1"):
-                if os.path.exists(path):
-                    os.unlink(path)
-        self.pending.clear()
+        with signals_held():  # a second Ctrl-C must not leave a temporary file behind
+            for tmp, _ in self.pending:
+                for path in (tmp, tmp + "1"):
+                    if os.path.exists(path):
+                        os.unlink(path)
+            self.pending.clear()
 
 
 def demo_source(output_dir: Path, out=None, jobs=None):
@@ -275,9 +317,11 @@ def run(args, out=None, err=None) -> int:
         outputs.discard()
         print(f"batch.py: {exc}", file=err)
         return exc.exit_status
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         outputs.discard()
-        print("batch.py: interrupted", file=err)
+        how = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
+        print(f"batch.py: {how}" + ("" if outputs.committed else ": no output written"),
+              file=err)
         return 1
     except Exception as exc:  # internal error: one line, details only with REEBRIG_DEBUG
         outputs.discard()
@@ -335,7 +379,8 @@ def main(argv: list[str] | None = None, out=None, err=None) -> int:
     except UsageError as exc:
         print(f"batch.py: {exc}", file=err)
         return 2
-    return run(args, out=out, err=err)
+    with sigterm_as_interrupt():
+        return run(args, out=out, err=err)
 
 
 if __name__ == "__main__":

@@ -101,8 +101,25 @@ def process_pool(jobs: int, initializer=None, initargs=()) -> ProcessPoolExecuto
                                initargs=bootstrap_args(initializer, initargs))
 
 
+def stop_pool(executor) -> None:
+    """Shut a pool down now: queued work cancelled, running workers terminated (an interrupted
+    or cancelled run must not leave processes busy with frames nobody will read). Python 3.11's
+    executor has no public way to stop running workers; ``_processes`` is its table of them."""
+    if executor is None:
+        return
+    processes = list((getattr(executor, "_processes", None) or {}).values())
+    executor.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+
+
 def _boot(globals_: dict) -> None:
     """In a worker: register the package, then run the pickled initializer."""
+    import signal
+    # Ctrl-C reaches the whole process group: the parent handles it (and stops the workers),
+    # a worker must not print a KeyboardInterrupt traceback of its own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if globals_.get("PACKAGE"):
         register_package(*globals_["PACKAGE"])
     initializer, initargs = pickle.loads(globals_["INIT"])

@@ -60,6 +60,19 @@ def apply_output(context, output):
     return objects
 
 
+def report_error(operator, exc):
+    """One line in the interface, never a traceback; ``{'CANCELLED'}`` (no undo step)."""
+    if isinstance(exc, ReebRigError):
+        operator.report({"ERROR"}, str(exc))
+    else:  # a bug: one line too; the traceback on the console only with REEBRIG_DEBUG
+        import os
+        import traceback
+        if os.environ.get("REEBRIG_DEBUG"):
+            traceback.print_exc()
+        operator.report({"ERROR"}, f"ReebRig internal error: {type(exc).__name__}: {exc}")
+    return {"CANCELLED"}
+
+
 def report_done(operator, objects, result):
     """The finished run's one-line report; the operator's ``{'FINISHED'}``."""
     operator.report({"INFO"}, f"{objects['armature'].name}: {result.n_joints} joints on "
@@ -85,9 +98,8 @@ class REEBRIG_OT_extract(bpy.types.Operator):
         try:
             output = pipeline.run_pipeline(pipeline_options(context))
             objects = apply_output(context, output)
-        except ReebRigError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        except Exception as exc:
+            return report_error(self, exc)
         return report_done(self, objects, output.result)
 
     def invoke(self, context, event):
@@ -95,9 +107,8 @@ class REEBRIG_OT_extract(bpy.types.Operator):
             return self.execute(context)
         try:
             self._generator = pipeline.iter_pipeline(pipeline_options(context))
-        except ReebRigError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        except Exception as exc:
+            return report_error(self, exc)
         wm = context.window_manager
         wm.progress_begin(0, 1000)
         self._timer = wm.event_timer_add(0.01, window=context.window)
@@ -117,14 +128,12 @@ class REEBRIG_OT_extract(bpy.types.Operator):
             self._finish(context)
             try:
                 objects = apply_output(context, stop.value)
-            except ReebRigError as exc:
-                self.report({"ERROR"}, str(exc))
-                return {"CANCELLED"}
+            except Exception as exc:
+                return report_error(self, exc)
             return report_done(self, objects, stop.value.result)
-        except ReebRigError as exc:
+        except Exception as exc:
             self._finish(context)
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            return report_error(self, exc)
         context.window_manager.progress_update(int(1000 * progress.fraction))
         context.workspace.status_text_set(
             f"ReebRig {100 * progress.fraction:.0f}% - {progress.stage}: {progress.message} "

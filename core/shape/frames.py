@@ -27,7 +27,7 @@ import trimesh
 
 from ..capture.surface import decimate
 from ..errors import InputError, ReebRigError
-from ..workers import process_pool
+from ..workers import process_pool, stop_pool
 from .geodesic import integral_geodesic
 from .perg import Occupancy, build_perg, occupancy_from_mesh
 from .reeb import MultiResolutionSummary, build_mrg
@@ -202,18 +202,26 @@ def cache_key(capture, i: int, params: ShapeParams) -> str:
     return h.hexdigest()[:40]
 
 
+#: Temporary cache files older than this (seconds) are left by a killed writer (a frame's entry
+#: is written in well under a second) and are removed when a run opens the cache.
+STALE_TEMP = 3600.0
+
+
 def _cache_read(cache, key):
     if cache is None:
         return None
     path = os.path.join(cache, key + ".pkl")
     try:
         with open(path, "rb") as fh:
-            return pickle.load(fh)
-    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError, ValueError):
+            fs = pickle.load(fh)
+    except Exception:  # unreadable, truncated or from other code: computed again
         return None
+    return fs if isinstance(fs, FrameStructure) else None
 
 
 def _cache_write(cache, key, fs):
+    """Write an entry through a temporary file, synced, then renamed: a reader sees a whole
+    entry or none, whatever interrupts the writer."""
     if cache is None:
         return
     os.makedirs(cache, exist_ok=True)
@@ -221,10 +229,30 @@ def _cache_write(cache, key, fs):
     try:
         with os.fdopen(fd, "wb") as fh:
             pickle.dump(fs, fh, protocol=pickle.HIGHEST_PROTOCOL)
+            fh.flush()
+            os.fsync(fh.fileno())
         os.replace(tmp, os.path.join(cache, key + ".pkl"))
-    except OSError:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if not isinstance(exc, OSError):
+            raise
+
+
+def _clean_stale(cache, now=None):
+    """Remove temporary files of killed writers (older than STALE_TEMP) from the cache."""
+    now = time.time() if now is None else now
+    try:
+        entries = list(os.scandir(cache))
+    except OSError:
+        return
+    for entry in entries:
+        if entry.name.endswith(".tmp"):
+            try:
+                if now - entry.stat().st_mtime > STALE_TEMP:
+                    os.unlink(entry.path)
+            except OSError:
+                pass
 
 
 _WORKER = {}
@@ -282,6 +310,7 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
             os.makedirs(cache, exist_ok=True)
         except OSError as e:
             raise InputError(f"--cache: cannot create {cache} ({e.strerror or e})") from None
+        _clean_stale(cache)
         keys = [cache_key(capture, i, params) for i in range(n)]
     cached = [_cache_read(cache, k) if k else None for k in keys]
     todo = [i for i in range(n) if cached[i] is None]
@@ -345,5 +374,4 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
     except ReebRigError:
         raise
     finally:
-        if executor is not None:
-            executor.shutdown(wait=False, cancel_futures=True)
+        stop_pool(executor)
