@@ -35,7 +35,9 @@ def pipeline_options(context):
         topology=s.topology, ends=s.ends or None, up=up, scale=scale,
         fps=context.scene.render.fps / context.scene.render.fps_base,
         jobs=s.jobs or None, cache=bpy.path.abspath(s.cache) if s.cache else None,
-        rest_frame=s.rest_frame if s.rest_frame >= 0 else None)
+        rest_frame=s.rest_frame if s.rest_frame >= 0 else None,
+        max_vertices=s.max_vertices, max_total_vertices=s.max_total_vertices,
+        max_voxels=s.max_voxels, max_graph=s.max_graph)
 
 
 def apply_output(context, output):

@@ -4,6 +4,8 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
+from ..core.capture.limits import Limits
+
 
 class ReebRigSettings(bpy.types.PropertyGroup):
     source: StringProperty(name="Source", subtype="FILE_PATH",
@@ -40,6 +42,17 @@ class ReebRigSettings(bpy.types.PropertyGroup):
     cache: StringProperty(name="Cache", subtype="DIR_PATH",
                           description="Folder that keeps per-frame shape structures so re-runs "
                                       "with other sequence parameters are faster")
+    # Size guards (core.capture.limits): past one, Extract stops with a message naming the size.
+    max_vertices: IntProperty(name="Vertices per Frame", default=Limits.max_vertices, min=0,
+                              description="Largest surface of one frame (0: no limit)")
+    max_total_vertices: IntProperty(name="Frames x Vertices", default=Limits.max_total_vertices,
+                                    min=0, description="Largest mesh sequence, frames times "
+                                                       "vertices (0: no limit)")
+    max_voxels: IntProperty(name="Hull Voxels", default=Limits.max_voxels, min=0,
+                            description="Largest visual-hull grid of one frame (0: no limit)")
+    max_graph: IntProperty(name="Reeb Regions", default=Limits.max_graph, min=0,
+                           description="Largest Reeb graph of one frame, in regions (a body has "
+                                       "100-200; 0: no limit)")
     bind_mesh: BoolProperty(name="Bind Mesh", default=True,
                             description="Bind the rest-frame mesh to the new armature")
     armature: PointerProperty(type=bpy.types.Object, name="Armature",

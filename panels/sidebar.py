@@ -54,6 +54,20 @@ class REEBRIG_PT_structure(_ReebRigPanel, bpy.types.Panel):
         layout.operator("reebrig.extract", icon="ARMATURE_DATA")
 
 
+class REEBRIG_PT_limits(_ReebRigPanel, bpy.types.Panel):
+    bl_label = "Size Guards"
+    bl_idname = "REEBRIG_PT_limits"
+    bl_parent_id = "REEBRIG_PT_structure"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        s = context.scene.reebrig
+        layout = self.layout
+        layout.use_property_split = True
+        for name in ("max_vertices", "max_total_vertices", "max_voxels", "max_graph"):
+            layout.prop(s, name)
+
+
 class REEBRIG_PT_result(_ReebRigPanel, bpy.types.Panel):
     bl_label = "Result"
     bl_idname = "REEBRIG_PT_result"
@@ -90,4 +104,5 @@ class REEBRIG_PT_export(_ReebRigPanel, bpy.types.Panel):
         col.operator("reebrig.export_fbx", icon="EXPORT")
 
 
-CLASSES = (REEBRIG_PT_capture, REEBRIG_PT_structure, REEBRIG_PT_result, REEBRIG_PT_export)
+CLASSES = (REEBRIG_PT_capture, REEBRIG_PT_structure, REEBRIG_PT_limits, REEBRIG_PT_result,
+           REEBRIG_PT_export)

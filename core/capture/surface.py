@@ -236,7 +236,8 @@ def clean_mesh(mesh: trimesh.Trimesh, repair: bool = True, vertex_budget: int | 
             pitch = max(extent / 200.0, float(np.sqrt(out.area / budget)))
             fixed = voxel_remesh(out, pitch=pitch, closing=2, source=source)
         out = fixed
-    out = _orient_outward(out)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a flat surface has no volume
+        out = _orient_outward(out)
     if vertex_budget is not None and len(out.vertices) > vertex_budget:
         dec = decimate(out, vertex_budget)
         if not _is_closed(dec) or len(dec.split(only_watertight=False)) > 1:
@@ -247,7 +248,9 @@ def clean_mesh(mesh: trimesh.Trimesh, repair: bool = True, vertex_budget: int | 
                 pitch = max(np.sqrt(out.area / (0.8 * vertex_budget)), extent / 400)
                 dec = decimate(voxel_remesh(out, pitch=pitch, source=source), vertex_budget)
         out = _orient_outward(dec)
-    if abs(out.volume) <= 0:
+    with np.errstate(invalid="ignore", divide="ignore"):
+        volume = abs(out.volume)
+    if not volume > 0:
         raise InputError(f"{source}: the mesh encloses no volume")
     out.metadata["pieces"] = pieces  # the largest was kept; named when no structure is found
     return out

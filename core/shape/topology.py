@@ -277,7 +277,7 @@ def coherent_intervals(frames, coherent, min_length: int = 1, topologies=None,
         frames = list(frames)
         n_ok = sum(map(bool, coherent))
         head = (f"no topologically coherent interval of at least {min_length} frames in "
-                f"{len(frames)} frames")
+                f"{len(frames)} frame{'s' if len(frames) != 1 else ''}")
         if n_ok:
             head += f" ({n_ok} coherent frames, in shorter runs)"
         if topologies is not None:
