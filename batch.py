@@ -85,35 +85,45 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, turned into the same clean path as Ctrl-C (temporary files removed)."""
 
 
-def _on_sigterm(signum, frame):
-    raise Terminated()
+_HELD = {"depth": 0, "pending": None}
+
+
+def _on_signal(signum, frame):
+    exc = Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+    if _HELD["depth"]:
+        _HELD["pending"] = exc  # raised when the held block ends
+        return
+    raise exc
 
 
 @contextmanager
 def sigterm_as_interrupt():
-    """SIGTERM raises :class:`Terminated` in the main thread while the block runs."""
+    """While the block runs, SIGTERM raises :class:`Terminated` and Ctrl-C KeyboardInterrupt in
+    the main thread (Python runs signal handlers there), both deferred inside
+    :func:`signals_held`."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 @contextmanager
 def signals_held():
-    """Ctrl-C and SIGTERM wait while the block runs (the outputs are renamed all or none)."""
-    held = {signal.SIGINT, signal.SIGTERM}
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    """Ctrl-C and SIGTERM wait while the block runs (the outputs are renamed all or none); the
+    signal's exception is raised when it ends."""
+    _HELD["depth"] += 1
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
+        _HELD["depth"] -= 1
+        if not _HELD["depth"] and _HELD["pending"] is not None:
+            exc, _HELD["pending"] = _HELD["pending"], None
+            raise exc
 
 
 def build_parser() -> argparse.ArgumentParser:

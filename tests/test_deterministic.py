@@ -1,0 +1,32 @@
+"""Deterministic output (issue 15): the same capture gives byte-identical result JSON and BVH
+with 1 and 2 worker processes, and again from the per-frame cache."""
+
+import pytest
+
+import batch
+
+
+@pytest.fixture(scope="module")
+def walk(tmp_path_factory):
+    synthetic = batch.core_module("synthetic.captures")
+    out = tmp_path_factory.mktemp("walk")
+    synthetic.write_capture(out, synthetic.walk(frames=7), jobs=2)
+    return out / "meshes"
+
+
+def _run(meshes, out, name, *extra):
+    status = batch.main(["batch.py", "--meshes", str(meshes), "--json", str(out / f"{name}.json"),
+                         "--bvh", str(out / f"{name}.bvh"), *extra])
+    assert status == 0
+    return (out / f"{name}.json").read_bytes(), (out / f"{name}.bvh").read_bytes()
+
+
+def test_json_and_bvh_are_byte_identical_across_jobs_and_runs(walk, tmp_path, capsys):
+    cache = tmp_path / "cache"
+    one = _run(walk, tmp_path, "jobs1", "--jobs", "1")
+    two = _run(walk, tmp_path, "jobs2", "--jobs", "2", "--cache", str(cache))
+    cached = _run(walk, tmp_path, "cached", "--jobs", "2", "--cache", str(cache))
+    capsys.readouterr()
+    assert b'"frames"' in one[0] and one[1].startswith(b"HIERARCHY")
+    assert one == two == cached
+    assert len(list(cache.glob("*.pkl"))) == 7
