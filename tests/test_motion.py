@@ -88,12 +88,19 @@ def clip():
     return _parse_bvh(BVH)
 
 
+def fit_free(*args, **kwargs):
+    """The fit with every segment turning on its own: the clip's branching joints are not rigid
+    (the BVH's zero-offset helpers it merges, lowerback and the collars, rotate), so a rigid fit
+    could not reproduce it exactly."""
+    return motion.fit_motion(*args, rigid=False, **kwargs)
+
+
 @pytest.fixture(scope="module")
 def noisy_fit(clip):
     names, parents, truth = clip
     rng = np.random.default_rng(1)
     noisy = truth + rng.normal(0.0, 0.015, truth.shape)
-    return noisy, motion.fit_motion(parents, noisy), motion.fit_motion(parents, noisy,
+    return noisy, fit_free(parents, noisy), fit_free(parents, noisy,
                                                                         smoothing=0)
 
 
@@ -145,11 +152,11 @@ def test_smoothing_has_no_lag(clip, noisy_fit):
 
 def test_clean_motion_left_nearly_untouched(clip):
     names, parents, truth = clip
-    fit = motion.fit_motion(parents, truth)
+    fit = fit_free(parents, truth)
     err = np.linalg.norm(fit.positions - truth, axis=-1)
     assert err.mean() < 0.003
     assert np.percentile(err, 99) < 0.01
-    exact = motion.fit_motion(parents, truth, smoothing=0)
+    exact = fit_free(parents, truth, smoothing=0)
     assert np.abs(exact.positions - truth).max() < 1e-6
 
 
@@ -158,7 +165,7 @@ def test_noise_in_part_of_the_sequence_only(clip):
     rng = np.random.default_rng(4)
     noisy = truth.copy()
     noisy[45:] += rng.normal(0.0, 0.015, noisy[45:].shape)
-    fit = motion.fit_motion(parents, noisy)
+    fit = fit_free(parents, noisy)
     err = np.linalg.norm(fit.positions - truth, axis=-1)
     raw = np.linalg.norm(noisy - truth, axis=-1)
     assert err[:40].mean() < 0.004                  # clean part nearly untouched
@@ -178,7 +185,7 @@ def test_missing_joints_filled_plausibly(clip):
     w[10:14, knee] = 0
     w[rng.random(w.shape) < 0.05] = 0
     noisy[w == 0] = np.nan
-    fit = motion.fit_motion(parents, noisy, w)
+    fit = fit_free(parents, noisy, w)
     assert fit.filled.sum() == (w == 0).sum() + fit.rejected.sum()
     assert fit.rejected.sum() <= 3
     err = np.linalg.norm(fit.positions - truth, axis=-1)
@@ -198,7 +205,7 @@ def test_outliers_do_not_move_the_skeleton(clip):
     frames = rng.choice(len(truth), 8, replace=False)
     joints = rng.choice(len(names), 8)
     bad[frames, joints] += rng.normal(0.0, 0.3, (8, 3))
-    fit = motion.fit_motion(parents, bad)
+    fit = fit_free(parents, bad)
     _, true_seg = _segment_lengths(parents, truth)
     nr = np.flatnonzero(parents >= 0)
     assert np.abs(fit.lengths[nr] - true_seg[0]).max() < 2e-3
@@ -218,11 +225,11 @@ def test_one_frame_limb_jumps_are_set_aside(clip, noisy_fit):
     frames = [12, 40, 41 + 20, 77]
     for f in frames:
         bad[f, arm] += (0.0, 0.12, 0.0)
-    fit = motion.fit_motion(parents, bad)
+    fit = fit_free(parents, bad)
     assert fit.rejected[frames][:, arm].mean() > 0.7
     assert fit.rejected.sum() <= len(frames) * len(arm)
     err = np.linalg.norm(fit.positions - truth, axis=-1)[frames][:, arm].mean()
-    kept = motion.fit_motion(parents, bad, despike=None)
+    kept = fit_free(parents, bad, despike=None)
     err_kept = np.linalg.norm(kept.positions - truth, axis=-1)[frames][:, arm].mean()
     assert err < 0.01 and err < 0.3 * err_kept
 
@@ -429,3 +436,67 @@ def test_mirror_pairs_from_names():
     from core.kinematics.integrate import mirror_pairs
     names = ["hips", "thigh.L", "thigh.R", "hand.L_end", "hand.R_end", "limb_0.L", "spine"]
     assert sorted(mirror_pairs(names)) == [(1, 2), (3, 4)]
+
+
+def _rigid_pelvis_motion(F=40, seed=3):
+    """A pelvis (root with a spine and two hips as one rigid part) walking and turning, with
+    swinging legs: the truth of a skeleton whose branching joint is rigid."""
+    parents = np.array([-1, 0, 0, 0, 2, 3, 1, 6, 6, 6])
+    #   0 hips, 1 spine, 2 hip.L, 3 hip.R, 4 knee.L, 5 knee.R, 6 chest, 7 neck, 8/9 shoulders
+    offsets = np.array([[0, 0, 0], [0, -0.02, 0.12], [0.09, 0.01, -0.05], [-0.09, 0.01, -0.05],
+                        [0, 0, -0.42], [0, 0, -0.42], [0, 0.01, 0.25], [0, 0, 0.12],
+                        [0.17, 0, 0.06], [-0.17, 0, 0.06]], float)
+    t = np.linspace(0, 2 * np.pi, F)
+    hips_rot = Rotation.from_euler("zyx", np.stack([0.6 * np.sin(t), 0.15 * np.sin(2 * t),
+                                                    0.1 * np.cos(t)], 1))
+    chest_rot = hips_rot * Rotation.from_euler("z", -0.4 * np.sin(t)[:, None])
+    swing = [Rotation.from_euler("x", 0.5 * np.sin(t + s)[:, None]) for s in (0.0, np.pi)]
+    pos = np.zeros((F, len(parents), 3))
+    pos[:, 0] = np.stack([0.3 * t, 0.05 * np.sin(t), 1.0 + 0.02 * np.cos(2 * t)], 1)
+    for j in (1, 2, 3):
+        pos[:, j] = pos[:, 0] + hips_rot.apply(offsets[j])
+    for j, leg in ((4, 0), (5, 1)):
+        pos[:, j] = pos[:, parents[j]] + (hips_rot * swing[leg]).apply(offsets[j])
+    pos[:, 6] = pos[:, 1] + hips_rot.apply(offsets[6])
+    for j in (7, 8, 9):
+        pos[:, j] = pos[:, 6] + chest_rot.apply(offsets[j])
+    return parents, pos
+
+
+def _pairwise_spread(positions, joints):
+    """Largest standard deviation over frames of a distance between two of ``joints``."""
+    worst = 0.0
+    for a in joints:
+        for b in joints:
+            if a < b:
+                worst = max(worst, float(np.linalg.norm(positions[:, a] - positions[:, b],
+                                                        axis=-1).std()))
+    return worst
+
+
+def test_rigid_groups_are_the_branching_joints():
+    parents, _ = _rigid_pelvis_motion()
+    assert motion.rigid_groups(parents) == [(0, (1, 2, 3)), (6, (7, 8, 9))]
+
+
+def test_a_rigid_part_stays_rigid_under_noise_and_gaps():
+    parents, truth = _rigid_pelvis_motion()
+    rng = np.random.default_rng(5)
+    noisy = truth + rng.normal(0.0, 0.01, truth.shape)
+    w = np.ones(truth.shape[:2])
+    w[10:20, 3] = 0.0                      # a hip joint unseen for ten frames
+    noisy[10:20, 3] = np.nan
+    fit = motion.fit_motion(parents, noisy, w)
+    for p, kids in motion.rigid_groups(parents):
+        assert _pairwise_spread(fit.positions, (p,) + kids) < 1e-9
+    assert np.linalg.norm(fit.positions - truth, axis=-1).mean() < 0.01
+    # the unseen hip follows its part (the spine and the other hip still show where it is)
+    assert np.linalg.norm(fit.positions[10:20, 3] - truth[10:20, 3], axis=-1).max() < 0.02
+    loose = motion.fit_motion(parents, noisy, w, rigid=False)
+    assert _pairwise_spread(loose.positions, (0, 1, 2, 3)) > 1e-3
+
+
+def test_clean_rigid_motion_is_reproduced_exactly():
+    parents, truth = _rigid_pelvis_motion()
+    fit = motion.fit_motion(parents, truth, smoothing=0)
+    assert np.abs(fit.positions - truth).max() < 1e-6

@@ -33,7 +33,8 @@ import numpy as np
 from .axial import arc_lengths
 
 __all__ = ["LIMB_ROOTS", "LIMB_WAY_UP", "CLAVICLE", "sphere_entry", "ray_sphere",
-           "shoulder_entries", "place_limb_roots", "place_pelvis", "arm_length"]
+           "shoulder_entries", "place_limb_roots", "place_pelvis", "arm_length",
+           "add_clavicles"]
 
 #: Limb roots placed on their limb's axis: (root, middle, distal chain) -> length of the root
 #: segment over the distal chain's length (Winter: thigh 0.245 H / shin 0.246 H; upper arm
@@ -48,6 +49,14 @@ LIMB_WAY_UP = {"thigh": "hips", "upper_arm": "head_end"}
 #: Distance from the neck's base to the shoulder joint, in body heights (Winter's proportions
 #: in :mod:`core.synthetic.body`: 0.121 H; the CMU skeletons: 0.117 H).
 CLAVICLE = 0.12
+
+#: Where the clavicle starts on the chest (the sternoclavicular joint), as a share of the way
+#: from the neck's base to the shoulder joint: beside the jugular notch, 0.02 H off the midline
+#: of a 0.12 H half shoulder width (Winter's proportions, :mod:`core.synthetic.body`).
+CLAVICLE_ROOT = 0.02 / 0.12
+#: Confidence of a clavicle root's target relative to the joints it is drawn from: the chest's
+#: rigid part, not this estimate, decides where it sits.
+CLAVICLE_WEIGHT = 0.5
 
 #: Percentile of the measured tip-to-shoulder arcs taken as the body's arm length.
 ARM_PERCENTILE = 90
@@ -195,3 +204,69 @@ def arm_length(models):
         if len(values) >= ARM_MIN_FRAMES:
             return float(np.percentile(values, ARM_PERCENTILE))
     return None
+
+
+def add_clavicles(names, parents, targets, weights):
+    """The integrated human skeleton with a clavicle (``shoulder.L``, ``shoulder.R``) between
+    the chest and each shoulder joint (``upper_arm``).
+
+    The chest carries the neck's base and both clavicles as one rigid part
+    (:func:`core.kinematics.motion.rigid_groups`); the shoulder joints then hang from the
+    clavicles, which can shrug. Each clavicle's root is observed where the neck and its shoulder
+    are, ``CLAVICLE_ROOT`` of the way from the neck's base to the shoulder.
+
+    Parameters
+    ----------
+    names : list of str
+    parents : (J,) int array
+    targets : (F, J, 3) array
+    weights : (F, J) array
+
+    Returns
+    -------
+    names, parents, targets, weights with the clavicle joints added (unchanged where the
+    skeleton has no neck or its shoulders do not hang from the neck's parent).
+    """
+    names = list(names)
+    parents = np.asarray(parents, dtype=int)
+    if "neck" not in names:
+        return names, parents, targets, weights
+    neck = names.index("neck")
+    added = []
+    for side in (".L", ".R"):
+        arm = f"upper_arm{side}"
+        if arm not in names or f"shoulder{side}" in names:
+            continue
+        k = names.index(arm)
+        if parents[k] != parents[neck]:
+            continue
+        added.append((side, k))
+    if not added:
+        return names, parents, targets, weights
+    targets = np.concatenate([targets, np.zeros((len(targets), len(added), 3))], axis=1)
+    weights = np.concatenate([weights, np.zeros((len(weights), len(added)))], axis=1)
+    parents = list(parents)
+    for side, k in added:
+        j = len(names)
+        names.append(f"shoulder{side}")
+        parents.append(parents[k])
+        parents[k] = j
+        targets[:, j] = targets[:, neck] + CLAVICLE_ROOT * (targets[:, k] - targets[:, neck])
+        weights[:, j] = CLAVICLE_WEIGHT * np.minimum(weights[:, neck], weights[:, k])
+    return _parents_first(names, np.asarray(parents), targets, weights)
+
+
+def _parents_first(names, parents, targets, weights):
+    """The same skeleton with every parent listed before its children (the result's order)."""
+    order, seen = [], set()
+
+    def visit(j):
+        order.append(j)
+        seen.add(j)
+        for c in np.flatnonzero(parents == j):
+            visit(int(c))
+
+    visit(int(np.flatnonzero(parents < 0)[0]))
+    new = {j: i for i, j in enumerate(order)}
+    new_parents = np.array([-1 if parents[j] < 0 else new[int(parents[j])] for j in order])
+    return ([names[j] for j in order], new_parents, targets[:, order], weights[:, order])

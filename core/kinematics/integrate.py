@@ -522,6 +522,8 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
             yield progress("motion", done, len(order) + 1,
                            f"fitting frame {frames[i]} outside the coherent intervals")
 
+    if mode == "human":
+        names, parents, targets, weights = limbs.add_clavicles(names, parents, targets, weights)
     rest_index = _rest_index(options, frames, reference)
     fit = motion.fit_motion(parents, targets, weights,
                             inside=[s.occupancy for s in structures], rest_frame=rest_index,

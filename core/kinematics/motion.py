@@ -54,6 +54,7 @@ from scipy.spatial.transform import Rotation
 from ..errors import InputError
 
 __all__ = ["MotionFit", "fit_motion", "forward_kinematics", "bone_lengths", "fill_directions",
+           "rigid_groups", "rigid_directions",
            "smooth_zero_phase", "bone_rotations", "local_rotations", "topological_order",
            "temporal_outliers"]
 
@@ -190,6 +191,96 @@ def _tangent_basis(d):
     b1 = _normalize(np.cross(d, a))
     b2 = np.cross(d, b1)
     return np.stack([b1, b2], axis=-1)
+
+
+def _cross_matrix(v):
+    """``[v]x`` (..., 3, 3), with ``[v]x w = v x w``."""
+    m = np.zeros(v.shape[:-1] + (3, 3))
+    m[..., 0, 1], m[..., 0, 2] = -v[..., 2], v[..., 1]
+    m[..., 1, 0], m[..., 1, 2] = v[..., 2], -v[..., 0]
+    m[..., 2, 0], m[..., 2, 1] = -v[..., 1], v[..., 0]
+    return m
+
+
+def rigid_groups(parents) -> list:
+    """The rigid parts of a skeleton: every joint with several children, with those children.
+
+    In the paper's sense a rigid part is what the velocity clustering groups (Eq. 5-6): where
+    the structure branches, the segments that leave the branching joint belong to one body (the
+    pelvis carries the lower spine and both hip joints; the chest carries the neck and the
+    clavicles), so they turn together and keep every pairwise distance. That is also a BVH
+    joint's semantics: one rotation for all its children.
+
+    Returns
+    -------
+    list of (joint, tuple of child joints)
+    """
+    return [(j, tuple(kids)) for j, kids in enumerate(_children(np.asarray(parents, int)))
+            if len(kids) >= 2]
+
+
+def _kabsch(a, b, w):
+    """Rotations (F, 3, 3) minimising ``sum_i w_i |R a_i - b_i|^2`` for a (K, 3) or (F, K, 3),
+    b (F, K, 3), w (F, K)."""
+    a = np.broadcast_to(a, b.shape)
+    H = np.einsum("fk,fki,fkj->fij", w, a, b)
+    U, _, Vt = np.linalg.svd(H)
+    V = np.swapaxes(Vt, 1, 2)
+    sign = np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))
+    sign[sign == 0] = 1.0
+    D = np.zeros((len(b), 3, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1.0
+    D[:, 2, 2] = sign
+    return V @ D @ np.swapaxes(U, 1, 2)
+
+
+def rigid_directions(groups, directions, lengths, weights, rest_frame=None):
+    """Directions in which every rigid part keeps one shape over all frames.
+
+    Each part's shape (its children's offsets from the branching joint) is the weighted
+    Procrustes mean of the frames where all its segments are observed (``weights`` > 0); every
+    frame then takes the rotation of that shape that best matches its directions (Kabsch,
+    weighted), so the children's directions are that rotation of the shape.
+
+    Parameters
+    ----------
+    groups : list of (joint, children)  (:func:`rigid_groups`)
+    directions : (F, J, 3) array
+        Unit segment directions (gap-filled: every frame has one).
+    lengths : (J,) array
+    weights : (F, J) array
+        Trust of each segment's direction per frame (0: filled, not observed).
+    rest_frame : int, optional
+        The frame the shape's first estimate comes from (default the best observed frame).
+
+    Returns
+    -------
+    directions : (F, J, 3) array
+    shapes : dict joint -> (K, 3) array of the children's offsets in the rest frame's axes
+    """
+    d = np.array(directions, dtype=float)
+    L = np.asarray(lengths, dtype=float)
+    shapes = {}
+    for p, kids in groups:
+        kids = list(kids)
+        V = L[kids][None, :, None] * d[:, kids]                    # (F,K,3)
+        w = np.asarray(weights, dtype=float)[:, kids]
+        full = np.all(w > 0, axis=1)
+        wf = np.where(full, w.min(axis=1), 0.0)
+        if not np.any(wf > 0):
+            wf = np.ones(len(d))
+        ref = int(rest_frame) if rest_frame is not None and wf[int(rest_frame)] > 0 else             int(np.argmax(wf))
+        shape = V[ref].copy()
+        for _ in range(3):
+            R = _kabsch(shape, V, np.ones_like(w))
+            back = np.einsum("fji,fkj->fki", R, V)                 # R^T v: into the shape's axes
+            mean = np.einsum("f,fki->ki", wf, back) / wf.sum()
+            shape = L[kids][:, None] * _normalize(mean)
+        # every frame: the best rotation of the shape, the observed segments counting most
+        R = _kabsch(shape, V, np.maximum(w, 1e-3))
+        d[:, kids] = _normalize(np.einsum("fij,kj->fki", R, shape))
+        shapes[p] = shape
+    return d, shapes
 
 
 # ---------------------------------------------------------------------------------------------
@@ -544,6 +635,83 @@ def _inside_eval(fn, pts, h):
 
 
 # ---------------------------------------------------------------------------------------------
+# the body's surface around the bones
+
+
+#: Surface samples per frame for the surface term (boundary voxels, evenly thinned).
+SURFACE_SAMPLES = 1500
+
+
+def surface_samples(occupancy, count: int = SURFACE_SAMPLES):
+    """Points on the body's surface: the centres of the occupancy's boundary voxels, thinned
+    evenly to at most ``count`` (deterministic). None when the object has no grid."""
+    from scipy.ndimage import binary_erosion
+    packed = getattr(occupancy, "_grid", 1) is None
+    grid = getattr(occupancy, "grid", None)
+    if grid is None:
+        return None
+    boundary = grid & ~binary_erosion(grid)
+    if packed:
+        occupancy._grid = None          # a long sequence keeps its grids packed
+    idx = np.argwhere(boundary)
+    if len(idx) > count:
+        idx = idx[np.linspace(0, len(idx) - 1, count).astype(int)]
+    return np.asarray(occupancy.origin) + occupancy.pitch * idx
+
+
+def _nearest_bone_samples(points, samples, radii):
+    """For each surface point the bone sample whose body surface it lies on (least distance
+    beyond that sample's radius), and the distance to it."""
+    dist = np.linalg.norm(points[:, None, :] - samples[None], axis=-1)      # (n, Ns)
+    k = np.argmin(dist - radii[None], axis=1)
+    return k, dist[np.arange(len(points)), k]
+
+
+def body_radii(samples, points, iterations: int = 2):
+    """The body's radius around each bone sample point (Ns, 3), measured on surface points
+    (n, 3) of the same frame: the median distance of the points that lie on its part of the
+    surface. Samples no point belongs to take the median radius."""
+    radii = np.zeros(len(samples))
+    for _ in range(iterations):
+        k, dist = _nearest_bone_samples(points, samples, radii)
+        found = np.zeros(len(samples), bool)
+        for i in np.unique(k):
+            radii[i] = float(np.median(dist[k == i]))
+            found[i] = True
+        fill = float(np.median(radii[found])) if np.any(found) else 0.0
+        radii[~found] = fill
+    return radii
+
+
+def surface_targets(samples, radii, points, weight):
+    """Targets (Ns, 3) and weights (Ns,) that draw each bone sample to the middle of its part of
+    the body's surface: every surface point is given to the bone sample whose surface it lies
+    on, projected inwards by that sample's radius; a sample's target is the mean projection of
+    its points, its weight ``weight`` times its share of the points (relative to an even share).
+    Points farther than twice the radius from every sample's surface (loose cloth, a touching
+    limb's seam) are left out."""
+    Ns = len(samples)
+    Y = samples.copy()
+    Wt = np.zeros(Ns)
+    if points is None or len(points) == 0:
+        return Y, Wt
+    k, dist = _nearest_bone_samples(points, samples, radii)
+    keep = np.abs(dist - radii[k]) < 2.0 * radii[k]
+    k, dist, pts = k[keep], dist[keep], points[keep]
+    if len(k) == 0:
+        return Y, Wt
+    u = (pts - samples[k]) / np.maximum(dist, _EPS)[:, None]
+    projected = pts - radii[k][:, None] * u
+    count = np.bincount(k, minlength=Ns).astype(float)
+    total = np.zeros((Ns, 3))
+    np.add.at(total, k, projected)
+    has = count > 0
+    Y[has] = total[has] / count[has, None]
+    Wt = weight * np.minimum(count / (len(k) / Ns), 2.0)
+    return Y, Wt
+
+
+# ---------------------------------------------------------------------------------------------
 # the per-frame solver
 
 
@@ -569,9 +737,16 @@ def _batched_spd_solve(A, b):
 
 
 class _Problem:
-    """Vectorised Levenberg-Marquardt over all frames at once (see module docstring, step 3)."""
+    """Vectorised Levenberg-Marquardt over all frames at once (see module docstring, step 3).
 
-    def __init__(self, parents, lengths, samples, inside, inside_weight, inside_step, margin):
+    Unknowns per frame: the root position and, for every segment ``parents[k] -> k``, either its
+    own unit direction (two tangent parameters) or, when its parent has several children, the
+    rotation that the parent's rigid part shares with its siblings (three parameters for the
+    whole part, :func:`rigid_groups`): a rigid part's children keep their relative placement.
+    """
+
+    def __init__(self, parents, lengths, samples, inside, inside_weight, inside_step, margin,
+                 groups=()):
         self.parents = np.asarray(parents, dtype=int)
         self.order = topological_order(self.parents)
         self.L = np.asarray(lengths, dtype=float)
@@ -579,6 +754,12 @@ class _Problem:
         self.J = J
         self.A = _ancestor_matrix(self.parents, self.order)
         nr = np.flatnonzero(self.parents >= 0)
+        self.groups = [(int(p), tuple(int(k) for k in kids)) for p, kids in groups]
+        in_group = {k for _, kids in self.groups for k in kids}
+        self.free = [int(k) for k in nr if k not in in_group]
+        self.free_offset = 3 + 2 * np.arange(len(self.free))
+        self.group_offset = 3 + 2 * len(self.free) + 3 * np.arange(len(self.groups))
+        self.n_u = 3 + 2 * len(self.free) + 3 * len(self.groups)
         nr = nr[self.L[nr] > 0]
         s = np.asarray(samples, dtype=float)
         self.inside = inside
@@ -595,6 +776,9 @@ class _Problem:
         self.w_in = float(inside_weight)
         self.h = float(inside_step)
         self.margin = float(margin)
+        self.surface = None          # per frame: (n, 3) surface samples, or None
+        self.radii = None            # (Ns,) body radius around each bone sample
+        self.w_surface = 0.0
 
     def points(self, r, d, P):
         return r[:, None, :] + np.einsum("nm,fma->fna", P, self.L[None, :, None] * d,
@@ -624,6 +808,13 @@ class _Problem:
             W[i] = np.where(out, self.w_in, 0.0)
             pen[i] = self.w_in * np.sum(np.where(out, viol, 0.0) ** 2)
             worst[i] = max(0.0, float(sd.max()))
+            if self.w_surface > 0 and self.surface is not None and self.surface[f] is not None:
+                Ys, Ws = surface_targets(q[i], self.radii, self.surface[f], self.w_surface)
+                pen[i] += float(np.sum(Ws * np.sum((q[i] - Ys) ** 2, -1)))
+                total = W[i] + Ws
+                Y[i] = np.where(total[:, None] > 0, (W[i][:, None] * Y[i] + Ws[:, None] * Ys)
+                                / np.maximum(total, _EPS)[:, None], q[i])
+                W[i] = total
         return Y, W, pen, worst
 
     def cost(self, r, d, T, Wt, G, lam, r0, lam_r):
@@ -633,33 +824,57 @@ class _Problem:
         c += lam_r * np.sum((r - r0) ** 2, -1)
         return c
 
+    def _direction_jacobian(self, d):
+        """``M`` (F, J, 3, n_u - 3): the change of each segment's direction per parameter, and
+        the tangent bases of the free segments (F, n_free, 3, 2)."""
+        F, J = d.shape[:2]
+        M = np.zeros((F, J, 3, self.n_u - 3))
+        B = _tangent_basis(d[:, self.free]) if self.free else np.zeros((F, 0, 3, 2))
+        for i, (k, o) in enumerate(zip(self.free, self.free_offset - 3)):
+            M[:, k, :, o:o + 2] = B[:, i]
+        for (_, kids), o in zip(self.groups, self.group_offset - 3):
+            # a rotation w of the part turns each child's direction by w x d = -[d]x w
+            M[:, list(kids), :, o:o + 3] = -_cross_matrix(d[:, list(kids)])
+        return M, B
+
     def _normal_equations(self, r, d, Y, W, G, lam, r0, lam_r, P):
-        """Gauss-Newton system (H, g) of the frames given, and the tangent bases."""
+        """Gauss-Newton system (H, g) of the frames given, and the free tangent bases."""
         F, J = d.shape[:2]
         L = self.L
-        n_u = 3 + 2 * J
-        B = _tangent_basis(d)                             # (F,J,3,2)
-        Gm = L[None, :, None, None] * B                   # (F,J,3,2)
+        n_u = self.n_u
+        M, B = self._direction_jacobian(d)
+        Gm = L[None, :, None, None] * M                   # (F,J,3,n_p)
         res = self.points(r, d, P) - Y                    # (F,N,3)
-        Wsum = W.sum(1)
-        S = W @ P                                         # (F,J)
-        Q = (P.T[None] * W[:, None, :]) @ P               # (F,J,J)
-        H = np.zeros((F, n_u, n_u))
-        H[:, :3, :3] = (Wsum + lam_r)[:, None, None] * np.eye(3)
-        Hrm = S[:, :, None, None] * Gm                    # (F,J,3,2)
-        H[:, :3, 3:] = Hrm.transpose(0, 2, 1, 3).reshape(F, 3, 2 * J)
-        H[:, 3:, :3] = np.swapaxes(H[:, :3, 3:], 1, 2)
-        X = Gm.transpose(0, 1, 3, 2).reshape(F, 2 * J, 3)
-        GG = X @ np.swapaxes(X, 1, 2)                     # blocks G_k^T G_m
-        Q = Q + lam[:, :, None] * np.eye(J)[None]
-        H[:, 3:, 3:] = np.repeat(np.repeat(Q, 2, axis=1), 2, axis=2) * GG
-        WR = W[..., None] * res                           # (F,N,3)
-        g = np.zeros((F, n_u))
-        g[:, :3] = WR.sum(1) + lam_r[:, None] * (r - r0)
-        PR = np.einsum("nk,fna->fka", P, WR, optimize=True)   # (F,J,3)
-        PR += (lam * L[None])[..., None] * (d - G)
-        g[:, 3:] = np.einsum("fkai,fka->fki", Gm, PR).reshape(F, 2 * J)
-        return H, g, B, Wsum
+        N = P.shape[0]
+        Jac = np.empty((F, N, 3, n_u))
+        Jac[..., :3] = np.eye(3)
+        Jac[..., 3:] = np.einsum("nk,fkap->fnap", P, Gm, optimize=True)
+        Jac = Jac.reshape(F, 3 * N, n_u)
+        Wr = np.repeat(W, 3, axis=1)[..., None]           # (F,3N,1)
+        JW = np.swapaxes(Jac * Wr, 1, 2)                  # (F,n_u,3N)
+        H = JW @ Jac
+        g = (JW @ res.reshape(F, 3 * N, 1))[..., 0]
+        H[:, :3, :3] += lam_r[:, None, None] * np.eye(3)
+        g[:, :3] += lam_r[:, None] * (r - r0)
+        GmT = Gm.transpose(0, 3, 1, 2).reshape(F, n_u - 3, 3 * J)
+        lamr = np.repeat(lam, 3, axis=1)[:, None, :]      # (F,1,3J)
+        H[:, 3:, 3:] += (GmT * lamr) @ np.swapaxes(GmT, 1, 2)
+        prior = (L[None, :, None] * (d - G)).reshape(F, 3 * J, 1)
+        g[:, 3:] += ((GmT * lamr) @ prior)[..., 0]
+        return H, g, B, W.sum(1)
+
+    def _step_directions(self, d, B, step):
+        """Directions after a parameter step: free segments along their tangent plane, each
+        rigid part's children turned by the part's rotation."""
+        d = d.copy()
+        if self.free:
+            s = np.stack([step[:, o:o + 2] for o in self.free_offset - 3], axis=1)
+            d[:, self.free] = _normalize(d[:, self.free] + np.einsum("fkij,fkj->fki", B, s))
+        for (_, kids), o in zip(self.groups, self.group_offset - 3):
+            turn = Rotation.from_rotvec(step[:, o:o + 3])
+            for k in kids:
+                d[:, k] = _normalize(turn.apply(d[:, k]))
+        return d
 
     def solve(self, r, d, T, Wt, G, lam, r0, lam_r, iterations=8, tol=1e-4):
         """Minimise the step-3 objective from (r, d); returns (r, d).
@@ -679,7 +894,7 @@ class _Problem:
             Ys, Ws, pen = np.zeros((F, 0, 3)), np.zeros((F, 0)), np.zeros(F)
         cur = self.cost(r, d, T, Wt, G, lam, r0, lam_r) + pen
         P = np.concatenate([self.A, self.C], axis=0) if Ns else self.A
-        n_u = 3 + 2 * J
+        n_u = self.n_u
         eye = np.eye(n_u)
         scale = max(float(np.median(L[L > 0])) if np.any(L > 0) else 1.0, 1e-9)
         active = np.ones(F, bool)
@@ -696,8 +911,7 @@ class _Problem:
             damp = mu[a, None] * (diag + 1e-9 * scale ** 2 * (1 + Wsum[:, None]))
             step = -_batched_spd_solve(H + damp[:, :, None] * eye[None], g)
             r_new = r[a] + step[:, :3]
-            dd = np.einsum("fkij,fkj->fki", B, step[:, 3:].reshape(len(a), J, 2))
-            d_new = _normalize(d[a] + dd)
+            d_new = self._step_directions(d[a], B, step[:, 3:])
             if use_inside:
                 Ys_n, Ws_n, pen_n, _ = self.inside_terms(r_new, d_new, a)
             else:
@@ -729,20 +943,22 @@ def _solve_in_chunks(prob, r, d, T, W, G, lam, r0, lam_r, iterations, chunk=48):
     F = len(r)
     r, d = r.copy(), d.copy()
     worst = np.zeros(F)
-    inside = prob.inside
+    inside, surface = prob.inside, prob.surface
     for s in range(0, F, chunk):
         idx = np.arange(s, min(F, s + chunk))
         owners = [getattr(fn, "__self__", None) for fn in (inside[f] for f in idx)]
         fresh = [o is not None and hasattr(o, "release") and getattr(o, "_sdf", 1) is None
                  for o in owners]
         prob.inside = [inside[f] for f in idx]
+        if surface is not None:
+            prob.surface = [surface[f] for f in idx]
         r[idx], d[idx] = prob.solve(r[idx], d[idx], T[idx], W[idx], G[idx], lam[idx], r0[idx],
                                     lam_r[idx], iterations)
         worst[idx] = prob.inside_terms(r[idx], d[idx])[3]
         for o, fr in zip(owners, fresh):
             if fr:
                 o.release()
-    prob.inside = inside
+    prob.inside, prob.surface = inside, surface
     return r, d, worst
 
 
@@ -905,7 +1121,8 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
                polyorder: int = 2, prior: float = 1e-2, robust: Optional[float] = 3.0,
                iterations: int = 8, samples=(0.25, 0.5, 0.75, 1.0), inside_weight: float = 4.0,
                inside_step: Optional[float] = None, margin: float = 0.0,
-               twist=None, despike: Optional[float] = 4.0, mirror=()) -> MotionFit:
+               twist=None, despike: Optional[float] = 4.0, mirror=(),
+               rigid: bool = True, surface_weight: float = 0.0) -> MotionFit:
     """Fit one skeleton with fixed bone lengths to every frame (module docstring, steps 1-5).
 
     Parameters
@@ -953,6 +1170,16 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
     mirror : sequence of (j, k)
         Joints whose bones mirror each other (left and right): one length for both
         (:func:`bone_lengths`).
+    rigid : bool
+        Every joint with several children moves them as one rigid part (:func:`rigid_groups`):
+        its children keep their offsets from it in every frame. False lets each segment turn
+        on its own.
+    surface_weight : float
+        Weight (relative to a joint of confidence 1) of the body's surface around the bones
+        (:func:`surface_targets`): with ``inside`` occupancies, every bone sample is drawn to
+        the middle of the surface around it, at the radius measured around it in the rest
+        frame (:func:`body_radii`), so a limb that touches the body stays where its surface is.
+        0 disables it.
 
     Returns
     -------
@@ -1027,6 +1254,10 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
     dirs0[..., 2] = 1.0
     dirs0[known] = _normalize(seg[known])
     dirs0 = fill_directions(dirs0, known)
+    groups = rigid_groups(parents) if rigid else []
+    if groups:
+        trust = np.where(known, np.minimum(W, np.where(parents >= 0, W[:, parents], 0.0)), 0.0)
+        dirs0, _ = rigid_directions(groups, dirs0, L, trust, rest_frame)
     root_known = W[:, root_j] > 0
     seen = np.any(W > 0, axis=1)
     if not np.any(seen):
@@ -1043,7 +1274,7 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
     if inside_step is None:
         pos_l = L[L > 0]
         inside_step = 0.05 * (float(np.median(pos_l)) if len(pos_l) else 1.0)
-    free = _Problem(parents, L, samples, None, 0.0, inside_step, margin)
+    free = _Problem(parents, L, samples, None, 0.0, inside_step, margin, groups)
     lam = np.full((F, J), prior * wmean)
     lam[:, root_j] = 0.0
     lam_r = np.where(root_known, 0.0, prior * wmean)
@@ -1090,7 +1321,16 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
     if inside is not None:
         if final_T is None:
             final_T, final_W = T, Wfit
-        body = _Problem(parents, L, samples, inside, inside_weight * wmean, inside_step, margin)
+        body = _Problem(parents, L, samples, inside, inside_weight * wmean, inside_step, margin,
+                        groups)
+        if surface_weight > 0 and body.C.shape[0]:
+            owners = [getattr(fn, "__self__", None) for fn in inside]
+            body.surface = [surface_samples(o) if o is not None else None for o in owners]
+            if body.surface[rest_frame] is not None:
+                q_rest = body.points(r[rest_frame:rest_frame + 1], d[rest_frame:rest_frame + 1],
+                                     body.C)[0]
+                body.radii = body_radii(q_rest, body.surface[rest_frame])
+                body.w_surface = float(surface_weight) * wmean
         r, d, worst = _solve_in_chunks(body, r, d, final_T, final_W, prior_d, lam, final_r0,
                                        final_lr, iterations)
     else:
