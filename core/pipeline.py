@@ -17,6 +17,8 @@ so the interface redraws and Esc cancels, the batch command and ``execute()`` dr
 
 from __future__ import annotations
 
+import hashlib
+import time
 from dataclasses import dataclass, field
 from typing import Callable, Generator
 
@@ -64,6 +66,7 @@ class PipelineOutput:
     skin_weights: np.ndarray | None = None
     bone_names: list = field(default_factory=list)
     structures: list = field(default_factory=list)   # per-frame summaries (for Show Structure)
+    capture: object = None              # the capture object the run read (frames, load)
 
 
 class _Fraction:
@@ -71,12 +74,17 @@ class _Fraction:
 
     def __init__(self):
         self.finished = 0.0
+        self.timings = {}               # wall-clock seconds per stage, in order
+        self._since = time.perf_counter()
 
     def __call__(self, stage: str, done: int, total: int) -> float:
         return min(1.0, self.finished + STAGE_WEIGHTS[stage] * (done / max(total, 1)))
 
     def close(self, stage: str) -> None:
         self.finished += STAGE_WEIGHTS[stage]
+        now = time.perf_counter()
+        self.timings[stage] = now - self._since
+        self._since = now
 
 
 def open_source(options: PipelineOptions):
@@ -138,9 +146,36 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
     yield Progress("skinning", 1, 1, "skinning weights of the rest frame",
                    fraction("skinning", 1, 1))
     fraction.close("skinning")
+    result.extras.update(run_extras(capture, structures, fraction.timings))
     return PipelineOutput(result=result, rest_mesh=rest_mesh, skin_weights=weights,
                           bone_names=[result.joint_names[a] for a, _ in bones],
-                          structures=structures)
+                          structures=structures, capture=capture)
+
+
+def run_extras(capture, structures, timings) -> dict:
+    """What the run knows besides the structure, for the result's extras (the quality report).
+
+    ``topology``: per frame the pERG's end and branch-point counts, branch degrees, cycles,
+    loops (cycles or surface genus) and signature; ``timings``: wall-clock seconds per stage
+    (while the interface steps the pipeline this includes its idle time between steps) and the
+    per-frame shape stages summed over frames (worker seconds); ``input``: the capture's name,
+    frame count and a SHA-1 over the frames' content fingerprints.
+    """
+    digest = hashlib.sha1()
+    for i in range(len(capture.frames)):
+        digest.update(str(capture.fingerprint(i)).encode())
+    shape_stages = {}
+    for s in structures:
+        for key, seconds in (s.timings or {}).items():
+            shape_stages[key] = shape_stages.get(key, 0.0) + float(seconds)
+    topology = [{"frame": int(s.frame), "ends": len(s.topology.ends),
+                 "branches": sorted((int(k) for k in s.topology.branches.values()), reverse=True),
+                 "cycles": int(s.topology.cycles), "loops": int(s.topology.loops),
+                 "signature": s.topology.signature} for s in structures]
+    return {"topology": topology,
+            "timings": {"stages": dict(timings), "shape_per_frame_total": shape_stages},
+            "input": {"source": str(getattr(capture, "path", "") or "in-memory capture"),
+                      "frames": len(capture.frames), "fingerprint": digest.hexdigest()}}
 
 
 def run_pipeline(options: PipelineOptions,

@@ -33,7 +33,7 @@ import networkx as nx
 import numpy as np
 
 from ..errors import StructureError
-from ..formats.result import KinematicResult
+from ..formats.result import KinematicResult, jsonable
 from ..human import axial, limbs, naming
 from ..shape import topology
 from . import clustering, deform, motion, similarity
@@ -530,6 +530,10 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
     close_stage("motion")
 
     runs = topology.segment(frames, coherent, int(options.extra.get("min_interval", 5)))
+    # distance between a joint's and its parent's observed targets (the bone-length spread)
+    up = np.maximum(parents, 0)
+    seen = ~fit.filled & ~fit.filled[:, up] & (parents >= 0)[None]
+    observed_lengths = np.where(seen, np.linalg.norm(targets - targets[:, up], axis=2), np.nan)
     result = KinematicResult(
         frames=frames, joint_names=names, parents=parents.tolist(), positions=fit.positions,
         intervals=[{"start": r.start, "end": r.end, "coherent": bool(r.coherent)} for r in runs],
@@ -537,7 +541,12 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
         extras={"rest_frame": frames[fit.rest_frame],
                 "coherent": [bool(owner[i] >= 0 and weights[i].max() >= 1.0) for i in range(n)],
                 "residuals": fit.residuals, "facing": reference.named.facing,
-                "twist": motion.bend_twist(parents, fit.positions)})
+                "twist": motion.bend_twist(parents, fit.positions),
+                # per frame and joint: the target's weight (1 coherent, INCOHERENT_WEIGHT
+                # deformed, 0 none), and which the fit placed without a usable observation
+                "observation_weights": weights, "filled": fit.filled,
+                "rejected": fit.rejected,
+                "observed_lengths": jsonable(np.round(observed_lengths, 6).tolist())})
 
     return result, fit.rest_frame
 

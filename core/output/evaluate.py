@@ -110,6 +110,44 @@ def score_sequence(result: KinematicResult, truth: GroundTruth) -> SequenceScore
                          coherent=np.array(coherent, bool), contact=truth.contact.copy())
 
 
+@dataclass
+class JointScores:
+    """Per scored ground-truth joint over the frames (the per-joint terms of Eq. 7-9).
+
+    Attributes
+    ----------
+    names : list of str
+        Ground-truth joint names.
+    detected : (F, M) bool array
+        Whether the joint is in a mutual nearest-neighbour pair on each frame (Eq. 8).
+    e_dist : (F, M) array
+        Distance to the nearest structure joint over ``H``; the frame's ``E_dist`` is the mean
+        of its row.
+    """
+
+    names: list
+    detected: np.ndarray
+    e_dist: np.ndarray
+
+
+def score_joints(result: KinematicResult, truth: GroundTruth) -> JointScores:
+    """Per ground-truth joint and frame: detected (Eq. 8) and distance over ``H`` (Eq. 9)."""
+    missing = [f for f in truth.frames if f not in set(result.frames)]
+    if missing:
+        raise InputError(f"result: no entry for ground-truth frame {missing[0]} "
+                         f"({len(missing)} frames missing)")
+    n_truth = len(truth.joint_names)
+    detected = np.zeros((len(truth.frames), n_truth), bool)
+    e_dist = np.zeros((len(truth.frames), n_truth))
+    for gi, frame in enumerate(truth.frames):
+        structure = result.positions[result.frame_index(frame)]
+        dist, nearest_structure = cKDTree(structure).query(truth.positions[gi])
+        _, nearest_truth = cKDTree(truth.positions[gi]).query(structure)
+        detected[gi] = nearest_truth[nearest_structure] == np.arange(n_truth)
+        e_dist[gi] = dist / truth.height
+    return JointScores(names=list(truth.joint_names), detected=detected, e_dist=e_dist)
+
+
 def _in_coherent_interval(intervals, frame) -> bool:
     return any(i["coherent"] and i["start"] <= frame <= i["end"] for i in intervals)
 
