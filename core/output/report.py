@@ -235,8 +235,18 @@ def _label_joints(ax, points, names, fontsize=6):
     for (x, y), name in zip(points, names):
         side = -1 if name.endswith(".R") or ".R_" in name else 1
         ax.annotate(name, (x, y), xytext=(4 * side, 2), textcoords="offset points",
-                    fontsize=fontsize, ha="left" if side > 0 else "right",
-                    color="#202020")
+                    fontsize=fontsize, ha="left" if side > 0 else "right", color="#202020",
+                    bbox={"boxstyle": "round,pad=0.1", "fc": "white", "alpha": 0.6, "lw": 0})
+
+
+def _draw_skeleton(ax, points, parents, colour):
+    """Bones as lines between the joints' image positions, joints as dots."""
+    from matplotlib.collections import LineCollection
+    segments = [points[[p, j]] for j, p in enumerate(parents) if p >= 0]
+    ax.add_collection(LineCollection(segments, colors=colour, linewidths=2.5, zorder=2))
+    ax.scatter(points[:, 0], points[:, 1], s=10, color="#202020", zorder=3)
+    if not ax.images:
+        ax.autoscale_view()
 
 
 def _view_axes(facing):
@@ -246,7 +256,7 @@ def _view_axes(facing):
     facing = facing - up * (facing @ up)
     facing = facing / (np.linalg.norm(facing) or 1.0)
     left = np.cross(up, facing)
-    # seen from the front, the viewer's right is the body's left; from the body's left side
+    # seen from the front, the viewer's right is the body's left; from the body's right side
     # the viewer's right is the body's front
     return {"front": (left, up), "side": (facing, up)}
 
@@ -273,11 +283,8 @@ def skeleton_figure(data: dict, rest: np.ndarray, facing=None, renders=None) -> 
         else:
             right, up = views[view]
             points = np.stack([rest @ right, rest @ up], axis=1)
-            for j, p in enumerate(parents):
-                if p >= 0:
-                    ax.plot(points[[p, j], 0], points[[p, j], 1], color=RESULT_COLOUR, lw=2.5)
             ax.set_aspect("equal")
-        ax.scatter(points[:, 0], points[:, 1], s=10, color="#202020", zorder=3)
+        _draw_skeleton(ax, points, parents, RESULT_COLOUR)
         _label_joints(ax, points, names)
     return _png(fig)
 
@@ -377,13 +384,11 @@ def worst_figure(frame: int, truth_joints, truth_parents, result_joints, result_
         if render is not None and key in render:
             from PIL import Image
             ax.imshow(np.asarray(Image.open(io.BytesIO(render[key])).convert("RGB")))
-            continue
-        points = np.stack([np.asarray(joints) @ right, np.asarray(joints) @ up], axis=1)
-        for j, p in enumerate(parents):
-            if p >= 0:
-                ax.plot(points[[p, j], 0], points[[p, j], 1], color=colour, lw=2.5)
-        ax.scatter(points[:, 0], points[:, 1], s=8, color="#202020", zorder=3)
-        ax.set_aspect("equal")
+            points = np.asarray(render[key.replace("_png", "_px")], float)
+        else:
+            points = np.stack([np.asarray(joints) @ right, np.asarray(joints) @ up], axis=1)
+            ax.set_aspect("equal")
+        _draw_skeleton(ax, points, parents, colour)
     return _png(fig)
 
 
