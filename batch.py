@@ -6,6 +6,7 @@
                     [--blend OUT.blend] [--bvh OUT.bvh] [--fbx OUT.fbx] [--frames FIRST:LAST]
                     [--topology human|auto] [--ends N] [--up Z|Y] [--scale S] [--fps F]
                     [--jobs N] [--cache DIR] [--progress text|json] [--naming PRESET]
+                    [--report OUT.html [--truth ground_truth.json]]
     blender -b --python-exit-code 1 --python batch.py -- <the same arguments>
 
 Exit status: 0 success; 2 bad input or usage (one line naming the file or option); 3 the data
@@ -92,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--fbx", metavar="OUT.fbx", help="write an FBX")
     parser.add_argument("--render", metavar="OUT.png",
                         help="write a Workbench still of the armature over the bound mesh")
+    parser.add_argument("--report", metavar="OUT.html",
+                        help="write the quality report (one self-contained HTML page)")
+    parser.add_argument("--truth", metavar="ground_truth.json",
+                        help="score against this ground truth (printed; in --report)")
     parser.add_argument("--frames", metavar="FIRST:LAST", help="frame range (inclusive)")
     parser.add_argument("--topology", choices=("human", "auto"), default="human")
     parser.add_argument("--ends", type=int, help="expected number of end points")
@@ -129,12 +134,14 @@ def check_args(args) -> None:
         raise UsageError(f"--ends: must be at least 1, got {args.ends}")
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs: must be at least 1, got {args.jobs}")
-    for option in ("json", "blend", "bvh", "fbx", "render"):
+    for option in ("json", "blend", "bvh", "fbx", "render", "report"):
         value = getattr(args, option)
         if value is not None:
             folder = Path(value).resolve().parent
             if not folder.is_dir():
                 raise UsageError(f"--{option}: folder {folder} does not exist")
+    if args.truth is not None and not Path(args.truth).is_file():
+        raise UsageError(f"--truth: {args.truth} not found")
     source = args.meshes or args.multiview
     if source is not None and not Path(source).exists():
         option = "--meshes" if args.meshes else "--multiview"
@@ -221,13 +228,14 @@ def run(args, out=None, err=None) -> int:
             Path(args.output_dir or ROOT / "demo_output").mkdir(parents=True, exist_ok=True)
         check_args(args)
         frames = parse_frames(args.frames)
-        ground_truth = None
+        ground_truth = Path(args.truth) if args.truth else None
         source, kind = args.meshes or args.multiview, "multiview" if args.multiview else "meshes"
         if args.demo:
             out_dir = Path(args.output_dir or ROOT / "demo_output").resolve()
             mesh_dir, gt = demo_source(out_dir, out, jobs=args.jobs)
             source, kind = str(mesh_dir), "meshes"
-            ground_truth = gt if gt.exists() else None
+            if ground_truth is None and gt.exists():
+                ground_truth = gt
             for option, name in (("json", "result.json"), ("bvh", "result.bvh")):
                 if getattr(args, option) is None:
                     setattr(args, option, str(out_dir / name))
@@ -238,17 +246,19 @@ def run(args, out=None, err=None) -> int:
             source=source, kind=kind, frames=frames, topology=args.topology, ends=args.ends,
             up=args.up, scale=args.scale, fps=args.fps, jobs=args.jobs, cache=args.cache,
             rest_frame=args.rest_frame)
+        # read before the run, so a bad file fails at once
+        truth = None if ground_truth is None else \
+            core_module("output.evaluate").read_ground_truth(ground_truth)
         output = pipeline.run_pipeline(options, on_progress=Reporter(args.progress, err))
-        write_outputs(pkg, output, args, outputs)
+        write_outputs(pkg, output, args, outputs, truth=truth)
         outputs.commit()
         result = output.result
         print(f"{len(result.frames)} frames, {result.n_joints} joints, "
               f"{sum(1 for i in result.intervals if i.get('coherent'))} coherent interval(s)",
               file=out)
-        if ground_truth is not None:
+        if truth is not None:
             evaluate = core_module("output.evaluate")
-            score = evaluate.score_sequence(result, evaluate.read_ground_truth(ground_truth))
-            print(score.report(), file=out)
+            print(evaluate.score_sequence(result, truth).report(), file=out)
         return 0
     except UsageError as exc:
         outputs.discard()
@@ -284,7 +294,7 @@ def alembic_capture(pkg, path: str, frames):
     return sequence.capture_from_scene(bpy.context, collection, frames=frames)
 
 
-def write_outputs(pkg, output, args, outputs: Outputs) -> None:
+def write_outputs(pkg, output, args, outputs: Outputs, truth=None) -> None:
     """Write every requested output to temporary files (committed by the caller)."""
     from importlib import import_module
     result = output.result
@@ -307,6 +317,20 @@ def write_outputs(pkg, output, args, outputs: Outputs) -> None:
             frames = result.frames
             writers.render_preview(outputs.temp(args.render), scene_objects,
                                    frame=frames[len(frames) // 2])
+    if args.report:
+        write_report(pkg, output, outputs.temp(args.report), truth)
+
+
+def write_report(pkg, output, path: str, truth=None) -> None:
+    """The quality report: with Workbench stills where Blender (bpy) is there, else without."""
+    from importlib import import_module
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        core_module("output.report").write_report(path, output.result, truth)
+        return
+    renders = import_module(f"{pkg.__name__}.operators.report_renders")
+    renders.write_report(path, output.result, output.rest_mesh, truth, output.capture)
 
 
 def main(argv: list[str] | None = None, out=None, err=None) -> int:

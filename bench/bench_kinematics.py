@@ -7,10 +7,13 @@ motion. For each case it prints R_detection, E_dist, chamfer and the joint count
 the coherent frames and the contact frames, and the pipeline's frames per second.
 
     .venv/bin/python bench/bench_kinematics.py [--frames 90] [--cases walk,cmu_131_01] [--out DIR]
+                                               [--reports DIR]
 
 Captures are kept under ``--out`` (default ``build/bench_kinematics``) and reused. With
 ``--reuse-shape`` the per-frame shape structures are cached there too, so a re-run only repeats
-the sequence-level stages (its frames per second then leave out the shape stage).
+the sequence-level stages (its frames per second then leave out the shape stage). With
+``--reports DIR`` each case's quality report (``batch.py --report``'s page, with truth) is
+written to ``DIR/<case>.html`` and ``DIR/index.html`` links them with their figures.
 """
 
 from __future__ import annotations
@@ -52,7 +55,22 @@ def run_case(case: str, frames: int, out: Path, jobs: int, reuse_shape: bool) ->
     output = pipeline.run_pipeline(options)
     seconds = time.perf_counter() - start
     score = evaluate.score_sequence(output.result, truth)
-    return {"score": score, "seconds": seconds, "fps": frames / seconds}
+    return {"score": score, "seconds": seconds, "fps": frames / seconds, "output": output,
+            "truth": truth}
+
+
+def write_case_report(output, truth, path: Path) -> None:
+    """A case's quality report, with Workbench stills when Blender (bpy) is there."""
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        from core.output import report
+        report.write_report(path, output.result, truth)
+        return
+    import importlib
+    import batch
+    renders = importlib.import_module(f"{batch.package().__name__}.operators.report_renders")
+    renders.write_report(path, output.result, output.rest_mesh, truth, output.capture)
 
 
 def main(argv=None) -> int:
@@ -61,6 +79,8 @@ def main(argv=None) -> int:
     parser.add_argument("--cases", default=",".join(CASES))
     parser.add_argument("--out", default=str(ROOT / "build" / "bench_kinematics"))
     parser.add_argument("--jobs", type=int, default=None)
+    parser.add_argument("--reports", metavar="DIR",
+                        help="write each case's quality report and an index.html there")
     parser.add_argument("--reuse-shape", action="store_true",
                         help="cache per-frame shape structures between runs")
     args = parser.parse_args(argv)
@@ -72,8 +92,18 @@ def main(argv=None) -> int:
     header = (f"{'case':<14}{'subset':<10}{'n':>4}{'R':>7}{'E_dist':>8}{'chamfer':>9}"
               f"{'joints':>8}{'fps':>7}")
     print(header)
+    index = []
     for case in args.cases.split(","):
         res = run_case(case, args.frames, out, args.jobs, args.reuse_shape)
+        if args.reports:
+            path = Path(args.reports) / f"{case}.html"
+            write_case_report(res["output"], res["truth"], path)
+            m = res["score"].mean()
+            index.append({"name": case, "report": path, "r_detection": m["r_detection"],
+                          "e_dist": m["e_dist"], "joints": m["joints"], "frames": m["frames"],
+                          "seconds": res["seconds"]})
+            from core.output import report
+            report.write_index(Path(args.reports) / "index.html", index)
         for subset in ("all", "coherent", "contact"):
             m = res["score"].mean(subset)
             fps = f"{res['fps']:7.2f}" if subset == "all" else ""

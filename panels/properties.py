@@ -42,6 +42,9 @@ class ReebRigSettings(bpy.types.PropertyGroup):
                                       "with other sequence parameters are faster")
     bind_mesh: BoolProperty(name="Bind Mesh", default=True,
                             description="Bind the rest-frame mesh to the new armature")
+    truth: StringProperty(name="Ground Truth", subtype="FILE_PATH",
+                          description="ground_truth.json of a synthetic capture: the quality "
+                                      "report then scores the result against it (optional)")
     armature: PointerProperty(type=bpy.types.Object, name="Armature",
                               description="The ReebRig armature shown in the Result panel",
                               poll=lambda self, obj: obj.type == "ARMATURE")

@@ -77,6 +77,8 @@ class REEBRIG_PT_result(_ReebRigPanel, bpy.types.Panel):
         row = layout.row(align=True)
         row.operator("reebrig.bind", icon="MOD_ARMATURE")
         row.operator("reebrig.show_structure", icon="MARKER")
+        layout.prop(s, "truth")
+        layout.operator("reebrig.report", icon="TEXT")
 
 
 class REEBRIG_PT_export(_ReebRigPanel, bpy.types.Panel):

@@ -36,10 +36,14 @@ STAGE = BUILD / "stage"
 # Run-time dependencies bundled as wheels (pinned from requirements.txt where listed there).
 # numpy is never bundled: Blender ships its own and two copies break the interpreter.
 # scikit-image needs imageio, tifffile, lazy_loader, packaging and pillow; trimesh and networkx
-# need only numpy. Blender already ships requests/certifi/urllib3/idna/zstandard.
+# need only numpy. Blender already ships requests/certifi/urllib3/idna/zstandard. matplotlib
+# (the quality report) needs contourpy, cycler, fonttools, kiwisolver, pyparsing, python-dateutil
+# (which needs tzdata), packaging and pillow.
 PACKAGES = ["networkx", "scipy", "trimesh", "scikit-image", "fast-simplification",
-            "pillow", "imageio", "tifffile", "lazy_loader", "packaging"]
-NEVER = {"numpy", "bpy", "pytest"}
+            "pillow", "imageio", "tifffile", "lazy_loader", "packaging", "matplotlib",
+            "contourpy", "cycler", "fonttools", "kiwisolver", "pyparsing", "python-dateutil",
+            "tzdata"]
+NEVER = {"numpy", "bpy", "pytest", "playwright"}
 
 # pip platform tags per Blender platform (pip expands each to the older compatible tags).
 PLATFORMS = {

@@ -132,3 +132,26 @@ def test_command_prints_the_figures(tmp_path, capsys):
     all_line = next(line for line in out.splitlines() if line.startswith("all"))
     assert all_line.split()[2:4] == ["1.000", "0.0100"]
     assert evaluate.main([str(tmp_path / "missing.json"), str(gt_path)]) == 2
+
+
+def test_joint_scores_are_the_frame_scores_terms():
+    arm = [NAMES.index(n) for n in ("upper_arm.L", "forearm.L", "hand.L", "hand.L_end")]
+    frames = [1, 2]
+    gt = np.stack([t_pose(), t_pose() + np.array([0.0, 0.0, 0.05])])
+    structure = np.stack([np.delete(t_pose(), arm, axis=0),
+                          np.delete(t_pose(), arm, axis=0) + np.array([0.0, 0.01, 0.05])])
+    names = [n for k, n in enumerate(NAMES) if k not in arm]
+    parents = [names.index(NAMES[PARENTS[k]]) if PARENTS[k] >= 0 else -1
+               for k in range(len(NAMES)) if k not in arm]
+    result = KinematicResult(frames, names, parents, structure)
+    truth_ = truth(frames, gt)
+    joints = evaluate.score_joints(result, truth_)
+    score = evaluate.score_sequence(result, truth_)
+    assert joints.names == NAMES
+    for k, s in enumerate(score.per_frame):
+        assert joints.e_dist[k].mean() == pytest.approx(s.e_dist, rel=1e-12)
+        assert joints.detected[k].sum() == round(s.r_detection * len(NAMES))
+    # the missing arm is never detected; every other joint always is
+    assert not joints.detected[:, arm].any()
+    assert np.delete(joints.detected, arm, axis=1).all()
+    assert joints.e_dist[1, NAMES.index("hips")] == pytest.approx(0.01 / H, rel=1e-9)

@@ -65,7 +65,13 @@ def test_linux_zip_has_code_and_wheels_but_no_numpy(linux_zip):
     assert any(w.startswith("wheels/networkx-") for w in wheels)
     assert any(w.startswith("wheels/trimesh-") for w in wheels)
     assert any(w.startswith("wheels/scikit_image-") for w in wheels)
+    # the quality report's matplotlib with its dependencies (numpy excepted)
+    for name in ("matplotlib", "contourpy", "cycler", "fonttools", "kiwisolver", "pyparsing",
+                 "python_dateutil", "tzdata", "pillow", "packaging"):
+        assert any(w.startswith(f"wheels/{name}-") for w in wheels), name
+    assert any(w.startswith("wheels/matplotlib-") and "manylinux" in w for w in wheels)
     assert not any("numpy" in w for w in wheels)
+    assert not any("playwright" in w for w in wheels)
     assert not any("win_amd64" in w or "macosx" in w for w in wheels)
     assert not any(n.startswith(("tests/", ".venv/", "build/")) for n in names)
     assert 'platforms = [\n  "linux-x64",\n]' in manifest

@@ -415,9 +415,9 @@ def _esc(value) -> str:
 
 def _num(value, digits: int, key: str | None = None) -> str:
     """A table cell with the value shown to ``digits`` and exact in ``data-value``."""
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return '<td data-value="">-</td>'
     attr = f' data-key="{_esc(key)}"' if key else ""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return f'<td{attr} data-value="">-</td>'
     return f'<td{attr} data-value="{float(value)!r}">{float(value):.{digits}f}</td>'
 
 
