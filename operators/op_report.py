@@ -6,7 +6,6 @@ the Result panel's Ground Truth file it also scores the result. In background mo
 only written; otherwise the system's web browser opens it.
 """
 
-import os
 import webbrowser
 from pathlib import Path
 
@@ -64,9 +63,6 @@ class REEBRIG_OT_report(bpy.types.Operator):
         except OSError as exc:
             self.report({"ERROR"}, f"{path}: cannot be written ({exc.strerror})")
             return {"CANCELLED"}
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(path, 0o666 & ~umask)  # written through a private temporary file
         if not bpy.app.background:
             webbrowser.open(path.resolve().as_uri())
         self.report({"INFO"}, f"Report written to {path}")

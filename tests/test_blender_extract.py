@@ -119,6 +119,34 @@ def test_extract_creates_bound_animated_armature(ctx, fake):
     assert len(bpy.data.collections["ReebRig Structure"].objects) == 16
 
 
+def test_report_button_writes_the_report_with_workbench_stills(ctx, fake, tmp_path):
+    result, _, _, source = fake
+    s = ctx.scene.reebrig
+    s.source = source
+    assert bpy.ops.reebrig.extract() == {"FINISHED"}
+    scene_name = ctx.scene.name
+
+    def state():
+        return (_snapshot(), sorted(sc.name for sc in bpy.data.scenes),
+                sorted(c.name for c in bpy.data.cameras), sorted(w.name for w in bpy.data.worlds),
+                ctx.scene.frame_current, ctx.scene.render.engine)
+
+    before = state()
+    path = tmp_path / "report.html"
+    assert bpy.ops.reebrig.report(filepath=str(path)) == {"FINISHED"}
+    assert state() == before and ctx.scene.name == scene_name  # nothing of the scene changed
+    page = path.read_text()
+    report = import_module(batch.package().__name__ + ".core.output.report")
+    for section in report.SECTIONS:
+        assert (f'<section id="{section}">' in page) == (section != "truth")
+    assert "Without Blender" not in page  # the bound rest mesh was rendered
+    assert page.count("data:image/png;base64,") >= 2
+    s.truth = str(tmp_path / "missing.json")
+    with pytest.raises(RuntimeError, match="missing.json"):
+        bpy.ops.reebrig.report(filepath=str(tmp_path / "other.html"))
+    assert not (tmp_path / "other.html").exists()
+
+
 @pytest.mark.parametrize("kind", ["structure", "input"])
 def test_extract_error_leaves_scene_unchanged(ctx, fake, kind):
     _, state, errors, source = fake

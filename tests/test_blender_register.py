@@ -103,6 +103,7 @@ def test_panels_draw_without_errors():
         log = draw(sidebar.REEBRIG_PT_result)
         assert ("label", "10 frame(s) topologically incoherent") in log
         assert ("label", "Joints: 2") in log
+        assert ("prop", "truth") in log and ("operator", "reebrig.report") in log
         bpy.data.objects.remove(arm)
     finally:
         pkg.unregister()

@@ -23,6 +23,7 @@ import html
 import io
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -638,7 +639,16 @@ def write_report(path, result: KinematicResult, truth=None, renders=None,
     """
     page, data = build_report(result, truth, renders, title)
     write_text_atomic(page, path)
+    _readable(path)
     return data
+
+
+def _readable(path) -> None:
+    """The permissions of a new file under the umask (the atomic write's temporary file is
+    private)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
 
 
 def write_index(path, entries, title: str = "ReebRig reports") -> None:
@@ -669,3 +679,4 @@ def write_index(path, entries, title: str = "ReebRig reports") -> None:
             + _table(["case"] + [label for _, label, _ in keys], rows, "index")
             + "</body></html>\n")
     write_text_atomic(page, path)
+    _readable(path)
