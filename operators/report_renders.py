@@ -1,9 +1,9 @@
 """Workbench stills for the quality report (``core.output.report`` draws everything else).
 
 ``report_renders`` renders, in a temporary scene that is removed afterwards (the user's scenes
-are not changed), the rest-frame mesh with the extracted skeleton from the front and the side
-(with each joint's pixel position, so the report names the joints), and for chosen frames the
-captured mesh with the ground-truth skeleton and with the result side by side. ``write_report``
+are not changed), the rest-frame mesh from the front and the side, and each worst frame's
+captured mesh twice (for the truth and for the result), each still with the pixel positions of
+the skeleton's joints, so the report draws the skeleton over it and names the joints. ``write_report``
 is what ``batch.py --report`` and the sidebar's Report button call.
 """
 
@@ -21,36 +21,7 @@ from .writers import mesh_from_arrays
 # A body seen from the front or the side in portrait; the report shows two side by side.
 SIZE = (480, 640)
 MESH_COLOUR = (0.75, 0.78, 0.82, 1.0)
-RESULT_COLOUR = (0.94, 0.44, 0.06, 1.0)     # report.RESULT_COLOUR
-TRUTH_COLOUR = (0.13, 0.63, 0.31, 1.0)      # report.TRUTH_COLOUR
 BACKGROUND = (0.93, 0.93, 0.93)
-
-
-def stick_arrays(joints, parents):
-    """Vertices and triangles of one slim octahedron per parent-to-joint segment."""
-    joints = np.asarray(joints, dtype=float)
-    verts, faces = [], []
-    for j, p in enumerate(parents):
-        if p < 0:
-            continue
-        head, tail = joints[p], joints[j]
-        axis = tail - head
-        length = float(np.linalg.norm(axis))
-        if length < 1e-9:
-            continue
-        y = axis / length
-        helper = np.array([0.0, 0.0, 1.0]) if abs(y[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-        x = np.cross(y, helper)
-        x /= np.linalg.norm(x)
-        z = np.cross(x, y)
-        r = 0.1 * length
-        mid = head + 0.2 * axis
-        base = len(verts)
-        verts += [head, mid + r * x, mid + r * z, mid - r * x, mid - r * z, tail]
-        for k in range(4):
-            a, b = base + 1 + k, base + 1 + (k + 1) % 4
-            faces += [(base, b, a), (a, b, base + 5)]
-    return np.array(verts).reshape(-1, 3), np.array(faces, dtype=np.int64).reshape(-1, 3)
 
 
 def _view_direction(facing, view: str) -> np.ndarray:
@@ -61,8 +32,8 @@ def _view_direction(facing, view: str) -> np.ndarray:
     return np.cross(right, np.array([0.0, 0.0, 1.0]))
 
 
-def render_still(vertices, faces, joints, parents, direction, colour, size=SIZE):
-    """One orthographic Workbench still of a mesh (x-ray) and a skeleton.
+def render_still(vertices, faces, joints, direction, size=SIZE):
+    """One orthographic Workbench still of a mesh framing it and the joints.
 
     Returns
     -------
@@ -81,16 +52,12 @@ def render_still(vertices, faces, joints, parents, direction, colour, size=SIZE)
     fd, path = tempfile.mkstemp(prefix="reebrig-report-", suffix=".png")
     os.close(fd)
     try:
-        def add(name, verts, tris, rgba):
-            obj = bpy.data.objects.new(name, mesh_from_arrays(name, verts, tris))
-            obj.color = rgba
-            scene.collection.objects.link(obj)
-            made.append(obj)
-
-        add("ReebRigReportMesh", vertices, faces, MESH_COLOUR)
-        sticks = stick_arrays(joints, parents)
-        if len(sticks[1]):
-            add("ReebRigReportBones", *sticks, colour)
+        # the report draws the skeleton over the still from the joints' pixel positions
+        obj = bpy.data.objects.new("ReebRigReportMesh",
+                                   mesh_from_arrays("ReebRigReportMesh", vertices, faces))
+        obj.color = MESH_COLOUR
+        scene.collection.objects.link(obj)
+        made.append(obj)
         points = np.vstack([np.asarray(vertices, float), np.asarray(joints, float)])
         lo, hi = points.min(axis=0), points.max(axis=0)
         centre = 0.5 * (lo + hi)
@@ -164,19 +131,17 @@ def report_renders(result, rest_mesh, truth=None, capture=None) -> dict:
     rest = result.rest_positions()
     renders = {"rest": []}
     for view in ("front", "side"):
-        png, px = render_still(vertices, faces, rest, result.parents,
-                               _view_direction(facing, view), RESULT_COLOUR)
+        png, px = render_still(vertices, faces, rest, _view_direction(facing, view))
         renders["rest"].append({"view": view, "png": png, "joints_px": px})
     if truth is not None and capture is not None:
         renders["worst"] = {}
         front = _view_direction(facing, "front")
         for frame in report_core.worst_frames(result, truth):
             mesh_v, mesh_f = _arrays(capture.load(list(capture.frames).index(frame)))
-            truth_png, truth_px = render_still(mesh_v, mesh_f, truth.positions[truth.frames.index(frame)],
-                                        truth.parent_indices(), front, TRUTH_COLOUR)
-            result_png, result_px = render_still(mesh_v, mesh_f,
-                                         result.positions[result.frame_index(frame)],
-                                         result.parents, front, RESULT_COLOUR)
+            truth_png, truth_px = render_still(
+                mesh_v, mesh_f, truth.positions[truth.frames.index(frame)], front)
+            result_png, result_px = render_still(
+                mesh_v, mesh_f, result.positions[result.frame_index(frame)], front)
             renders["worst"][frame] = {"truth_png": truth_png, "truth_px": truth_px,
                                        "result_png": result_png, "result_px": result_px}
     return renders

@@ -31,7 +31,7 @@ from core.synthetic import captures as synthetic
 pytestmark = pytest.mark.blender
 pytest.importorskip("bpy")
 
-FRAMES = 14
+FRAMES = 12
 CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update",
                   "--disable-sync"]
