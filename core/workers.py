@@ -102,16 +102,20 @@ def process_pool(jobs: int, initializer=None, initargs=()) -> ProcessPoolExecuto
 
 
 def stop_pool(executor) -> None:
-    """Shut a pool down now: queued work cancelled, running workers terminated (an interrupted
+    """Shut a pool down now: running workers terminated, queued work cancelled (an interrupted
     or cancelled run must not leave processes busy with frames nobody will read). Python 3.11's
     executor has no public way to stop running workers; ``_processes`` is its table of them."""
     if executor is None:
         return
     processes = list((getattr(executor, "_processes", None) or {}).values())
-    executor.shutdown(wait=False, cancel_futures=True)
+    # Workers first: the executor then takes the path it has for workers that died (it
+    # closes its queue's reader, so its feeder thread cannot block on a pipe nobody reads).
     for process in processes:
         if process.is_alive():
             process.terminate()
+    executor.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.join(timeout=5)
 
 
 def _boot(globals_: dict) -> None:

@@ -6,6 +6,8 @@ window redraws, the progress bar and status text follow each stage and frame, an
 once the pipeline has finished, so an error or a cancel leaves it as it was.
 """
 
+import re
+
 import bpy
 
 from ..core import pipeline
@@ -62,10 +64,27 @@ def apply_output(context, output):
     return objects
 
 
+#: The batch options that core's messages name, as the sidebar calls them.
+UI_NAMES = {
+    "--topology auto": "Topology 'Auto'", "--topology": "Topology", "--ends": "End Points",
+    "--frames": "Frame Range", "--cache": "Cache", "--rest-frame": "Rest Frame",
+    "--max-vertices": "Size Guards > Vertices per Frame",
+    "--max-total-vertices": "Size Guards > Frames x Vertices",
+    "--max-voxels": "Size Guards > Hull Voxels", "--max-graph": "Size Guards > Reeb Regions",
+    "--scale": "Scale", "--up": "Up Axis", "--meshes": "Source", "--multiview": "Source"}
+
+
+def ui_message(text: str) -> str:
+    """A core message with the batch options it names replaced by the sidebar's names."""
+    for option in sorted(UI_NAMES, key=len, reverse=True):
+        text = re.sub(re.escape(option) + r"\b(?!-)", UI_NAMES[option], text)
+    return text
+
+
 def report_error(operator, exc):
     """One line in the interface, never a traceback; ``{'CANCELLED'}`` (no undo step)."""
     if isinstance(exc, ReebRigError):
-        operator.report({"ERROR"}, str(exc))
+        operator.report({"ERROR"}, ui_message(str(exc)))
     else:  # a bug: one line too; the traceback on the console only with REEBRIG_DEBUG
         import os
         import traceback
