@@ -6,6 +6,7 @@
                     [--blend OUT.blend] [--bvh OUT.bvh] [--fbx OUT.fbx] [--frames FIRST:LAST]
                     [--topology human|auto] [--ends N] [--up Z|Y] [--scale S] [--fps F]
                     [--jobs N] [--cache DIR] [--progress text|json] [--naming PRESET]
+                    [--rigify]
     blender -b --python-exit-code 1 --python batch.py -- <the same arguments>
 
 Exit status: 0 success; 2 bad input or usage (one line naming the file or option); 3 the data
@@ -104,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--progress", choices=("text", "json"), default="text")
     parser.add_argument("--naming", choices=("blender", "mixamo", "unreal"), default="blender",
                         help="bone naming preset of the BVH/FBX")
+    parser.add_argument("--rigify", action="store_true",
+                        help="--blend: add a Rigify rig (IK/FK controls) keyed on every frame; "
+                        "a non-human result keeps the plain armature, with a note")
     parser.add_argument("--output-dir", metavar="DIR", help="--demo: where to write (default demo_output/)")
     return parser
 
@@ -135,6 +139,8 @@ def check_args(args) -> None:
             folder = Path(value).resolve().parent
             if not folder.is_dir():
                 raise UsageError(f"--{option}: folder {folder} does not exist")
+    if args.rigify and not args.blend:
+        raise UsageError("--rigify: needs --blend (the Rigify rig is written into the .blend)")
     source = args.meshes or args.multiview
     if source is not None and not Path(source).exists():
         option = "--meshes" if args.meshes else "--multiview"
@@ -239,7 +245,7 @@ def run(args, out=None, err=None) -> int:
             up=args.up, scale=args.scale, fps=args.fps, jobs=args.jobs, cache=args.cache,
             rest_frame=args.rest_frame)
         output = pipeline.run_pipeline(options, on_progress=Reporter(args.progress, err))
-        write_outputs(pkg, output, args, outputs)
+        write_outputs(pkg, output, args, outputs, out=out)
         outputs.commit()
         result = output.result
         print(f"{len(result.frames)} frames, {result.n_joints} joints, "
@@ -284,7 +290,7 @@ def alembic_capture(pkg, path: str, frames):
     return sequence.capture_from_scene(bpy.context, collection, frames=frames)
 
 
-def write_outputs(pkg, output, args, outputs: Outputs) -> None:
+def write_outputs(pkg, output, args, outputs: Outputs, out=None) -> None:
     """Write every requested output to temporary files (committed by the caller)."""
     from importlib import import_module
     result = output.result
@@ -301,12 +307,27 @@ def write_outputs(pkg, output, args, outputs: Outputs) -> None:
         if args.fbx:
             writers.write_fbx(outputs.temp(args.fbx), scene_objects, naming=args.naming,
                               fps=args.fps)
+        if args.rigify:
+            add_rigify(pkg, scene_objects["armature"], result, out)
         if args.blend:
             writers.write_blend(outputs.temp(args.blend))
         if args.render:
             frames = result.frames
             writers.render_preview(outputs.temp(args.render), scene_objects,
                                    frame=frames[len(frames) // 2])
+
+
+def add_rigify(pkg, armature, result, out=None) -> None:
+    """The Rigify rig of ``--rigify``; a non-human result keeps the plain armature (one note)."""
+    import bpy
+    from importlib import import_module
+    rigify_rig = import_module(f"{pkg.__name__}.operators.rigify_rig")
+    try:
+        _, rig = rigify_rig.build_rigify(bpy.context, armature, result)
+    except rigify_rig.NotHuman as exc:
+        print(f"rigify: {exc}: the .blend has the plain armature only", file=out)
+        return
+    print(f"rigify: {rig.name} keyed on {result.n_frames} frames", file=out)
 
 
 def main(argv: list[str] | None = None, out=None, err=None) -> int:

@@ -7,7 +7,7 @@ draw function) pairs); ``register`` collects them.
 from importlib import import_module
 
 MODULES = ("op_import", "op_demo", "op_extract", "op_bind", "op_export", "op_structure",
-           "import_multiview", "render_silhouettes", "blender_cameras")
+           "op_rigify", "import_multiview", "render_silhouettes", "blender_cameras")
 
 _classes = []
 _menus = []
