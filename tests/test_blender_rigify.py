@@ -52,24 +52,44 @@ def _extracted(context, result, name="Walker"):
     return arm
 
 
+def _ends(result) -> dict:
+    """DEFORM_ENDS, with the clavicles' starts and the toe tips when the result has them."""
+    ends = dict(DEFORM_ENDS)
+    for side in (".L", ".R"):
+        if "shoulder" + side in result.joint_names:
+            ends["shoulder" + side] = ("DEF-shoulder" + side, False)
+        if f"toe{side}_end" in result.joint_names:
+            ends[f"toe{side}_end"] = ("DEF-toe" + side, True)
+    return ends
+
+
 def _deform_error(context, rig, result) -> np.ndarray:
-    """(F, J) distance of each joint of DEFORM_ENDS to its deform bone's end, in heights."""
+    """(F, J) distance of each joint of :func:`_ends` to its deform bone's end, in heights."""
     rig.update_tag()  # the IK/FK switches are custom properties read by drivers
-    names = list(DEFORM_ENDS)
+    ends = _ends(result)
+    names = list(ends)
     err = np.empty((result.n_frames, len(names)))
     world = np.array(rig.matrix_world)
     for f, frame in enumerate(result.frames):
         context.scene.frame_set(frame)
         for k, joint in enumerate(names):
-            bone, tail = DEFORM_ENDS[joint]
+            bone, tail = ends[joint]
             pb = rig.pose.bones[bone]
             p = world[:3, :3] @ np.array(pb.tail if tail else pb.head) + world[:3, 3]
             err[f, k] = np.linalg.norm(p - result.positions[f, result.joint_index(joint)])
     return err / HEIGHT
 
 
-def test_rigify_rig_follows_the_result_in_ik_and_fk(ctx):
-    result = walking_result(n_frames=14, seed=2, big=True)
+def _canonical():
+    """The synthetic body's whole skeleton (clavicles, toe tips) on a short arm swing."""
+    synthetic = import_module(f"{batch.package().__name__}.core.synthetic.captures")
+    return synthetic.motion_result(synthetic.arm_swing(frames=12))
+
+
+@pytest.mark.parametrize("make", [lambda: walking_result(n_frames=14, seed=2, big=True),
+                                  _canonical], ids=["walking", "canonical"])
+def test_rigify_rig_follows_the_result_in_ik_and_fk(ctx, make):
+    result = make()
     source = _extracted(ctx, result)
     before = _snapshot()
     assert bpy.ops.reebrig.rigify() == {"FINISHED"}
@@ -109,15 +129,16 @@ def test_rigify_rig_follows_the_result_in_ik_and_fk(ctx):
     err_fk = _deform_error(ctx, rig, result)
     assert err_ik.max() < 0.01, err_ik.max()
     assert err_fk.max() < 0.01, err_fk.max()
-    # the switch chooses between the two sets of keys: without its IK foot's keys, the left
-    # leg is lost in IK and still right in FK
-    for curve in [c for c in bag.fcurves if '"foot_ik.L"' in c.data_path]:
+    # the switch chooses between the two sets of keys: without the keys of its IK foot and
+    # hand, the left limbs are lost in IK and still right in FK
+    for curve in [c for c in bag.fcurves if '"foot_ik.L"' in c.data_path
+                  or '"hand_ik.L"' in c.data_path]:
         bag.fcurves.remove(curve)
-    foot = list(DEFORM_ENDS).index("foot.L")
-    assert _deform_error(ctx, rig, result)[:, foot].max() < 0.01
+    ends = [list(_ends(result)).index(j) for j in ("foot.L", "hand.L")]
+    assert _deform_error(ctx, rig, result)[:, ends].max() < 0.01
     for pb in parents:
         pb["IK_FK"] = 0.0
-    assert _deform_error(ctx, rig, result)[:, foot].max() > 0.05
+    assert _deform_error(ctx, rig, result)[:, ends].max() > 0.05
 
 
 def test_non_human_result_keeps_the_plain_armature(ctx):

@@ -78,7 +78,10 @@ def _split(lengths, parts: int) -> list:
     longest pieces cut first."""
     k = [1] * len(lengths)
     while sum(k) < parts:
-        i = int(np.argmax([length / n for length, n in zip(lengths, k)]))
+        piece = np.array([length / n for length, n in zip(lengths, k)])
+        # links of equal length (to float32 rounding) split the lower one first, so that the
+        # rest pose read back from Blender gives the same cuts
+        i = int(np.flatnonzero(piece >= piece.max() * (1 - 1e-5))[0])
         k[i] += 1
     return k
 

@@ -591,6 +591,27 @@ def demo_capture(out_dir, cameras: int = 0, jobs: int = 1, progress=None,
                          progress=progress)
 
 
+def motion_result(motion: Motion):
+    """The motion's whole canonical skeleton (clavicles and toe tips included) as a result.
+
+    The joints are ordered parents first, as the result contract asks; this is the skeleton a
+    perfect extraction would give (used to check the rig writers on real proportions).
+    """
+    from ..formats.result import KinematicResult
+    order, placed = [], set()
+    while len(order) < len(JOINTS):
+        for j, parent in enumerate(FK_PARENTS):
+            if j not in placed and (parent is None or J[parent] in placed):
+                order.append(j)
+                placed.add(j)
+    new = {j: k for k, j in enumerate(order)}
+    parents = [-1 if FK_PARENTS[j] is None else new[J[FK_PARENTS[j]]] for j in order]
+    return KinematicResult(frames=list(motion.frames), joint_names=[JOINTS[j] for j in order],
+                           parents=parents, positions=motion.positions[:, order],
+                           intervals=[{"start": motion.frames[0], "end": motion.frames[-1],
+                                       "coherent": True}])
+
+
 # --------------------------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------------------------
