@@ -58,6 +58,12 @@ SWING_CONTROLS = {"thigh_ik": ("thigh", "shin", "foot", True),
                   "upper_arm_ik": ("upper_arm", "forearm", "hand", True),
                   "upper_arm_ik_target": ("upper_arm", "forearm", "hand", True),
                   "MCH-forearm_ik": ("upper_arm", "forearm", "hand", False)}
+#: A limb straight in the rest pose is bent by moving its middle joint this fraction of the
+#: upper bone's length the way the metarig's own knee or elbow is bent: Rigify needs a bend to
+#: find the limb's bend direction (``limb_rigs.compute_elbow_vector`` fails on a straight
+#: chain). On a 0.43 m thigh that is 0.9 mm (0.05% H); the knee's offset turns with the thigh
+#: in the rig and with the shin in the capture, so the foot may be off by up to twice that.
+STRAIGHT_NUDGE = 0.002
 HELPER_PREFIX = "RRT-"
 CONSTRAINT_NAME = "ReebRig bake"
 _DATA_KINDS = ("objects", "armatures", "meshes", "actions", "texts", "collections")
@@ -171,12 +177,35 @@ def _similarity(orig_head, orig_tail, new_head, new_tail, body):
     return (lambda p: new_head + scale * rot @ (np.asarray(p) - orig_head)), rot
 
 
+def _bend_straight_limbs(ebones, orig, maps) -> None:
+    """Bend each limb that is straight in the rest pose a little (:data:`STRAIGHT_NUDGE`)."""
+    for upper, lower in (("thigh", "shin"), ("upper_arm", "forearm")):
+        for side in (".L", ".R"):
+            a, b = ebones.get(upper + side), ebones.get(lower + side)
+            if a is None or b is None or b.parent != a:
+                continue
+            ya, yb = np.array(a.vector), np.array(b.vector)
+            if np.linalg.norm(np.cross(ya, yb)) >= 1e-2 * np.linalg.norm(ya) * np.linalg.norm(yb):
+                continue
+            # the metarig's own knee (elbow) offset from its hip-ankle line, carried over
+            h0, m0, t0 = orig[a.name][0], orig[a.name][1], orig[b.name][1]
+            line = (t0 - h0) / np.linalg.norm(t0 - h0)
+            offset = maps[a.name][1] @ ((m0 - h0) - np.dot(m0 - h0, line) * line)
+            line = (np.array(b.tail) - np.array(a.head)) / np.linalg.norm(ya + yb)
+            offset -= np.dot(offset, line) * line
+            if np.linalg.norm(offset) < 1e-12:
+                continue
+            middle = np.array(a.tail) + STRAIGHT_NUDGE * np.linalg.norm(ya) * (
+                offset / np.linalg.norm(offset))
+            a.tail = b.head = middle
+
+
 def _roll_to_bend(ebones, orig) -> None:
     """Roll each limb's two long bones so that their X axis is the limb's rest bend axis.
 
     Rigify bends a limb's IK chain about the bones' X axis; with the axis on the fitted bend
     the IK reproduces the captured bend plane. The metarig's own rolls give the sign (its
-    knees and elbows are slightly bent); a straight fitted limb keeps the mapped roll.
+    knees and elbows are slightly bent); the rest limbs are bent (:func:`_bend_straight_limbs`).
     """
     for upper, lower in (("thigh", "shin"), ("upper_arm", "forearm")):
         for side in (".L", ".R"):
@@ -185,7 +214,7 @@ def _roll_to_bend(ebones, orig) -> None:
                 continue
             ya, yb = np.array(a.vector), np.array(b.vector)
             bend = np.cross(ya, yb)
-            if np.linalg.norm(bend) < 1e-2 * np.linalg.norm(ya) * np.linalg.norm(yb):
+            if np.linalg.norm(bend) < 1e-5 * np.linalg.norm(ya) * np.linalg.norm(yb):
                 continue
             h0, t0, z0 = orig[a.name]
             y0 = (t0 - h0) / np.linalg.norm(t0 - h0)
@@ -236,6 +265,7 @@ def write_metarig(context, layout, name: str, collection):
 
         for eb in [eb for eb in ebones if eb.parent is None]:
             place(eb)
+        _bend_straight_limbs(ebones, orig, maps)
         _roll_to_bend(ebones, orig)
         for eb in ebones:
             if connected[eb.name] and eb.parent is not None and np.allclose(

@@ -86,8 +86,23 @@ def _canonical():
     return synthetic.motion_result(synthetic.arm_swing(frames=12))
 
 
+def _straight():
+    """The walking result with legs and arms straight in the rest pose (a T-pose capture):
+    Rigify cannot generate a straight limb, so the metarig bends it by a hair."""
+    import test_blender_armature as armature_test
+    rest = armature_test.REST.copy()
+    for upper in (6, 10, 14, 18):  # thigh -> shin -> foot, upper arm -> forearm -> hand
+        a, c = rest[upper], rest[upper + 2]
+        rest[upper + 1] = a + (c - a) * np.linalg.norm(rest[upper + 1] - a) / np.linalg.norm(c - a)
+    saved, armature_test.REST = armature_test.REST, rest
+    try:
+        return walking_result(n_frames=10, seed=7, big=True)
+    finally:
+        armature_test.REST = saved
+
+
 @pytest.mark.parametrize("make", [lambda: walking_result(n_frames=14, seed=2, big=True),
-                                  _canonical], ids=["walking", "canonical"])
+                                  _canonical, _straight], ids=["walking", "canonical", "straight"])
 def test_rigify_rig_follows_the_result_in_ik_and_fk(ctx, make):
     result = make()
     source = _extracted(ctx, result)
@@ -97,10 +112,13 @@ def test_rigify_rig_follows_the_result_in_ik_and_fk(ctx, make):
     assert rig.name == "Walker.rig" and "rig_id" in rig.data  # a generated Rigify rig
     metarig = bpy.data.objects["Walker.metarig"]
     assert metarig.data.rigify_target_rig == rig and "face" not in metarig.data.bones
-    # the metarig's bones sit on the rest joints
+    # the metarig's bones sit on the rest joints (knees and elbows of limbs straight at rest
+    # bent by a hair)
     rest = result.rest_positions()
-    assert np.allclose(metarig.data.bones["shin.L"].head_local,
-                       rest[result.joint_index("shin.L")], atol=1e-5)
+    for bone in ("foot.L", "hand.R", "spine.006", "shin.L", "forearm.R"):
+        nudge = 0.0 if bone in ("foot.L", "hand.R", "spine.006") else 0.002 * HEIGHT
+        joint = rest[result.joint_index(bone if bone != "spine.006" else "head")]
+        assert np.linalg.norm(np.array(metarig.data.bones[bone].head_local) - joint) < nudge + 1e-5
     # nothing temporary is left: the bake's copy, its action, its constraints
     now = _snapshot()
     assert set(now["objects"]) - set(before["objects"]) >= {"Walker.rig", "Walker.metarig"}
