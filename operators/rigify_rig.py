@@ -445,98 +445,6 @@ def bake_motion(context, rig, source, result, sources: dict, swings: dict) -> No
             bpy.data.actions.remove(action)
 
 
-def deform_pieces(rig, layout, bone_of, source) -> dict:
-    """Source bone -> the rig's deform bones along it, each with its (start, end) fraction of
-    the source bone (Rigify cuts thighs, shins, upper arms and forearms in two)."""
-    world = np.array(source.matrix_world)
-    rig_world = np.array(rig.matrix_world)
-    out = {}
-    for meta, spot in layout.items():
-        bone = source.data.bones.get(bone_of.get(spot.source, ""))
-        if bone is None:
-            continue
-        head = world[:3, :3] @ np.array(bone.head_local) + world[:3, 3]
-        axis = world[:3, :3] @ np.array(bone.tail_local) + world[:3, 3] - head
-        length2 = float(np.dot(axis, axis))
-        for name in ("DEF-" + meta, "DEF-" + meta + ".001", "DEF-" + meta + ".002"):
-            d = rig.data.bones.get(name)
-            if d is None:
-                continue
-            ends = [rig_world[:3, :3] @ np.array(p) + rig_world[:3, 3]
-                    for p in (d.head_local, d.tail_local)]
-            u = [float(np.dot(p - head, axis)) / length2 for p in ends]
-            off = max(np.linalg.norm(p - head - ui * axis) for p, ui in zip(ends, u))
-            # only the pieces lying along the source bone share its weights (the clavicle that
-            # follows the chest without a shoulder joint does not)
-            if off < 0.01 * np.sqrt(length2) and -0.01 < u[0] < u[1] < 1.01:
-                out.setdefault(bone.name, []).append((name, u[0], u[1]))
-    return {b: sorted(p, key=lambda x: x[1]) for b, p in out.items()}
-
-
-def _split_weights(u, pieces) -> np.ndarray:
-    """(V, K) shares of one source bone's weight among its K pieces, by where each vertex
-    projects along the bone: whole inside a piece's middle, blended linearly between the
-    middles of neighbouring pieces (no seam where Rigify cuts a limb in two)."""
-    centres = np.array([0.5 * (a + b) for _, a, b in pieces])
-    shares = np.empty((len(u), len(pieces)))
-    for k in range(len(pieces)):
-        shares[:, k] = np.interp(u, centres, np.eye(len(pieces))[k])
-    return shares
-
-
-def bind_followers(context, source, rig, pieces) -> list:
-    """For each mesh bound to ``source``: a linked copy bound to ``rig``'s deform bones.
-
-    The copy shares the mesh data (its vertex groups gain the ``DEF-*`` groups, which the plain
-    armature ignores); each source bone's weight is shared among its pieces
-    (:func:`_split_weights`). Returns the copies; the originals are left as they are.
-    """
-    followers = []
-    world = np.array(source.matrix_world)
-    for mesh_obj in [o for o in source.children if o.type == "MESH"]:
-        mods = [m for m in mesh_obj.modifiers if m.type == "ARMATURE" and m.object == source]
-        if not mods:
-            continue
-        copy = mesh_obj.copy()
-        copy.name = f"{mesh_obj.name}.rig"
-        for collection in mesh_obj.users_collection:
-            collection.objects.link(copy)
-        for mod in copy.modifiers:
-            if mod.type == "ARMATURE" and mod.object == source:
-                mod.object = rig
-        copy.parent = rig
-        copy.matrix_parent_inverse = rig.matrix_world.inverted()
-        copy.matrix_world = mesh_obj.matrix_world.copy()
-        mesh = mesh_obj.data
-        co = np.empty(3 * len(mesh.vertices))
-        mesh.vertices.foreach_get("co", co)
-        mw = np.array(mesh_obj.matrix_world)
-        verts = co.reshape(-1, 3) @ mw[:3, :3].T + mw[:3, 3]
-        groups = {g.index: g.name for g in mesh_obj.vertex_groups}
-        weights = {}
-        for v in mesh.vertices:
-            for g in v.groups:
-                name = groups.get(g.group)
-                if name in pieces and g.weight > 0:
-                    weights.setdefault(name, ([], []))
-                    weights[name][0].append(v.index)
-                    weights[name][1].append(g.weight)
-        for bone_name, (index, w) in weights.items():
-            bone = source.data.bones[bone_name]
-            head = world[:3, :3] @ np.array(bone.head_local) + world[:3, 3]
-            axis = world[:3, :3] @ np.array(bone.tail_local) + world[:3, 3] - head
-            u = (verts[index] - head) @ axis / np.dot(axis, axis)
-            shares = _split_weights(u, pieces[bone_name]) * np.asarray(w)[:, None]
-            for k, (deform, _, _) in enumerate(pieces[bone_name]):
-                group = copy.vertex_groups.get(deform) or copy.vertex_groups.new(name=deform)
-                quant = np.round(shares[:, k] * 1000).astype(int)
-                for level in np.unique(quant[quant > 0]):
-                    group.add([index[i] for i in np.flatnonzero(quant == level)],
-                              float(level) / 1000.0, "ADD")
-        followers.append(copy)
-    return followers
-
-
 def build_rigify(context, source, result, name: str | None = None):
     """Metarig, generated rig and baked motion for the ReebRig armature ``source``.
 
@@ -578,13 +486,7 @@ def build_rigify(context, source, result, name: str | None = None):
                   for control, spec in SWING_CONTROLS.items() for side in (".L", ".R")}
         bake_motion(context, rig, source, result, control_sources(rig, layout, bone_of),
                     swings)
-        followers = bind_followers(context, source, rig,
-                                   deform_pieces(rig, layout, bone_of, source))
         metarig.hide_set(True)
-        for follower in followers:  # one mesh on screen: the rig's
-            for mesh_obj in source.children:
-                if mesh_obj.data == follower.data and mesh_obj != follower:
-                    mesh_obj.hide_set(True)
         rig["reebrig_source"] = source.name
         _activate(context, rig)
     return metarig, rig
