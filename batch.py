@@ -7,6 +7,7 @@
                     [--topology human|auto] [--ends N] [--up Z|Y] [--scale S] [--fps F]
                     [--jobs N] [--cache DIR] [--progress text|json] [--naming PRESET]
                     [--report OUT.html [--truth ground_truth.json]]
+                    [--rigify]
     blender -b --python-exit-code 1 --python batch.py -- <the same arguments>
 
 Exit status: 0 success; 2 bad input or usage (one line naming the file or option); 3 the data
@@ -109,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--progress", choices=("text", "json"), default="text")
     parser.add_argument("--naming", choices=("blender", "mixamo", "unreal"), default="blender",
                         help="bone naming preset of the BVH/FBX")
+    parser.add_argument("--rigify", action="store_true",
+                        help="--blend: add a Rigify rig (IK/FK controls) keyed on every frame; "
+                        "a non-human result keeps the plain armature, with a note")
     parser.add_argument("--output-dir", metavar="DIR", help="--demo: where to write (default demo_output/)")
     return parser
 
@@ -142,6 +146,8 @@ def check_args(args) -> None:
                 raise UsageError(f"--{option}: folder {folder} does not exist")
     if args.truth is not None and not Path(args.truth).is_file():
         raise UsageError(f"--truth: {args.truth} not found")
+    if args.rigify and not args.blend:
+        raise UsageError("--rigify: needs --blend (the Rigify rig is written into the .blend)")
     source = args.meshes or args.multiview
     if source is not None and not Path(source).exists():
         option = "--meshes" if args.meshes else "--multiview"
@@ -250,7 +256,7 @@ def run(args, out=None, err=None) -> int:
         truth = None if ground_truth is None else \
             core_module("output.evaluate").read_ground_truth(ground_truth)
         output = pipeline.run_pipeline(options, on_progress=Reporter(args.progress, err))
-        write_outputs(pkg, output, args, outputs, truth=truth)
+        write_outputs(pkg, output, args, outputs, truth=truth, out=out)
         outputs.commit()
         result = output.result
         print(f"{len(result.frames)} frames, {result.n_joints} joints, "
@@ -294,7 +300,7 @@ def alembic_capture(pkg, path: str, frames):
     return sequence.capture_from_scene(bpy.context, collection, frames=frames)
 
 
-def write_outputs(pkg, output, args, outputs: Outputs, truth=None) -> None:
+def write_outputs(pkg, output, args, outputs: Outputs, truth=None, out=None) -> None:
     """Write every requested output to temporary files (committed by the caller)."""
     from importlib import import_module
     result = output.result
@@ -311,6 +317,8 @@ def write_outputs(pkg, output, args, outputs: Outputs, truth=None) -> None:
         if args.fbx:
             writers.write_fbx(outputs.temp(args.fbx), scene_objects, naming=args.naming,
                               fps=args.fps)
+        if args.rigify:
+            add_rigify(pkg, scene_objects["armature"], result, out)
         if args.blend:
             writers.write_blend(outputs.temp(args.blend))
         if args.render:
@@ -331,6 +339,19 @@ def write_report(pkg, output, path: str, truth=None) -> None:
         return
     renders = import_module(f"{pkg.__name__}.operators.report_renders")
     renders.write_report(path, output.result, output.rest_mesh, truth, output.capture)
+
+
+def add_rigify(pkg, armature, result, out=None) -> None:
+    """The Rigify rig of ``--rigify``; a non-human result keeps the plain armature (one note)."""
+    import bpy
+    from importlib import import_module
+    rigify_rig = import_module(f"{pkg.__name__}.operators.rigify_rig")
+    try:
+        _, rig = rigify_rig.build_rigify(bpy.context, armature, result)
+    except rigify_rig.NotHuman as exc:
+        print(f"rigify: {exc}: the .blend has the plain armature only", file=out)
+        return
+    print(f"rigify: {rig.name} keyed on {result.n_frames} frames", file=out)
 
 
 def main(argv: list[str] | None = None, out=None, err=None) -> int:
