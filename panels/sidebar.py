@@ -93,6 +93,7 @@ class REEBRIG_PT_result(_ReebRigPanel, bpy.types.Panel):
         row.operator("reebrig.show_structure", icon="MARKER")
         layout.prop(s, "truth")
         layout.operator("reebrig.report", icon="TEXT")
+        layout.operator("reebrig.rigify", icon="OUTLINER_OB_ARMATURE")
 
 
 class REEBRIG_PT_export(_ReebRigPanel, bpy.types.Panel):
