@@ -23,6 +23,9 @@ from .. import __version__
 from ..errors import InputError
 
 FORMAT = "reebrig-kinematics"
+#: Extras that belong to one run, not to the result: wall-clock seconds differ from run to run,
+#: and the same capture must give a byte-identical file (the quality report shows them).
+RUN_ONLY = frozenset({"timings"})
 VERSION = 1
 
 
@@ -113,7 +116,8 @@ class KinematicResult:
             "reebrig_version": self.reebrig_version,
         }
         for key, value in self.extras.items():
-            data[key] = jsonable(value)
+            if key not in RUN_ONLY:
+                data[key] = jsonable(value)
         return data
 
 
