@@ -15,11 +15,19 @@ Torso segments (pelvis, abdomen, thorax) are pairs of round cones side by side a
 body's left-right axis, so the trunk is wider than deep. The head's top surface lies at
 ``head_end``, the hands' tip surfaces at ``hand.L/R_end`` and the toes' at ``toe.L/R_end``, so
 those joints are also the extremities (surface tips) of the ground truth.
+
+Body shapes (:class:`BodyShape`): the canonical body above is slimmer than adults (upper arm
+0.025 H, thigh 0.045 H at the root). A :class:`BodyShape` changes the limb and trunk radii, the
+shoulder and hip joint spacing, the arm and leg lengths, and can add a loose skirt
+(:class:`Skirt`); :data:`PRESETS` names deterministic ones and :meth:`BodyShape.random` draws one
+from :data:`RANGES`. Radii live in :func:`segments_for`; joint spacing and lengths change the
+skeleton, so a motion is fitted to a shape by :func:`core.synthetic.captures.fit_to_body`.
+The default shape is the canonical body, bit for bit.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from scipy.sparse import csr_matrix
@@ -116,6 +124,280 @@ TREE_EXTRA = [("shoulder.L", "chest"), ("shoulder.L", "neck"),
               ("shoulder.R", "chest"), ("shoulder.R", "neck")]
 
 
+# --------------------------------------------------------------------------------------------
+# Body shapes
+# --------------------------------------------------------------------------------------------
+
+#: Documented range (fractions of H, or factors) of every :class:`BodyShape` field, with its
+#: source. Radii are at the segment's root; breadths and depths are full sizes.
+RANGES = {
+    # issue 12's adult ranges (upper-arm and thigh girths of adults, slim to heavy)
+    "upper_arm": (0.026, 0.036, "issue 12: adult upper-arm radius 0.026-0.036 H"),
+    "thigh": (0.045, 0.065, "issue 12: adult thigh radius 0.045-0.065 H"),
+    # Drillis & Contini's segment table as printed in Winter (Biomechanics and Motor Control
+    # of Human Movement, fig. 4.1): hip width 0.191 H, chest width 0.174 H, shoulder width
+    # 0.259 H (outer, the acromion-to-acromion span of the joints about 0.23 H); ranges
+    # about +-3 standard deviations of adult breadth/height ratios (CV 6-8 %), heavier bodies
+    # widened at the waist, where girth varies most.
+    "hip_breadth": (0.17, 0.24, "Winter/Drillis-Contini hip width 0.191 H, +-3 SD"),
+    "hip_depth": (0.11, 0.16, "adult buttock depth 0.12-0.15 H (ratio ~0.65 of hip width)"),
+    "waist_breadth": (0.15, 0.22, "adult waist breadth, slim to heavy"),
+    "waist_depth": (0.10, 0.17, "adult waist depth, slim to heavy (abdomen)"),
+    "chest_breadth": (0.155, 0.21, "Winter/Drillis-Contini chest width 0.174 H, +-3 SD"),
+    "chest_depth": (0.11, 0.16, "adult chest depth 0.12-0.14 H, +-3 SD"),
+    "shoulder_width": (0.21, 0.26, "between the shoulder joints; Winter 0.259 H outer width"),
+    "hip_width": (0.10, 0.135, "between the hip joint centres, 17-23 cm in adults"),
+    # CMU subjects' arms measure about 0.34 H shoulder to hand tip (short hand end sites),
+    # Winter's 0.44 H; arm/height and leg/height ratios vary by about 3 % (1 SD) in adults
+    "arm_scale": (0.92, 1.08, "arm length / the motion's, +-2.5 SD of arm/height (CV ~3 %)"),
+    "leg_scale": (0.94, 1.06, "leg length / the motion's, +-2 SD of leg/height (CV ~3 %)"),
+}
+#: Ranges of the skirt's fields (fractions of H).
+SKIRT_RANGES = {
+    "length": (0.20, 0.36, "waist (mid-spine joint) to hem: a mini skirt to knee length"),
+    "hem_radius": (0.13, 0.20, "hem radius: a straight to a flared skirt"),
+}
+
+
+@dataclass(frozen=True)
+class Skirt:
+    """A loose skirt: a capped cone hanging from the waist along the pelvis, not the legs.
+
+    ``length`` from the mid-spine joint along the pelvis axis (spine -> hips) to the hem,
+    ``hem_radius`` at the hem; its top radius covers the waist. Fractions of H.
+    """
+
+    length: float = 0.30
+    hem_radius: float = 0.16
+
+
+@dataclass(frozen=True)
+class BodyShape:
+    """The shape of a synthetic body, in fractions of its height H (see :data:`RANGES`).
+
+    Attributes
+    ----------
+    name : str
+    upper_arm, thigh : float
+        Root radius of the upper arm and the thigh. The rest of the limb follows in
+        proportion: the clavicle, upper arm, forearm (and the thigh, hip and shin) radii scale
+        by ``upper_arm / 0.025`` (``thigh / 0.045``), the canonical body's; the hand, ankle and
+        foot radii by the square root of that factor (hands and feet vary less with girth).
+    hip_breadth, hip_depth, waist_breadth, waist_depth, chest_breadth, chest_depth : float
+        Full breadth (left-right) and depth (front-back) of the trunk at the hips, waist
+        (mid-spine joint) and chest joints.
+    shoulder_width, hip_width : float or None
+        Distance between the two shoulder (upper-arm) joints and the two hip joints; None
+        keeps the motion's own.
+    arm_scale, leg_scale : float
+        Arm (shoulder to hand tip) and leg (hip to ankle) lengths relative to the motion's
+        skeleton; the fitted body is scaled back to height H.
+    skirt : Skirt or None
+    """
+
+    name: str = "canonical"
+    upper_arm: float = 0.025
+    thigh: float = 0.045
+    hip_breadth: float = 0.19
+    hip_depth: float = 0.12
+    waist_breadth: float = 0.164
+    waist_depth: float = 0.104
+    chest_breadth: float = 0.16
+    chest_depth: float = 0.11
+    shoulder_width: float | None = None
+    hip_width: float | None = None
+    arm_scale: float = 1.0
+    leg_scale: float = 1.0
+    skirt: Skirt | None = None
+
+    @property
+    def canonical_geometry(self) -> bool:
+        """True when the radii are the canonical body's (its segments are :data:`SEGMENTS`)."""
+        return replace(self, name="canonical", shoulder_width=None, hip_width=None,
+                       arm_scale=1.0, leg_scale=1.0, skirt=None) == CANONICAL
+
+    @property
+    def canonical_skeleton(self) -> bool:
+        """True when fitting a motion to this shape leaves its joints unchanged."""
+        return (self.shoulder_width is None and self.hip_width is None
+                and self.arm_scale == 1.0 and self.leg_scale == 1.0)
+
+    def to_dict(self) -> dict:
+        """The shape as plain JSON values (recorded in ``ground_truth.json``)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, doc: dict) -> "BodyShape":
+        doc = dict(doc)
+        if doc.get("skirt") is not None:
+            doc["skirt"] = Skirt(**doc["skirt"])
+        return cls(**doc)
+
+    def out_of_range(self) -> list:
+        """Names of the fields outside :data:`RANGES` (``skirt.*`` for the skirt's)."""
+        bad = []
+        for key, (lo, hi, _) in RANGES.items():
+            v = getattr(self, key)
+            if v is not None and not lo - 1e-12 <= v <= hi + 1e-12:
+                bad.append(key)
+        if self.skirt is not None:
+            for key, (lo, hi, _) in SKIRT_RANGES.items():
+                if not lo - 1e-12 <= getattr(self.skirt, key) <= hi + 1e-12:
+                    bad.append(f"skirt.{key}")
+        return bad
+
+    @classmethod
+    def random(cls, seed: int, skirt: bool | None = None, name: str | None = None):
+        """A shape drawn from :data:`RANGES` with ``numpy.random.default_rng(seed)``.
+
+        One "fullness" in [0, 1] drives every girth (limb radii, trunk depths and breadths
+        are correlated in people), each with its own +-0.15 jitter; joint spacing and
+        lengths are drawn independently. The hip joints are kept at least two thigh radii
+        plus 0.012 H apart, so the standing thighs part below the crotch (1.5 voxels of the
+        default grid; fused thighs would close a loop in every frame's surface). ``skirt``:
+        True, False or None (drawn with probability 0.3).
+        """
+        rng = np.random.default_rng(int(seed))
+        full = rng.uniform()
+
+        def girth(key):
+            lo, hi, _ = RANGES[key]
+            return float(lo + (hi - lo) * np.clip(full + rng.uniform(-0.15, 0.15), 0, 1))
+
+        def uniform(key, ranges=RANGES):
+            lo, hi, _ = ranges[key]
+            return float(rng.uniform(lo, hi))
+
+        vals = {k: girth(k) for k in ("upper_arm", "thigh", "hip_breadth", "hip_depth",
+                                      "waist_breadth", "waist_depth", "chest_breadth",
+                                      "chest_depth")}
+        for k in ("waist", "hip", "chest"):  # a trunk section is at least as broad as deep
+            vals[f"{k}_breadth"] = max(vals[f"{k}_breadth"], vals[f"{k}_depth"])
+        for k in ("shoulder_width", "hip_width", "arm_scale", "leg_scale"):
+            vals[k] = uniform(k)
+        vals["hip_width"] = float(min(max(vals["hip_width"], 2 * vals["thigh"] + 0.012),
+                                      RANGES["hip_width"][1]))
+        draw_skirt = rng.uniform() < 0.3
+        if skirt is None:
+            skirt = draw_skirt
+        sk = Skirt(uniform("length", SKIRT_RANGES), uniform("hem_radius", SKIRT_RANGES))
+        return cls(name=name or f"random{int(seed)}", skirt=sk if skirt else None, **vals)
+
+
+#: The canonical body (today's default): the segments below, the motion's own skeleton.
+CANONICAL = BodyShape()
+
+#: Named, deterministic body shapes, slim to heavy (all inside :data:`RANGES`).
+PRESETS = {
+    "slim": BodyShape("slim", upper_arm=0.027, thigh=0.047, hip_breadth=0.18, hip_depth=0.115,
+                      waist_breadth=0.155, waist_depth=0.102, chest_breadth=0.16,
+                      chest_depth=0.115, shoulder_width=0.225, hip_width=0.11),
+    "average": BodyShape("average", upper_arm=0.030, thigh=0.053, hip_breadth=0.195,
+                         hip_depth=0.13, waist_breadth=0.17, waist_depth=0.12,
+                         chest_breadth=0.175, chest_depth=0.13, shoulder_width=0.235,
+                         hip_width=0.115),
+    "athletic": BodyShape("athletic", upper_arm=0.033, thigh=0.056, hip_breadth=0.19,
+                          hip_depth=0.125, waist_breadth=0.165, waist_depth=0.115,
+                          chest_breadth=0.195, chest_depth=0.14, shoulder_width=0.255,
+                          hip_width=0.125),
+    "heavy": BodyShape("heavy", upper_arm=0.035, thigh=0.060, hip_breadth=0.225,
+                       hip_depth=0.15, waist_breadth=0.21, waist_depth=0.16,
+                       chest_breadth=0.20, chest_depth=0.155, shoulder_width=0.245,
+                       hip_width=0.135),
+    "long_limbed": BodyShape("long_limbed", upper_arm=0.028, thigh=0.050, hip_breadth=0.185,
+                             hip_depth=0.12, waist_breadth=0.16, waist_depth=0.11,
+                             chest_breadth=0.165, chest_depth=0.12, shoulder_width=0.235,
+                             hip_width=0.11, arm_scale=1.07, leg_scale=1.05),
+    "short_limbed": BodyShape("short_limbed", upper_arm=0.031, thigh=0.055, hip_breadth=0.2,
+                              hip_depth=0.13, waist_breadth=0.175, waist_depth=0.125,
+                              chest_breadth=0.18, chest_depth=0.13, shoulder_width=0.23,
+                              hip_width=0.125, arm_scale=0.93, leg_scale=0.95),
+    "skirt": BodyShape("skirt", upper_arm=0.028, thigh=0.052, hip_breadth=0.205,
+                       hip_depth=0.13, waist_breadth=0.16, waist_depth=0.11,
+                       chest_breadth=0.165, chest_depth=0.12, shoulder_width=0.22,
+                       hip_width=0.12, skirt=Skirt(length=0.30, hem_radius=0.16)),
+}
+
+
+def body_shape(name: str) -> BodyShape:
+    """A preset by name, ``canonical``, or ``random<seed>`` (:meth:`BodyShape.random`)."""
+    if name == "canonical":
+        return CANONICAL
+    if name in PRESETS:
+        return PRESETS[name]
+    if name.startswith("random") and name[6:].isdigit():
+        return BodyShape.random(int(name[6:]))
+    raise InputError(f"body: unknown body shape {name!r} (one of canonical, "
+                     f"{', '.join(PRESETS)}, random<seed>)")
+
+
+def _trunk(depth: float, breadth: float, what: str):
+    """Radius and half-spacing of a torso segment end of the given full depth and breadth."""
+    if not 0 < depth <= breadth:
+        raise InputError(f"body shape: {what} depth {depth} must be positive and at most "
+                         f"its breadth {breadth}")
+    return depth / 2.0, breadth / 2.0 - depth / 2.0
+
+
+def segments_for(shape: BodyShape | None = None) -> list:
+    """The segments (radii in fractions of H) of a body shape; :data:`SEGMENTS` for the
+    canonical one (the same objects, so the canonical body is unchanged bit for bit)."""
+    if shape is None or shape.canonical_geometry:
+        return SEGMENTS
+    if not shape.upper_arm > 0 or not shape.thigh > 0:
+        raise InputError("body shape: limb radii must be positive")
+    ka = shape.upper_arm / 0.025
+    kl = shape.thigh / 0.045
+    ha, hl = np.sqrt(ka), np.sqrt(kl)
+    hip = _trunk(shape.hip_depth, shape.hip_breadth, "hip")
+    waist = _trunk(shape.waist_depth, shape.waist_breadth, "waist")
+    chest = _trunk(shape.chest_depth, shape.chest_breadth, "chest")
+    neck = (0.040 * shape.chest_depth / 0.11, 0.015 * shape.chest_breadth / 0.16)
+    trunk = {"pelvis": (hip, waist), "abdomen": (waist, chest), "thorax": (chest, neck)}
+    limb = {"hip_bone": (kl, kl), "thigh": (kl, kl), "shin": (kl, hl), "heel": (hl, hl),
+            "foot": (hl, hl), "toe": (hl, hl), "clavicle": (ka, ka), "upper_arm": (ka, ka),
+            "forearm": (ka, ka), "hand": (ha, ha)}
+    out = []
+    for seg in SEGMENTS:
+        base = seg.name.split(".")[0]
+        if base in trunk:
+            (ra, wa), (rb, wb) = trunk[base]
+            out.append(replace(seg, ra=ra, rb=rb, wa=wa, wb=wb))
+        elif base in limb:
+            fa, fb = limb[base]
+            out.append(replace(seg, ra=seg.ra * fa, rb=seg.rb * fb))
+        else:
+            out.append(seg)
+    return out
+
+
+def capped_cone_sdf(p: np.ndarray, a, b, ra: float, rb: float) -> np.ndarray:
+    """Signed distance (N,) from points (N, 3) to a capped cone (flat discs of radius ra at
+    a and rb at b); exact (Inigo Quilez's formula), negative inside."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    ba = b - a
+    baba = float(ba @ ba)
+    pa = p - a
+    papa = np.einsum("ni,ni->n", pa, pa)
+    paba = (pa @ ba) / baba
+    x = np.sqrt(np.maximum(papa - paba * paba * baba, 0.0))
+    rba = rb - ra
+    cax = np.maximum(0.0, x - np.where(paba < 0.5, ra, rb))
+    cay = np.abs(paba - 0.5) - 0.5
+    k = rba * rba + baba
+    f = np.clip((rba * (x - ra) + paba * baba) / k, 0.0, 1.0)
+    cbx = x - ra - f * rba
+    cby = paba - f
+    s = np.where((cbx < 0.0) & (cay < 0.0), -1.0, 1.0)
+    return s * np.sqrt(np.minimum(cax * cax + cay * cay * baba, cbx * cbx + cby * cby * baba))
+
+
+#: Segments a skirt hangs over by construction: their contact with it is not self-contact.
+SKIRT_ATTACHED = ("pelvis", "abdomen", "hip_bone", "thigh", "shin")
+
+
+
 def rest_pose(height: float = 1.75, abduction: float = 8.0) -> np.ndarray:
     """The standing rest pose (len(JOINTS), 3): arms hanging ``abduction`` degrees out.
 
@@ -190,10 +472,15 @@ def heel_points(pose: np.ndarray, height: float) -> dict:
     return out
 
 
-def sole_heights(poses: np.ndarray, height: float) -> np.ndarray:
-    """Lowest sole point (heel, ball and toe-tip spheres) of each pose (..., J, 3) -> (...)."""
+def sole_heights(poses: np.ndarray, height: float, segments=None) -> np.ndarray:
+    """Lowest sole point (heel, ball and toe-tip spheres) of each pose (..., J, 3) -> (...).
+
+    ``segments`` gives the foot radii (default the canonical :data:`SEGMENTS`; a
+    :class:`BodyShape`'s are :func:`segments_for`).
+    """
     poses = np.asarray(poses, dtype=float)
-    r = {s.name.split(".")[0]: (s.ra * height, s.rb * height) for s in SEGMENTS}
+    r = {s.name.split(".")[0]: (s.ra * height, s.rb * height)
+         for s in (SEGMENTS if segments is None else segments)}
     heels = heel_points(poses, height)
     lows = []
     for s in ("L", "R"):
@@ -254,15 +541,24 @@ class Primitive:
     b: np.ndarray
     ra: float
     rb: float
+    kind: str = "round"  # "round" (round cone) or "capped" (the skirt's flat-ended cone)
+
+    def sdf(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance (N,) of points (N, 3) to this primitive."""
+        f = capped_cone_sdf if self.kind == "capped" else round_cone_sdf
+        return f(points, self.a, self.b, self.ra, self.rb)
 
 
 class Body:
-    """The canonical body of height H: geometry, mesh, contact and extremities of a pose.
+    """A body of height H (the canonical one by default): geometry, mesh, contact, extremities.
 
     Parameters
     ----------
     height : float
         Standing height H in metres; radii scale with it.
+    shape : BodyShape, optional
+        Radii and garment (default :data:`CANONICAL`). Its joint spacing and lengths are the
+        posed skeleton's business (:func:`core.synthetic.captures.fit_to_body`).
     voxel : float, optional
         Grid pitch of the signed-distance field (default H / 128).
     blend : float, optional
@@ -272,7 +568,9 @@ class Body:
     """
 
     def __init__(self, height: float = 1.75, voxel: float | None = None,
-                 blend: float | None = None):
+                 blend: float | None = None, shape: BodyShape | None = None):
+        self.shape = CANONICAL if shape is None else shape
+        self.segments = segments_for(self.shape)
         if not height > 0:
             raise InputError(f"height: must be positive, got {height}")
         self.height = float(height)
@@ -292,7 +590,8 @@ class Body:
         return pts
 
     def primitives(self, pose: np.ndarray) -> list:
-        """The round cones (world units) of a pose, each tagged with its segment index."""
+        """The round cones (world units) of a pose, each tagged with its segment index; a
+        skirt is a last ``"capped"`` primitive with segment index -1."""
         H = self.height
         pts = self.points(pose)
         lat_pelvis = _unit(pts["thigh.L"] - pts["thigh.R"])
@@ -300,7 +599,7 @@ class Body:
         lateral = {"pelvis": lat_pelvis, "thorax": lat_chest,
                    "abdomen": _unit(lat_pelvis + lat_chest, lat_chest)}
         out = []
-        for i, seg in enumerate(SEGMENTS):
+        for i, seg in enumerate(self.segments):
             a, b = pts[seg.a], pts[seg.b]
             ra, rb = seg.ra * H, seg.rb * H
             u = _unit(b - a, (0.0, 0.0, 1.0))
@@ -320,14 +619,28 @@ class Body:
                     a = top
                 b = top
             out.append(Primitive(i, a, b, ra, rb))
+        if self.shape.skirt is not None:
+            out.append(self._skirt(pts))
         return out
+
+    def _skirt(self, pts: dict) -> Primitive:
+        """The skirt: from the mid-spine joint down the pelvis axis (spine -> hips), its top
+        covering the waist's breadth, its hem ``hem_radius`` wide; rigid with the pelvis."""
+        H = self.height
+        sk = self.shape.skirt
+        seg = {s.name: s for s in self.segments}["pelvis"]
+        top = (seg.rb + seg.wb) * H + self.voxel
+        axis = _unit(pts["hips"] - pts["spine"], (0.0, 0.0, -1.0))
+        a = pts["spine"]
+        return Primitive(-1, a, a + sk.length * H * axis, top, max(sk.hem_radius * H, top),
+                         "capped")
 
     def sdf(self, points: np.ndarray, pose: np.ndarray) -> np.ndarray:
         """Signed distance (N,) of the body's smooth union at points (N, 3); negative inside."""
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         d = np.full(len(points), np.inf)
         for pr in self.primitives(pose):
-            d = smooth_min(d, round_cone_sdf(points, pr.a, pr.b, pr.ra, pr.rb), self.blend)
+            d = smooth_min(d, pr.sdf(points), self.blend)
         return d
 
     def field(self, pose: np.ndarray):
@@ -357,7 +670,7 @@ class Body:
             i1 = np.clip(np.ceil((np.maximum(p.a, p.b) + r - origin) / v).astype(int) + 1, 0, shape)
             axes = [origin[k] + v * np.arange(i0[k], i1[k]) for k in range(3)]
             grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-            d = round_cone_sdf(grid.reshape(-1, 3), p.a, p.b, p.ra, p.rb).reshape(grid.shape[:3])
+            d = p.sdf(grid.reshape(-1, 3)).reshape(grid.shape[:3])
             sl = tuple(slice(i0[k], i1[k]) for k in range(3))
             field[sl] = smooth_min(field[sl], d, self.blend)
         return field.astype(np.float32), origin
@@ -377,12 +690,15 @@ class Body:
     def contact_pairs(self, pose: np.ndarray) -> list:
         """Names of segment pairs in contact (see :meth:`contact`), sorted."""
         pts = self.points(pose)
+        segments = self.segments
         prims = self.primitives(pose)
+        skirts = [pr for pr in prims if pr.kind == "capped"]
+        prims = [pr for pr in prims if pr.kind != "capped"]
         v = self.voxel
         # samples along every primitive's axis, spaced half a voxel
         P, R, S, T = [], [], [], []
         for pr in prims:
-            seg = SEGMENTS[pr.segment]
+            seg = segments[pr.segment]
             n = max(2, int(np.ceil(np.linalg.norm(pr.b - pr.a) / (0.5 * v))) + 1)
             s = np.linspace(0.0, 1.0, n)
             p = pr.a + s[:, None] * (pr.b - pr.a)
@@ -393,10 +709,15 @@ class Body:
             R.append(pr.ra + s * (pr.rb - pr.ra))
             S.append(np.full(n, pr.segment))
         P, R, S, T = map(np.concatenate, (P, R, S, T))
-        nseg = len(SEGMENTS)
+        pairs = set()
+        for sk in skirts:  # a limb reaching the skirt's outside (not the legs inside it)
+            free = ~np.isin([segments[i].name.split(".")[0] for i in S], SKIRT_ATTACHED)
+            touch = free & (sk.sdf(P) - R < v)
+            pairs |= {tuple(sorted((segments[i].name, "skirt"))) for i in np.unique(S[touch])}
+        nseg = len(segments)
         adjacent = np.eye(nseg, dtype=bool)
-        for i, si in enumerate(SEGMENTS):
-            for k, sk in enumerate(SEGMENTS):
+        for i, si in enumerate(segments):
+            for k, sk in enumerate(segments):
                 if {si.a, si.b} & {sk.a, sk.b} or frozenset((si.name, sk.name)) in ATTACHED:
                     adjacent[i, k] = True
         # candidate pairs: surfaces closer than one voxel, segments not adjacent
@@ -404,18 +725,18 @@ class Body:
         gap[adjacent[S][:, S]] = np.inf
         ii, kk = np.nonzero(np.triu(gap < v, 1))
         if len(ii) == 0:
-            return []
+            return sorted(pairs)
         # path length along the skeleton tree between the two samples
-        nodes = sorted({n for s in SEGMENTS for n in (s.a, s.b)})
+        nodes = sorted({n for s in segments for n in (s.a, s.b)})
         nid = {n: i for i, n in enumerate(nodes)}
-        edges = [(s.a, s.b) for s in SEGMENTS] + TREE_EXTRA
+        edges = [(s.a, s.b) for s in segments] + TREE_EXTRA
         rows = [nid[a] for a, b in edges]
         cols = [nid[b] for a, b in edges]
         w = [max(np.linalg.norm(pts[a] - pts[b]), 1e-9) for a, b in edges]
         D = shortest_path(csr_matrix((w, (rows, cols)), shape=(len(nodes),) * 2), directed=False)
-        seg_len = np.array([np.linalg.norm(pts[s.b] - pts[s.a]) for s in SEGMENTS])
-        ea = np.array([nid[s.a] for s in SEGMENTS])
-        eb = np.array([nid[s.b] for s in SEGMENTS])
+        seg_len = np.array([np.linalg.norm(pts[s.b] - pts[s.a]) for s in segments])
+        ea = np.array([nid[s.a] for s in segments])
+        eb = np.array([nid[s.b] for s in segments])
 
         def ends(idx):
             sg = S[idx]
@@ -426,8 +747,8 @@ class Body:
             for nb, db in ends(kk):
                 path = np.minimum(path, da + D[na, nb] + db)
         hit = path > 2.0 * (R[ii] + R[kk])
-        pairs = {tuple(sorted((SEGMENTS[S[i]].name, SEGMENTS[S[k]].name)))
-                 for i, k in zip(ii[hit], kk[hit])}
+        pairs |= {tuple(sorted((segments[S[i]].name, segments[S[k]].name)))
+                  for i, k in zip(ii[hit], kk[hit])}
         return sorted(pairs)
 
     def contact(self, pose: np.ndarray) -> bool:
@@ -441,12 +762,15 @@ class Body:
         tree exceeds ``2 (ra + rb)``. The second condition ignores surfaces that touch only
         because their segments meet nearby (an upper arm and the thorax at the shoulder, a
         thigh and the pelvis at the hip) but keeps a hand on the hip, a hand on the head, or
-        an arm pressed to the side.
+        an arm pressed to the side. The radii are the body's own (its :class:`BodyShape`), so
+        fuller limbs touch more often. A skirt is in contact with a segment (other than the
+        trunk and legs it hangs over, :data:`SKIRT_ATTACHED`) whose sample spheres come
+        within one voxel of its surface.
         """
         return bool(self.contact_pairs(pose))
 
 
-def standing_height(pose: np.ndarray, height: float) -> float:
+def standing_height(pose: np.ndarray, height: float, segments=None) -> float:
     """Top of the head minus the lowest sole point of a pose (radii from ``height``)."""
     pose = np.asarray(pose, dtype=float)
-    return float(pose[J["head_end"], 2] - sole_heights(pose, height))
+    return float(pose[J["head_end"], 2] - sole_heights(pose, height, segments))

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .body import (ANKLE_HEIGHT, FK_PARENTS, J, JOINTS, SCORED, SCORED_PARENTS, EXTREMITIES,
-                   Body, rest_pose, sole_heights)
+from .body import (ANKLE_HEIGHT, CANONICAL, FK_PARENTS, J, JOINTS, SCORED, SCORED_PARENTS,
+                   EXTREMITIES, Body, BodyShape, rest_pose, segments_for, sole_heights)
 from ..errors import InputError
 from ..formats.ground_truth import FORMAT, VERSION
 from ..formats.result import jsonable
@@ -57,6 +57,8 @@ class Motion:
         The motion's own parameters (recorded in ``ground_truth.json``).
     frames : list of int
         Frame numbers (1, 2, ...).
+    shape : BodyShape
+        The body the skeleton was fitted to (:func:`fit_to_body`; default the canonical one).
     """
 
     name: str
@@ -66,6 +68,7 @@ class Motion:
     source: str
     parameters: dict = field(default_factory=dict)
     frames: list = field(default_factory=list)
+    shape: BodyShape = CANONICAL
 
     def __post_init__(self):
         self.positions = np.asarray(self.positions, dtype=float)
@@ -422,6 +425,139 @@ def bvh_motion(path, height: float = 1.75, stride: int = 4, start: int | None = 
 
 
 # --------------------------------------------------------------------------------------------
+# Fitting a motion to a body shape
+# --------------------------------------------------------------------------------------------
+
+_ARM_BONES = ("forearm", "hand", "hand_end")
+_LEG_BONES = ("shin", "foot")
+
+
+def fit_to_body(motion: Motion, shape: BodyShape) -> Motion:
+    """The motion re-posed for a body shape: its joint spacing and limb lengths, height H.
+
+    Bone directions are kept frame by frame; the bones from the clavicle start to the
+    shoulder joint and from the hips to each hip joint are widened along the line between the
+    two joints to the shape's ``shoulder_width`` and ``hip_width`` (when given); arm bones
+    (shoulder to hand tip) are scaled by ``arm_scale``, thigh and shin by ``leg_scale``. The
+    result is scaled uniformly back to the standing height H (the legs' length change is
+    the height change), put on the floor (every frame for the procedural motions, which
+    stand on it throughout; the clip's 2nd-percentile sole height for a BVH clip, as
+    :func:`bvh_motion` does) and centred. A shape with the motion's own skeleton
+    (:attr:`BodyShape.canonical_skeleton`) and the canonical feet keeps the joints bit for
+    bit, so a skirt changes no joint.
+    """
+    H = float(motion.height)
+    segments = segments_for(shape)
+    pos = motion.positions
+    same_feet = all(a.ra == b.ra and a.rb == b.rb for a, b in zip(segments, segments_for(None))
+                    if a.name.split(".")[0] in ("heel", "foot", "toe"))
+    if not (shape.canonical_skeleton and same_feet):
+        old = motion.positions
+        new = np.empty_like(old)
+        spacing = {}
+        for joint, width in (("thigh", shape.hip_width), ("upper_arm", shape.shoulder_width)):
+            if width is None:
+                continue
+            d = old[:, J[f"{joint}.L"]] - old[:, J[f"{joint}.R"]]
+            n = np.linalg.norm(d, axis=1, keepdims=True)
+            spacing[joint] = 0.5 * (width * H - n) * d / np.maximum(n, 1e-12)
+        for name in _ORDER:
+            j = J[name]
+            p = FK_PARENTS[j]
+            if p is None:
+                new[:, j] = old[:, j]
+                continue
+            bone = old[:, j] - old[:, J[p]]
+            base, _, side = name.partition(".")
+            side = side.replace("_end", "")
+            if name.endswith("_end") and base == "hand":
+                base = "hand_end"
+            if base in _ARM_BONES:
+                bone = bone * shape.arm_scale
+            elif base in _LEG_BONES:
+                bone = bone * shape.leg_scale
+            elif base in spacing and side in ("L", "R"):
+                bone = bone + (1.0 if side == "L" else -1.0) * spacing[base]
+            new[:, j] = new[:, J[p]] + bone
+        legs = np.mean([np.linalg.norm(old[0, J[f"shin.{s}"]] - old[0, J[f"thigh.{s}"]])
+                        + np.linalg.norm(old[0, J[f"foot.{s}"]] - old[0, J[f"shin.{s}"]])
+                        for s in ("L", "R")])
+        new *= H / (H + (shape.leg_scale - 1.0) * legs)
+        soles = sole_heights(new, H, segments)
+        if motion.name == "bvh":
+            new[..., 2] -= float(np.percentile(soles, 2.0))
+        else:
+            new[..., 2] -= soles[..., None]
+        pos = _centre(new)
+    params = dict(motion.parameters, body=shape.to_dict())
+    return Motion(motion.name, pos, motion.fps, H, motion.source, params, list(motion.frames),
+                  shape)
+
+
+# --------------------------------------------------------------------------------------------
+# Camera ring
+# --------------------------------------------------------------------------------------------
+
+def body_bounds(body: Body, positions: np.ndarray) -> np.ndarray:
+    """(2, 3) min/max corners of the body's surface over all poses (primitive boxes)."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for pose in positions:
+        for p in body.primitives(pose):
+            r = max(p.ra, p.rb)
+            lo = np.minimum(lo, np.minimum(p.a, p.b) - r)
+            hi = np.maximum(hi, np.maximum(p.a, p.b) + r)
+    return np.stack([lo, hi])
+
+
+def motion_volume(motion: Motion, body: Body) -> np.ndarray:
+    """The capture volume of a motion: every frame's whole body, with a margin.
+
+    The joints' box over all frames grown by 0.12 H (the canonical body's trunk and limbs
+    fit in it), joined with the body's own surface box over all frames (its primitives, so
+    fuller limbs, a skirt and a travelling or jumping motion are inside) grown by two voxels
+    plus the blend radius, and extended to the floor and to 1.04 H.
+    """
+    H = float(motion.height)
+    pos = motion.positions
+    lo = pos.reshape(-1, 3).min(axis=0) - 0.12 * H
+    hi = pos.reshape(-1, 3).max(axis=0) + 0.12 * H
+    lo[2], hi[2] = min(lo[2], -0.02 * H), max(hi[2], 1.04 * H)
+    surface = body_bounds(body, pos)
+    pad = 2.0 * body.voxel + body.blend
+    return np.stack([np.minimum(lo, surface[0] - pad), np.maximum(hi, surface[1] + pad)])
+
+
+def motion_ring(motion: Motion, body: Body, cameras: int = 15, image_size: int = 320):
+    """The camera ring that keeps the whole motion in every view.
+
+    The ring is centred on the motion's volume (:func:`motion_volume`), its radius the larger
+    of 4 H / 1.75 (the paper-like 4 m for a 1.75 m body) and 1.6 times the volume's
+    diagonal, and one focal length (:func:`core.capture.cameras.ring_rig`) projects every
+    corner of the volume inside every image within 97 % of its half-size, so no silhouette
+    of any frame reaches the image border.
+
+    Returns
+    -------
+    cameras : list of Camera
+    volume : (2, 3) array
+    """
+    from ..capture.cameras import ring_rig
+    H = float(motion.height)
+    volume = motion_volume(motion, body)
+    centre = volume.mean(axis=0)
+    radius = max(4.0 * H / 1.75, 1.6 * float(np.linalg.norm(volume[1] - volume[0])))
+    cams = ring_rig(n=int(cameras), center=centre, radius=radius, width=int(image_size),
+                    height=int(image_size), volume=volume)
+    return cams, volume
+
+
+def touches_border(mask: np.ndarray) -> bool:
+    """True when a silhouette has a foreground pixel on the image border."""
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
+# --------------------------------------------------------------------------------------------
 # Capture generation
 # --------------------------------------------------------------------------------------------
 
@@ -438,30 +574,35 @@ class CaptureSummary:
     cameras: int
     seconds: float
     watertight: bool
+    border_frames: list = field(default_factory=list)
 
     def __str__(self):
         v = np.asarray(self.vertices)
         return (f"{self.out_dir}: {len(self.frames)} frames (H {self.height:.3f} m, voxel "
                 f"{self.voxel * 1000:.1f} mm), {int(v.min())}-{int(v.max())} vertices per mesh"
                 f"{', all watertight' if self.watertight else ', NOT all watertight'}, "
-                f"{len(self.contact_frames)} contact frames, {self.cameras} cameras, "
-                f"{self.seconds:.1f} s")
+                f"{len(self.contact_frames)} contact frames, {self.cameras} cameras"
+                + (f" ({len(self.border_frames)} frames touch an image border)"
+                   if self.border_frames else "") + f", {self.seconds:.1f} s")
 
 
 def _frame_job(job):
     """Worker: mesh (and silhouettes) of one frame; returns its counts and contact flag."""
-    body = Body(job["height"], job["voxel"], job["blend"])
+    body = Body(job["height"], job["voxel"], job["blend"], shape=job["shape"])
     pose = job["pose"]
     mesh = body.mesh(pose, source=f"frame {job['frame']}")
     mesh.export(job["mesh_path"])
+    border = []
     if job["cameras"]:
         from ..capture.silhouette import render_silhouette, write_silhouette_png
         for cam in job["cameras"]:
             mask = render_silhouette(cam, mesh.vertices, mesh.faces)
+            if touches_border(mask):
+                border.append(cam.name)
             write_silhouette_png(Path(job["mv_dir"]) / cam.name / f"{job['frame']:04d}.png", mask)
     pairs = body.contact_pairs(pose)
     return dict(frame=job["frame"], vertices=len(mesh.vertices), faces=len(mesh.faces),
-                watertight=bool(mesh.is_watertight), contact=bool(pairs),
+                watertight=bool(mesh.is_watertight), contact=bool(pairs), border=border,
                 pairs=[list(p) for p in pairs], euler=int(mesh.euler_number))
 
 
@@ -492,6 +633,7 @@ def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: 
         Created if missing; earlier ``meshes/frame_*.ply`` and ``multiview/cam*/*.png`` in it
         are replaced.
     motion : Motion
+        Posed for its ``shape`` (:func:`fit_to_body`); the body takes that shape.
     voxel : float, optional
         Grid pitch of the body's distance field (default H / 128). Also the contact distance.
     cameras : int
@@ -505,7 +647,10 @@ def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: 
 
     Besides the contract's fields, each ground-truth frame records ``contact_pairs`` (the
     segment pairs in contact, e.g. ``["hand.L", "pelvis"]``) and ``mesh_euler`` (the Euler
-    number of its mesh: 2 for a sphere-like surface, lower once a touch closes a handle).
+    number of its mesh: 2 for a sphere-like surface, lower once a touch closes a handle),
+    and, for multi-view captures, ``silhouette_border`` (cameras whose silhouette reaches the
+    image border; the ring of :func:`motion_ring` keeps it empty). ``parameters.body`` is the
+    body shape.
 
     Returns
     -------
@@ -513,7 +658,7 @@ def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: 
     """
     t0 = time.perf_counter()
     H = float(motion.height)
-    body = Body(H, voxel)
+    body = Body(H, voxel, shape=motion.shape)
     if cameras and (int(cameras) != cameras or cameras < 2):
         raise InputError(f"cameras: need 0 or at least 2 cameras, got {cameras}")
     if int(image_size) != image_size or image_size < 16:
@@ -526,21 +671,14 @@ def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: 
     cams = []
     mv = out / "multiview"
     if cameras:
-        from ..capture.cameras import ring_rig, write_cameras_json
-        pos = motion.positions
-        lo = pos.reshape(-1, 3).min(axis=0) - 0.12 * H
-        hi = pos.reshape(-1, 3).max(axis=0) + 0.12 * H
-        lo[2], hi[2] = min(lo[2], -0.02 * H), max(hi[2], 1.04 * H)
-        volume = np.stack([lo, hi])
-        centre = volume.mean(axis=0)
-        radius = max(4.0 * H / 1.75, 1.6 * float(np.linalg.norm(hi - lo)))
-        cams = ring_rig(n=int(cameras), center=centre, radius=radius, width=int(image_size),
-                        height=int(image_size), volume=volume)
+        from ..capture.cameras import write_cameras_json
+        cams, volume = motion_ring(motion, body, int(cameras), int(image_size))
         mv.mkdir(exist_ok=True)
         for c in cams:
             (mv / c.name).mkdir(exist_ok=True)
         write_cameras_json(mv / "cameras.json", cams, volume=volume)
-    job_list = [dict(height=H, voxel=body.voxel, blend=body.blend, pose=motion.positions[i],
+    job_list = [dict(height=H, voxel=body.voxel, blend=body.blend, shape=body.shape,
+                     pose=motion.positions[i],
                      frame=int(f), mesh_path=str(out / "meshes" / f"frame_{int(f):04d}.ply"),
                      cameras=cams, mv_dir=str(mv)) for i, f in enumerate(motion.frames)]
     results = []
@@ -565,10 +703,13 @@ def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: 
                            "contact": bool(r["contact"]),
                            "contact_pairs": r["pairs"], "mesh_euler": r["euler"],
                            "extremities": {k: np.round(v, 6).tolist() for k, v in ext.items()}})
+        if cameras:
+            frames_doc[-1]["silhouette_border"] = r["border"]
     params = {"height": H, "voxel": body.voxel, "blend": body.blend, "fps": motion.fps,
               "stride": motion.parameters.get("stride", 1), "cameras": int(cameras),
               "image_size": int(image_size), "motion": motion.name, "source": motion.source,
-              "frame_count": total, "motion_parameters": jsonable(motion.parameters)}
+              "frame_count": total, "motion_parameters": jsonable(motion.parameters),
+              "body": body.shape.to_dict()}
     doc = {"format": FORMAT, "version": VERSION, "height": H, "up": "Z", "units": "m",
            "joints": [{"name": n, "parent": p} for n, p in zip(SCORED, SCORED_PARENTS)],
            "parameters": params, "frames": frames_doc}
@@ -581,7 +722,8 @@ def write_capture(out_dir, motion: Motion, voxel: float | None = None, cameras: 
                           contact_frames=[r["frame"] for r in results if r["contact"]],
                           voxel=body.voxel, height=H, cameras=int(cameras),
                           seconds=time.perf_counter() - t0,
-                          watertight=all(r["watertight"] for r in results))
+                          watertight=all(r["watertight"] for r in results),
+                          border_frames=[r["frame"] for r in results if r["border"]])
 
 
 def demo_capture(out_dir, cameras: int = 0, jobs: int = 1, progress=None,
