@@ -12,6 +12,7 @@ with earlier runs, keyed by case and input).
 
     .venv/bin/python bench/bench_kinematics.py [--cases tuning|heldout|all|legacy|NAME,...]
         [--input meshes|multiview|both] [--frames 60] [--jobs 2] [--out DIR] [--reuse-shape]
+        [--write-views]
 
 Captures are generated once under ``OUT/captures`` and reused while their frame count, body
 and motion match; with ``--reuse-shape`` the per-frame shape structures are cached in
@@ -213,12 +214,15 @@ def main(argv=None) -> int:
                         help="worker processes (capture generation and the shape stage)")
     parser.add_argument("--reuse-shape", action="store_true",
                         help="cache per-frame shape structures between runs")
+    parser.add_argument("--write-views", action="store_true",
+                        help="write the 15 views with the captures even for --input meshes "
+                             "(a later multi-view run reuses them)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     kinds = ["meshes", "multiview"] if args.input == "both" else [args.input]
     cases = select(args.cases, args.frames)
-    cameras = corpus.CAMERAS if "multiview" in kinds else 0
+    cameras = corpus.CAMERAS if "multiview" in kinds or args.write_views else 0
     print(f"targets (worst case): R >= {TARGETS['r_detection']}, E_dist <= "
           f"{TARGETS['e_dist_meshes']} H from meshes, <= {TARGETS['e_dist_multiview']} H from "
           f"15 views, contact E_dist <= {TARGETS['contact_e_dist']} H, joints <= "
