@@ -14,8 +14,8 @@ with earlier runs, keyed by case and input).
         [--input meshes|multiview|both] [--frames 60] [--jobs 2] [--out DIR] [--reuse-shape]
         [--write-views]
 
-Captures are generated once under ``OUT/captures`` and reused while their frame count, body
-and motion match; with ``--reuse-shape`` the per-frame shape structures are cached in
+Captures are generated once under ``OUT/captures`` and reused while their frame count, body,
+motion and ground-truth joints match; with ``--reuse-shape`` the per-frame shape structures are cached in
 ``OUT/cache`` too, so a re-run only repeats the sequence-level stages (its frames per second
 then leave out the shape stage). Multi-view input carves at the mesh's voxel (H / 128).
 """
@@ -81,8 +81,12 @@ def ensure_capture(name: str, make_motion, out: Path, cameras: int, jobs: int):
     gt_path = capture / "ground_truth.json"
     motion = make_motion()
     if gt_path.exists():
-        p = read_ground_truth(gt_path).parameters
+        gt = read_ground_truth(gt_path)
+        p = gt.parameters
         same = (p.get("frame_count") == len(motion)
+                and gt.positions.shape == motion.positions[:, :gt.positions.shape[1]].shape
+                and np.abs(gt.positions - motion.positions[:, :gt.positions.shape[1]]).max()
+                < 1e-5 * motion.height
                 and p.get("body") == motion.shape.to_dict()
                 and p.get("motion_parameters", {}).get("start")
                 == jsonable(motion.parameters).get("start")

@@ -454,13 +454,17 @@ def fit_to_body(motion: Motion, shape: BodyShape) -> Motion:
     if not (shape.canonical_skeleton and same_feet):
         old = motion.positions
         new = np.empty_like(old)
+        legs = np.mean([np.linalg.norm(old[0, J[f"shin.{s}"]] - old[0, J[f"thigh.{s}"]])
+                        + np.linalg.norm(old[0, J[f"foot.{s}"]] - old[0, J[f"shin.{s}"]])
+                        for s in ("L", "R")])
+        rescale = H / (H + (shape.leg_scale - 1.0) * legs)  # back to the standing height H
         spacing = {}
         for joint, width in (("thigh", shape.hip_width), ("upper_arm", shape.shoulder_width)):
             if width is None:
                 continue
             d = old[:, J[f"{joint}.L"]] - old[:, J[f"{joint}.R"]]
             n = np.linalg.norm(d, axis=1, keepdims=True)
-            spacing[joint] = 0.5 * (width * H - n) * d / np.maximum(n, 1e-12)
+            spacing[joint] = 0.5 * (width * H / rescale - n) * d / np.maximum(n, 1e-12)
         for name in _ORDER:
             j = J[name]
             p = FK_PARENTS[j]
@@ -479,10 +483,7 @@ def fit_to_body(motion: Motion, shape: BodyShape) -> Motion:
             elif base in spacing and side in ("L", "R"):
                 bone = bone + (1.0 if side == "L" else -1.0) * spacing[base]
             new[:, j] = new[:, J[p]] + bone
-        legs = np.mean([np.linalg.norm(old[0, J[f"shin.{s}"]] - old[0, J[f"thigh.{s}"]])
-                        + np.linalg.norm(old[0, J[f"foot.{s}"]] - old[0, J[f"shin.{s}"]])
-                        for s in ("L", "R")])
-        new *= H / (H + (shape.leg_scale - 1.0) * legs)
+        new *= rescale
         soles = sole_heights(new, H, segments)
         if motion.name == "bvh":
             new[..., 2] -= float(np.percentile(soles, 2.0))
