@@ -254,7 +254,8 @@ class BodyShape:
         are correlated in people), each with its own +-0.15 jitter; joint spacing and
         lengths are drawn independently. The hip joints are kept at least two thigh radii
         plus 0.012 H apart, so the standing thighs part below the crotch (1.5 voxels of the
-        default grid; fused thighs would close a loop in every frame's surface). ``skirt``:
+        default grid; fused thighs would close a loop in every frame's surface); so the thigh
+        is drawn at most (0.135 - 0.012) / 2 = 0.0615 H, the widest hips' limit. ``skirt``:
         True, False or None (drawn with probability 0.3).
         """
         rng = np.random.default_rng(int(seed))
@@ -275,8 +276,10 @@ class BodyShape:
             vals[f"{k}_breadth"] = max(vals[f"{k}_breadth"], vals[f"{k}_depth"])
         for k in ("shoulder_width", "hip_width", "arm_scale", "leg_scale"):
             vals[k] = uniform(k)
+        widest = RANGES["hip_width"][1]
+        vals["thigh"] = min(vals["thigh"], 0.5 * (widest - 0.012))
         vals["hip_width"] = float(min(max(vals["hip_width"], 2 * vals["thigh"] + 0.012),
-                                      RANGES["hip_width"][1]))
+                                      widest))
         draw_skirt = rng.uniform() < 0.3
         if skirt is None:
             skirt = draw_skirt

@@ -439,8 +439,8 @@ def fit_to_body(motion: Motion, shape: BodyShape) -> Motion:
     shoulder joint and from the hips to each hip joint are widened along the line between the
     two joints to the shape's ``shoulder_width`` and ``hip_width`` (when given); arm bones
     (shoulder to hand tip) are scaled by ``arm_scale``, thigh and shin by ``leg_scale``. The
-    result is scaled uniformly back to the standing height H (the legs' length change is
-    the height change), put on the floor (every frame for the procedural motions, which
+    result is scaled uniformly back to the standing height H (the legs' length change and
+    the feet radii's change of the sole below the ankle are the height change), put on the floor (every frame for the procedural motions, which
     stand on it throughout; the clip's 2nd-percentile sole height for a BVH clip, as
     :func:`bvh_motion` does) and centred. A shape with the motion's own skeleton
     (:attr:`BodyShape.canonical_skeleton`) and the canonical feet keeps the joints bit for
@@ -457,7 +457,13 @@ def fit_to_body(motion: Motion, shape: BodyShape) -> Motion:
         legs = np.mean([np.linalg.norm(old[0, J[f"shin.{s}"]] - old[0, J[f"thigh.{s}"]])
                         + np.linalg.norm(old[0, J[f"foot.{s}"]] - old[0, J[f"shin.{s}"]])
                         for s in ("L", "R")])
-        rescale = H / (H + (shape.leg_scale - 1.0) * legs)  # back to the standing height H
+        # back to the standing height H: the joints above the ankle grow by the legs' change,
+        # the sole below it by the feet radii's (ankle over the lowest sole point, standing)
+        rest = rest_pose(H)
+        ankle = rest[J["foot.L"], 2]
+        below_old = ankle - float(sole_heights(rest, H))
+        below_new = ankle - float(sole_heights(rest, H, segments))
+        rescale = (H - below_new) / (H - below_old + (shape.leg_scale - 1.0) * legs)
         spacing = {}
         for joint, width in (("thigh", shape.hip_width), ("upper_arm", shape.shoulder_width)):
             if width is None:

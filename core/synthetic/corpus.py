@@ -8,7 +8,8 @@ whose ring is sized to the whole motion (:func:`core.synthetic.captures.motion_r
 The split is written here, not drawn: the held-out half holds four bodies and four motions
 the tuning half never shows, so every held-out case is a body x motion pair the tuning half
 lacks, and it has three kinds of case (four each): an unseen body on a tuning motion, a
-tuning body on an unseen motion, and an unseen body on an unseen motion. Its figures then say
+tuning body on an unseen motion, and an unseen body on an unseen motion. The tuning half in
+turn keeps one body (long_limbed) and two motions (cmu_131_03, self_contact) to itself. Its figures then say
 how far constants tuned on the other half carry over, and to what (body or motion).
 
 It lives in ``core.synthetic`` rather than ``bench/`` because the tests check its split and
@@ -79,7 +80,7 @@ _HELDOUT = [
     ("cmu_131_01", "random7"),
     # tuning body, unseen motion
     ("cmu_06_08", "heavy"), ("cmu_18_14", "slim"), ("arm_swing", "average"),
-    ("cmu_131_02", "long_limbed"),
+    ("cmu_131_02", "average"),
     # unseen body, unseen motion
     ("cmu_18_14", "skirt"), ("cmu_06_08", "athletic"), ("arm_swing", "random7"),
     ("cmu_131_02", "short_limbed"),
