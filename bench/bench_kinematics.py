@@ -131,7 +131,9 @@ def run_case(capture: Path, kind: str, jobs, reuse_shape: bool, out: Path) -> di
         per_joint += d / truth.height
     per_joint /= len(truth.frames)
     worst = np.argsort(per_joint)[::-1][:4]
-    return {"frames": allm["frames"], "r_detection": allm["r_detection"],
+    raw = json.loads((capture / "ground_truth.json").read_text())["frames"]
+    border = [f["frame"] for f in raw if f.get("silhouette_border")]
+    return {"border_frames": border if kind == "multiview" else [],"frames": allm["frames"], "r_detection": allm["r_detection"],
             "e_dist": allm["e_dist"], "chamfer": allm["chamfer"], "joints": allm["joints"],
             "joints_max": int(max(s.n_joints for s in score.per_frame)),
             "contact_frames": contact["frames"], "contact_e_dist": contact.get("e_dist"),
@@ -253,6 +255,9 @@ def main(argv=None) -> int:
             rows.append(r)
             summary[f"{name}/{kind}"] = r
             print(row_text(group, name, kind, r), flush=True)
+            if r.get("border_frames"):
+                print(f"  WARNING {name}: silhouettes touch the image border in frames "
+                      f"{r['border_frames']}", flush=True)
     print()
     aggregates = {}
     for group in ("tuning", "heldout", "legacy"):
