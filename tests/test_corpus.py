@@ -210,3 +210,15 @@ def test_corpus_motions_hold_motion_at_30_fps(motion):
     if motion == "cmu_18_14":  # the window includes the seated part (hips low)
         hips = m.positions[:, B.J["hips"], 2]
         assert hips[-10:].max() < 0.8 * hips[:5].min()
+
+
+def test_command_line_body(tmp_path, capsys):
+    assert S.main([str(tmp_path / "c"), "--motion", "walk", "--frames", "2", "--voxel", "0.03",
+                   "--body", "heavy"]) == 0
+    from core.formats.ground_truth import read_ground_truth
+    gt = read_ground_truth(tmp_path / "c" / "ground_truth.json")
+    assert B.BodyShape.from_dict(gt.parameters["body"]) == B.PRESETS["heavy"]
+    capsys.readouterr()
+    assert S.main([str(tmp_path / "d"), "--body", "fat"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown body shape 'fat'" in err and err.count("\n") == 1

@@ -762,6 +762,9 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=float, default=1.75)
     ap.add_argument("--stride", type=int, default=4, help="BVH frames per output frame")
     ap.add_argument("--start", type=int, default=None, help="first BVH frame (0-based)")
+    ap.add_argument("--body", default="canonical",
+                    help="body shape: canonical, a preset (slim, average, athletic, heavy, "
+                         "long_limbed, short_limbed, skirt) or random<seed>")
     ap.add_argument("--voxel", type=float, default=None)
     ap.add_argument("--cameras", type=int, default=0)
     ap.add_argument("--image-size", type=int, default=320)
@@ -776,6 +779,9 @@ def main(argv=None) -> int:
             if args.frames is not None:
                 kw["frames"] = args.frames
             motion = PROCEDURAL[args.motion](**kw)
+        if args.body != "canonical":
+            from .body import body_shape
+            motion = fit_to_body(motion, body_shape(args.body))
         summary = write_capture(args.out_dir, motion, voxel=args.voxel, cameras=args.cameras,
                                 image_size=args.image_size, jobs=args.jobs)
     except InputError as exc:
