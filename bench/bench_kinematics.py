@@ -244,6 +244,16 @@ def main(argv=None) -> int:
         except (OSError, json.JSONDecodeError):
             summary = {}
     rows = []
+    aggregates = {}
+
+    def write_summary():
+        doc = {"targets": TARGETS, "cases": summary, "last_run": {
+            "argv": sys.argv[1:] if argv is None else list(argv), "aggregates": aggregates,
+            "rows": [f"{r['case']}/{r['input']}" for r in rows]}}
+        tmp = summary_path.with_name(summary_path.name + f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps(doc, indent=1))
+        os.replace(tmp, summary_path)
+
     for group, name, make_motion in cases:
         capture = ensure_capture(name, make_motion, out, cameras, args.jobs or 2)
         for kind in kinds:
@@ -258,8 +268,8 @@ def main(argv=None) -> int:
             if r.get("border_frames"):
                 print(f"  WARNING {name}: silhouettes touch the image border in frames "
                       f"{r['border_frames']}", flush=True)
+            write_summary()  # after every case, so an interrupted run keeps its figures
     print()
-    aggregates = {}
     for group in ("tuning", "heldout", "legacy"):
         for kind in kinds:
             sel = [r for r in rows if r["half"] == group and r["input"] == kind]
@@ -287,12 +297,7 @@ def main(argv=None) -> int:
                 print(f"  {group:<8} worst {worst:+.4f} "
                       f"[{'ok' if abs(worst) <= TARGETS['multiview_minus_meshes'] else 'MISS'}]"
                       f"  mean {np.mean(diffs):+.4f}")
-    doc = {"targets": TARGETS, "cases": summary, "last_run": {
-        "argv": sys.argv[1:] if argv is None else list(argv), "aggregates": aggregates,
-        "rows": [f"{r['case']}/{r['input']}" for r in rows]}}
-    tmp = summary_path.with_name(summary_path.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, summary_path)
+    write_summary()
     print(f"\nsummary: {summary_path}")
     return 0
 
