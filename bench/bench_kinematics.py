@@ -15,8 +15,8 @@ with earlier runs, keyed by case and input).
         [--write-views]
 
 Captures are generated once under ``OUT/captures`` and reused while their frame count, body,
-motion and ground-truth joints match; with ``--reuse-shape`` the per-frame shape structures are cached in
-``OUT/cache`` too, so a re-run only repeats the sequence-level stages (its frames per second
+motion and ground-truth joints match; with ``--reuse-shape`` the per-frame shape structures
+are cached in ``OUT/cache`` too, so a re-run only repeats the sequence-level stages (its frames per second
 then leave out the shape stage). Multi-view input carves at the mesh's voxel (H / 128).
 """
 
@@ -133,7 +133,8 @@ def run_case(capture: Path, kind: str, jobs, reuse_shape: bool, out: Path) -> di
     worst = np.argsort(per_joint)[::-1][:4]
     raw = json.loads((capture / "ground_truth.json").read_text())["frames"]
     border = [f["frame"] for f in raw if f.get("silhouette_border")]
-    return {"border_frames": border if kind == "multiview" else [],"frames": allm["frames"], "r_detection": allm["r_detection"],
+    return {"border_frames": border if kind == "multiview" else [],
+            "frames": allm["frames"], "r_detection": allm["r_detection"],
             "e_dist": allm["e_dist"], "chamfer": allm["chamfer"], "joints": allm["joints"],
             "joints_max": int(max(s.n_joints for s in score.per_frame)),
             "contact_frames": contact["frames"], "contact_e_dist": contact.get("e_dist"),
@@ -260,7 +261,8 @@ def main(argv=None) -> int:
             try:
                 r = run_case(capture, kind, args.jobs, args.reuse_shape, out)
             except Exception as exc:  # a failing case is a figure of the benchmark, not a stop
-                r = {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"}
+                first = str(exc).splitlines()[0] if str(exc) else ""
+                r = {"error": f"{type(exc).__name__}: {first}"}
             r.update(case=name, half=group, input=kind)
             rows.append(r)
             summary[f"{name}/{kind}"] = r

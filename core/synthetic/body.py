@@ -27,7 +27,7 @@ The default shape is the canonical body, bit for bit.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 from scipy.sparse import csr_matrix

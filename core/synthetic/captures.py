@@ -440,9 +440,9 @@ def fit_to_body(motion: Motion, shape: BodyShape) -> Motion:
     two joints to the shape's ``shoulder_width`` and ``hip_width`` (when given); arm bones
     (shoulder to hand tip) are scaled by ``arm_scale``, thigh and shin by ``leg_scale``. The
     result is scaled uniformly back to the standing height H (the legs' length change and
-    the feet radii's change of the sole below the ankle are the height change), put on the floor (every frame for the procedural motions, which
-    stand on it throughout; the clip's 2nd-percentile sole height for a BVH clip, as
-    :func:`bvh_motion` does) and centred. A shape with the motion's own skeleton
+    the feet radii's change of the sole below the ankle are the height change), put on the
+    floor (every frame for the procedural motions, which stand on it throughout; the clip's
+    2nd-percentile sole height for a BVH clip, as :func:`bvh_motion` does) and centred. A shape with the motion's own skeleton
     (:attr:`BodyShape.canonical_skeleton`) and the canonical feet keeps the joints bit for
     bit, so a skirt changes no joint.
     """

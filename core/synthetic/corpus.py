@@ -9,8 +9,9 @@ The split is written here, not drawn: the held-out half holds four bodies and fo
 the tuning half never shows, so every held-out case is a body x motion pair the tuning half
 lacks, and it has three kinds of case (four each): an unseen body on a tuning motion, a
 tuning body on an unseen motion, and an unseen body on an unseen motion. The tuning half in
-turn keeps one body (long_limbed) and two motions (cmu_131_03, self_contact) to itself. Its figures then say
-how far constants tuned on the other half carry over, and to what (body or motion).
+turn keeps one body (long_limbed) and two motions (cmu_131_03, self_contact) to itself. The
+held-out figures then say how far constants tuned on the other half carry over, and to what
+(body or motion).
 
 It lives in ``core.synthetic`` rather than ``bench/`` because the tests check its split and
 its camera rings and the benchmark runs it; both import it from the package, and it is
