@@ -16,8 +16,8 @@ with earlier runs, keyed by case and input).
 
 Captures are generated once under ``OUT/captures`` and reused while their frame count, body,
 motion and ground-truth joints match; with ``--reuse-shape`` the per-frame shape structures
-are cached in ``OUT/cache`` too, so a re-run only repeats the sequence-level stages (its frames per second
-then leave out the shape stage). Multi-view input carves at the mesh's voxel (H / 128).
+are cached in ``OUT/cache`` too, so a re-run only repeats the sequence-level stages (its
+frames per second then leave out the shape stage). Multi-view input carves at the mesh's voxel (H / 128).
 """
 
 from __future__ import annotations
