@@ -17,7 +17,9 @@ with earlier runs, keyed by case and input).
 Captures are generated once under ``OUT/captures`` and reused while their frame count, body,
 motion and ground-truth joints match; with ``--reuse-shape`` the per-frame shape structures
 are cached in ``OUT/cache`` too, so a re-run only repeats the sequence-level stages (its
-frames per second then leave out the shape stage). Multi-view input carves at the mesh's voxel (H / 128).
+frames per second then leave out the shape stage). Multi-view input carves at the pipeline's default
+resolution (128 voxels along the capture volume's longest side), or with ``--hull-pitch
+voxel`` at the mesh's voxel (H / 128) whatever the volume.
 """
 
 from __future__ import annotations
@@ -107,7 +109,8 @@ def ensure_capture(name: str, make_motion, out: Path, cameras: int, jobs: int):
     return capture
 
 
-def run_case(capture: Path, kind: str, jobs, reuse_shape: bool, out: Path) -> dict:
+def run_case(capture: Path, kind: str, jobs, reuse_shape: bool, out: Path,
+             hull_pitch: str = "default") -> dict:
     """Run the pipeline on one capture and score it."""
     from scipy.spatial import cKDTree
     from core import pipeline
@@ -115,7 +118,7 @@ def run_case(capture: Path, kind: str, jobs, reuse_shape: bool, out: Path) -> di
     from core.output import evaluate
     truth = read_ground_truth(capture / "ground_truth.json")
     extra = {}
-    if kind == "multiview":
+    if kind == "multiview" and hull_pitch == "voxel":
         extra["multiview"] = {"pitch": float(truth.parameters["voxel"])}
     options = pipeline.PipelineOptions(source=str(capture / kind), kind=kind, jobs=jobs,
                                        cache=str(out / "cache") if reuse_shape else None,
@@ -221,6 +224,9 @@ def main(argv=None) -> int:
                         help="worker processes (capture generation and the shape stage)")
     parser.add_argument("--reuse-shape", action="store_true",
                         help="cache per-frame shape structures between runs")
+    parser.add_argument("--hull-pitch", choices=("default", "voxel"), default="default",
+                        help="multi-view voxel: the pipeline's default resolution, or the "
+                             "mesh's voxel H / 128")
     parser.add_argument("--write-views", action="store_true",
                         help="write the 15 views with the captures even for --input meshes "
                              "(a later multi-view run reuses them)")
@@ -259,11 +265,13 @@ def main(argv=None) -> int:
         capture = ensure_capture(name, make_motion, out, cameras, args.jobs or 2)
         for kind in kinds:
             try:
-                r = run_case(capture, kind, args.jobs, args.reuse_shape, out)
+                r = run_case(capture, kind, args.jobs, args.reuse_shape, out, args.hull_pitch)
             except Exception as exc:  # a failing case is a figure of the benchmark, not a stop
                 first = str(exc).splitlines()[0] if str(exc) else ""
                 r = {"error": f"{type(exc).__name__}: {first}"}
             r.update(case=name, half=group, input=kind)
+            if kind == "multiview":
+                r["hull_pitch"] = args.hull_pitch
             rows.append(r)
             summary[f"{name}/{kind}"] = r
             print(row_text(group, name, kind, r), flush=True)
