@@ -12,12 +12,14 @@ with earlier runs, keyed by case and input).
 
     .venv/bin/python bench/bench_kinematics.py [--cases tuning|heldout|all|legacy|NAME,...]
         [--input meshes|multiview|both] [--frames 60] [--jobs 2] [--out DIR] [--reuse-shape]
-        [--write-views]
+        [--write-views] [--hull-pitch default|voxel] [--reports DIR]
 
 Captures are generated once under ``OUT/captures`` and reused while their frame count, body,
 motion and ground-truth joints match; with ``--reuse-shape`` the per-frame shape structures
 are cached in ``OUT/cache`` too, so a re-run only repeats the sequence-level stages (its
-frames per second then leave out the shape stage). Multi-view input carves at the pipeline's default
+frames per second then leave out the shape stage). With ``--reports DIR`` each case's quality report
+(``batch.py --report``'s page, with truth) is written to ``DIR/<case>-<input>.html`` and
+``DIR/index.html`` links them with their figures. Multi-view input carves at the pipeline's default
 resolution (128 voxels along the capture volume's longest side), or with ``--hull-pitch
 voxel`` at the mesh's voxel (H / 128) whatever the volume.
 """
@@ -110,7 +112,7 @@ def ensure_capture(name: str, make_motion, out: Path, cameras: int, jobs: int):
 
 
 def run_case(capture: Path, kind: str, jobs, reuse_shape: bool, out: Path,
-             hull_pitch: str = "default") -> dict:
+             hull_pitch: str = "default", reports: str | None = None) -> dict:
     """Run the pipeline on one capture and score it."""
     from scipy.spatial import cKDTree
     from core import pipeline
@@ -124,9 +126,12 @@ def run_case(capture: Path, kind: str, jobs, reuse_shape: bool, out: Path,
                                        cache=str(out / "cache") if reuse_shape else None,
                                        extra=extra)
     start = time.perf_counter()
-    result = pipeline.run_pipeline(options).result
+    output = pipeline.run_pipeline(options)
+    result = output.result
     seconds = time.perf_counter() - start
     score = evaluate.score_sequence(result, truth)
+    if reports:
+        write_case_report(output, truth, Path(reports) / f"{capture.name}-{kind}.html")
     allm, contact = score.mean("all"), score.mean("contact")
     per_joint = np.zeros(len(truth.joint_names))
     for gi, frame in enumerate(truth.frames):
@@ -146,6 +151,20 @@ def run_case(capture: Path, kind: str, jobs, reuse_shape: bool, out: Path,
             "worst_joints": {truth.joint_names[i]: round(float(per_joint[i]), 4) for i in worst},
             "per_joint_e_dist": {n: round(float(v), 5)
                                  for n, v in zip(truth.joint_names, per_joint)}}
+
+
+def write_case_report(output, truth, path: Path) -> None:
+    """A case's quality report, with Workbench stills when Blender (bpy) is there."""
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        from core.output import report
+        report.write_report(path, output.result, truth)
+        return
+    import importlib
+    import batch
+    renders = importlib.import_module(f"{batch.package().__name__}.operators.report_renders")
+    renders.write_report(path, output.result, output.rest_mesh, truth, output.capture)
 
 
 def _fmt(v, spec, width):
@@ -227,6 +246,8 @@ def main(argv=None) -> int:
     parser.add_argument("--hull-pitch", choices=("default", "voxel"), default="default",
                         help="multi-view voxel: the pipeline's default resolution, or the "
                              "mesh's voxel H / 128")
+    parser.add_argument("--reports", metavar="DIR",
+                        help="write each case's quality report and an index.html there")
     parser.add_argument("--write-views", action="store_true",
                         help="write the 15 views with the captures even for --input meshes "
                              "(a later multi-view run reuses them)")
@@ -252,6 +273,7 @@ def main(argv=None) -> int:
             summary = {}
     rows = []
     aggregates = {}
+    index = []
 
     def write_summary():
         doc = {"targets": TARGETS, "cases": summary, "last_run": {
@@ -265,11 +287,20 @@ def main(argv=None) -> int:
         capture = ensure_capture(name, make_motion, out, cameras, args.jobs or 2)
         for kind in kinds:
             try:
-                r = run_case(capture, kind, args.jobs, args.reuse_shape, out, args.hull_pitch)
+                r = run_case(capture, kind, args.jobs, args.reuse_shape, out, args.hull_pitch,
+                             args.reports)
             except Exception as exc:  # a failing case is a figure of the benchmark, not a stop
                 first = str(exc).splitlines()[0] if str(exc) else ""
                 r = {"error": f"{type(exc).__name__}: {first}"}
             r.update(case=name, half=group, input=kind)
+            if args.reports and "error" not in r:
+                from core.output import report
+                index.append({"name": f"{name}-{kind}",
+                              "report": Path(args.reports) / f"{name}-{kind}.html",
+                              "r_detection": r["r_detection"], "e_dist": r["e_dist"],
+                              "joints": r["joints"], "frames": r["frames"],
+                              "seconds": r["seconds"]})
+                report.write_index(Path(args.reports) / "index.html", index)
             if kind == "multiview":
                 r["hull_pitch"] = args.hull_pitch
             rows.append(r)

@@ -7,7 +7,8 @@ bpy = pytest.importorskip("bpy")
 
 import batch  # noqa: E402
 
-OPERATORS = ("import_sequence", "demo_capture", "extract", "bind", "export_bvh", "export_fbx", "show_structure")
+OPERATORS = ("import_sequence", "demo_capture", "extract", "bind", "export_bvh", "export_fbx", "show_structure",
+             "rigify")
 
 
 def test_register_unregister_twice():
@@ -103,6 +104,7 @@ def test_panels_draw_without_errors():
         log = draw(sidebar.REEBRIG_PT_result)
         assert ("label", "10 frame(s) topologically incoherent") in log
         assert ("label", "Joints: 2") in log
+        assert ("prop", "truth") in log and ("operator", "reebrig.report") in log
         bpy.data.objects.remove(arm)
     finally:
         pkg.unregister()

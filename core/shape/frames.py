@@ -27,7 +27,7 @@ import trimesh
 
 from ..capture.surface import decimate
 from ..errors import InputError, ReebRigError
-from ..workers import process_pool
+from ..workers import process_pool, stop_pool
 from .geodesic import integral_geodesic
 from .perg import Occupancy, build_perg, occupancy_from_mesh
 from .reeb import MultiResolutionSummary, build_mrg
@@ -65,6 +65,9 @@ class ShapeParams:
         Occupancy grid cells along the body's largest extent.
     refine_limbs : bool
         Take limbs to the finest resolution in the pERG.
+    max_graph : int or None
+        Size guard of the Reeb graph (regions at the finest resolution;
+        :class:`core.capture.limits.Limits`). Not part of the cache key: it changes no result.
     """
 
     vertex_budget: int = 20000
@@ -76,10 +79,12 @@ class ShapeParams:
     prune_minima: bool = True
     voxels: int = 128
     refine_limbs: bool = True
+    max_graph: int | None = 1000
 
     def key(self) -> str:
         """Stable text of the parameters and the code version."""
-        items = ";".join(f"{k}={v!r}" for k, v in sorted(asdict(self).items()))
+        items = ";".join(f"{k}={v!r}" for k, v in sorted(asdict(self).items())
+                         if k != "max_graph")
         return f"{SHAPE_VERSION};{items}"
 
 
@@ -107,6 +112,9 @@ class FrameStructure:
         Vertices of the analysed surface.
     timings : dict
         Seconds per stage.
+    pieces : int
+        Separate pieces of the frame's surface before the largest was kept (named when no
+        structure is found).
     """
 
     frame: int
@@ -119,6 +127,7 @@ class FrameStructure:
     bounds: np.ndarray
     n_vertices: int = 0
     timings: dict = field(default_factory=dict)
+    pieces: int = 1
 
 
 def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame: int = 0,
@@ -155,7 +164,8 @@ def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame
     t["geodesic"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     mrg = build_mrg(work, mu, resolution=params.resolution, prune_area=params.prune_area,
-                    prune_mu=params.prune_mu, prune_minima=params.prune_minima)
+                    prune_mu=params.prune_mu, prune_minima=params.prune_minima,
+                    max_regions=params.max_graph, source=source)
     t["reeb"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     pitch = float(np.max(work.extents)) / params.voxels
@@ -172,7 +182,7 @@ def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame
     fs = FrameStructure(frame=int(frame), source=str(source), perg=perg, mrg=summary,
                         topology=top, occupancy=occ, area=float(work.area),
                         bounds=np.asarray(work.bounds, dtype=float), n_vertices=len(work.vertices),
-                        timings=t)
+                        timings=t, pieces=int(mesh.metadata.get("pieces", 1)))
     if not keep_regions:
         return fs
     # ``nodes`` is list(perg.nodes): labels already index the graph's node order.
@@ -192,18 +202,26 @@ def cache_key(capture, i: int, params: ShapeParams) -> str:
     return h.hexdigest()[:40]
 
 
+#: Temporary cache files older than this (seconds) are left by a killed writer (a frame's entry
+#: is written in well under a second) and are removed when a run opens the cache.
+STALE_TEMP = 3600.0
+
+
 def _cache_read(cache, key):
     if cache is None:
         return None
     path = os.path.join(cache, key + ".pkl")
     try:
         with open(path, "rb") as fh:
-            return pickle.load(fh)
-    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError, ValueError):
+            fs = pickle.load(fh)
+    except Exception:  # unreadable, truncated or from other code: computed again
         return None
+    return fs if isinstance(fs, FrameStructure) else None
 
 
 def _cache_write(cache, key, fs):
+    """Write an entry through a temporary file, synced, then renamed: a reader sees a whole
+    entry or none, whatever interrupts the writer."""
     if cache is None:
         return
     os.makedirs(cache, exist_ok=True)
@@ -211,10 +229,30 @@ def _cache_write(cache, key, fs):
     try:
         with os.fdopen(fd, "wb") as fh:
             pickle.dump(fs, fh, protocol=pickle.HIGHEST_PROTOCOL)
+            fh.flush()
+            os.fsync(fh.fileno())
         os.replace(tmp, os.path.join(cache, key + ".pkl"))
-    except OSError:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if not isinstance(exc, OSError):
+            raise
+
+
+def _clean_stale(cache, now=None):
+    """Remove temporary files of killed writers (older than STALE_TEMP) from the cache."""
+    now = time.time() if now is None else now
+    try:
+        entries = list(os.scandir(cache))
+    except OSError:
+        return
+    for entry in entries:
+        if entry.name.endswith(".tmp"):
+            try:
+                if now - entry.stat().st_mtime > STALE_TEMP:
+                    os.unlink(entry.path)
+            except OSError:
+                pass
 
 
 _WORKER = {}
@@ -272,6 +310,7 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
             os.makedirs(cache, exist_ok=True)
         except OSError as e:
             raise InputError(f"--cache: cannot create {cache} ({e.strerror or e})") from None
+        _clean_stale(cache)
         keys = [cache_key(capture, i, params) for i in range(n)]
     cached = [_cache_read(cache, k) if k else None for k in keys]
     todo = [i for i in range(n) if cached[i] is None]
@@ -335,5 +374,4 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
     except ReebRigError:
         raise
     finally:
-        if executor is not None:
-            executor.shutdown(wait=False, cancel_futures=True)
+        stop_pool(executor)
