@@ -500,3 +500,30 @@ def test_clean_rigid_motion_is_reproduced_exactly():
     parents, truth = _rigid_pelvis_motion()
     fit = motion.fit_motion(parents, truth, smoothing=0)
     assert np.abs(fit.positions - truth).max() < 1e-6
+
+
+def test_surface_targets_draw_bone_samples_to_the_middle_of_their_surface():
+    # a limb of radius 4 cm along x; its bone samples sit 2 cm off the axis
+    ang = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    xs = np.linspace(0.0, 0.4, 21)
+    surface = np.array([[x, 0.04 * np.cos(a), 0.04 * np.sin(a)] for x in xs for a in ang])
+    axis = np.stack([np.linspace(0.05, 0.35, 4), np.zeros(4), np.zeros(4)], 1)
+    radii = motion.body_radii(axis, surface)
+    # a sample's radius is the median distance of its share of the surface: the limb's radius
+    # and a little more (its points lie along the limb, up to half a sample spacing away)
+    assert np.all((radii > 0.04) & (radii < 0.065))
+    off = axis + [0.0, 0.02, 0.0]
+    targets, weights = motion.surface_targets(off, radii, surface, 1.0)
+    assert np.all(weights > 0)
+    # each target lies towards the axis; taking it again and again (as the solver's iterations
+    # do, the surface re-shared at every step) ends on the axis (across it: along it, the
+    # limb's ends draw the end samples a little outwards)
+    assert np.all(np.abs(targets[:, 1]) < 0.8 * 0.02)
+    q = targets
+    for _ in range(12):
+        q, _ = motion.surface_targets(q, radii, surface, 1.0)
+    assert np.abs(q[:, 1:]).max() < 0.003
+    # points beyond twice a sample's radius from its surface (loose cloth) are left out
+    cloth = np.array([[0.2, 0.0, 0.5]])
+    with_cloth, _ = motion.surface_targets(off, radii, np.vstack([surface, cloth]), 1.0)
+    assert np.allclose(with_cloth, targets)

@@ -144,7 +144,8 @@ def test_every_section_with_truth_and_all_but_truth_without(run):
 
 def test_images_are_embedded_pngs_and_nothing_is_fetched(run):
     from PIL import Image
-    for name, minimum in (("report", 6 + report.WORST_FRAMES), ("plain", 6)):
+    # the plain report is built from the JSON alone, which holds no stage timings (RUN_ONLY)
+    for name, minimum in (("report", 6 + report.WORST_FRAMES), ("plain", 5)):
         page = Page(run["paths"][name].read_text())
         assert len(page.images) >= minimum
         for src in page.images:
@@ -206,10 +207,11 @@ def test_run_timeline_and_confidence_equal_the_json(run):
         for j, row in enumerate(rows):
             close(row["observed"], observed[:, j].mean(), 3)
             close(row["coherent"], (weights[:, j] >= 1.0).mean(), 3)
-        # wall-clock timings are the run's, not the result file's (RUN_ONLY): every stage is
-        # there, in the pipeline's order, with a positive time
+        # wall-clock timings are the run's, not the result file's (RUN_ONLY): the run's report
+        # has every stage in the pipeline's order, the report made from the JSON has none
         stages = [r[0][1] for r in page.rows("timings")]
-        assert stages == ["shape", "intervals", "structure", "motion", "skinning"]
+        assert stages == (["shape", "intervals", "structure", "motion", "skinning"]
+                          if name == "report" else [])
         assert "timings" not in data
         bones = page.rows("bones")
         assert len(bones) == len(data["joints"]) - 1
