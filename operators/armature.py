@@ -14,7 +14,7 @@ import bpy
 import numpy as np
 from bpy_extras import anim_utils
 
-from ..core.output.bvh_export import solve_pose
+from ..core.output.bvh_export import joint_readers, solve_pose
 
 ROOT_BONE = "root"
 _LINEAR = 1  # index of 'LINEAR' in FCurve keyframe interpolation items
@@ -155,22 +155,22 @@ def build_armature(context, result, name: str = "ReebRig", rest_frame: int | Non
     return obj
 
 
-def joint_positions(context, obj, result, frames=None) -> np.ndarray:
+def joint_positions(context, obj, result, frames=None, bone_names=None,
+                    leaf_suffix: str | None = None) -> np.ndarray:
     """World positions (F, J, 3) of the result's joints read back from the posed armature.
 
     A joint at a bone's head reads that pose bone's head; a joint that only ends a bone reads
-    its tail. Frames are set on the scene one by one (default: the result's frames).
+    its tail (:func:`core.output.bvh_export.joint_readers`); NaN where none does. Frames are set
+    on the scene one by one (default: the result's frames). ``bone_names`` (in the order of
+    ``obj["reebrig_bone_names"]``) name the bones of another armature of the same skeleton, such
+    as one read back from an exported file. With ``leaf_suffix`` a joint that ends a bone is
+    read at the head of the leaf bone ``<bone><suffix>`` where there is one (an FBX keeps bone
+    ends only as such leaf bones).
     """
     frames = list(result.frames if frames is None else frames)
-    bone_names = list(obj["reebrig_bone_names"])
+    bone_names = list(obj["reebrig_bone_names"] if bone_names is None else bone_names)
     pose = solve_pose(result)
-    reader = {}
-    for b, _ in enumerate(bone_names):
-        reader[int(pose.head_joint[b])] = (bone_names[b], "head")
-    for b, _ in enumerate(bone_names):
-        t = int(pose.tail_joint[b])
-        if t >= 0 and t not in reader:
-            reader[t] = (bone_names[b], "tail")
+    readers = joint_readers(pose, np.asarray(result.positions, dtype=float)[pose.rest_index])
     scene = context.scene
     keep = scene.frame_current
     out = np.full((len(frames), result.n_joints, 3), np.nan)
@@ -178,9 +178,16 @@ def joint_positions(context, obj, result, frames=None) -> np.ndarray:
         for f, frame in enumerate(frames):
             scene.frame_set(int(frame))
             world = np.array(obj.matrix_world)
-            for j, (bone, end) in reader.items():
-                pb = obj.pose.bones[bone]
-                p = np.array(pb.head if end == "head" else pb.tail)
+            for j, (b, end) in readers.items():
+                pb = obj.pose.bones.get(bone_names[b])
+                if pb is None:
+                    continue
+                leaf = (obj.pose.bones.get(bone_names[b] + leaf_suffix)
+                        if leaf_suffix is not None and end == "tail" else None)
+                if leaf is not None:
+                    p = np.array(leaf.head)
+                else:
+                    p = np.array(pb.head if end == "head" else pb.tail)
                 out[f, j] = world[:3, :3] @ p + world[:3, 3]
     finally:
         scene.frame_set(keep)

@@ -8,17 +8,22 @@ functions.
 from __future__ import annotations
 
 import json
+import os
+import tempfile
+from pathlib import Path
 
 import bpy
 import numpy as np
 
 from ..core.output import skinning
-from ..core.output.bvh_export import preset_names
+from ..core.output.bvh_export import compare_joints, joint_readers, preset_names, solve_pose
 from ..core.errors import InputError
 from ..core.formats.result import result_from_dict
-from .armature import ROOT_BONE, build_armature
+from .armature import ROOT_BONE, build_armature, joint_positions
 
 RESULT_TEXT_KEY = "reebrig_result_text"
+#: Name suffix of the leaf bones Blender's FBX exporter adds (``add_leaf_bones``).
+FBX_LEAF_SUFFIX = "_end"
 GRAPHS_TEXT_KEY = "reebrig_graphs_text"
 
 
@@ -249,11 +254,24 @@ def _weights_for_bones(weights, weight_names, bone_names, n_vertices):
 
 
 def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | None = None,
-              scale: float = 1.0, context=None) -> None:
-    """FBX through Blender's exporter with retargeting settings (no leaf bones, baked keys).
+              scale: float = 1.0, context=None) -> float:
+    """FBX through Blender's exporter with retargeting settings (baked keys on every frame).
+
+    Leaf bones (``<bone>_end``, Blender's exporter's) carry the end joints (head top, hand and
+    toe tips): an FBX bone has no length, so without them the importer invents the ends.
 
     Bones are renamed for the preset only for the export (vertex groups and keys follow the
-    rename) and renamed back afterwards.
+    rename) and renamed back afterwards. The file is written beside ``path`` under a temporary
+    name, read back with Blender's FBX importer at its default options (:func:`check_fbx`) and
+    renamed into place only when every joint of the stored result comes back within
+    ``EXPORT_TOLERANCE`` of the body height on every frame; otherwise nothing is written and a
+    :class:`~core.errors.StructureError` names the joint and frame.
+
+    Returns
+    -------
+    float
+        The largest joint error of the read-back file in body heights (NaN for an armature
+        without a stored result, which is not checked).
     """
     context = context or bpy.context
     arm = objects["armature"]
@@ -262,32 +280,139 @@ def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | No
     old = [b.name for b in arm.data.bones]
     new = preset_names(old, naming)
     view_layer = context.view_layer
-    for other in view_layer.objects.selected:
+    selected = [o for o in view_layer.objects.selected]
+    active = view_layer.objects.active
+    for other in selected:
         other.select_set(False)
     for obj in objects.values():
         obj.select_set(True)
     view_layer.objects.active = arm
     scene = context.scene
     keep_range = (scene.frame_start, scene.frame_end)
+    final = Path(path).resolve()
+    fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=".fbx", dir=final.parent)
+    os.close(fd)
     try:
-        if "reebrig_frame_range" in arm:  # bake exactly the result's frames
-            scene.frame_start, scene.frame_end = (int(v) for v in arm["reebrig_frame_range"])
-        for bone, name in zip(list(arm.data.bones), new):
-            bone.name = name
-        status = bpy.ops.export_scene.fbx(
-            filepath=str(path), use_selection=True, object_types={"ARMATURE", "MESH"},
-            add_leaf_bones=False, bake_anim=True, bake_anim_use_all_bones=True,
-            bake_anim_use_nla_strips=False, bake_anim_use_all_actions=False,
-            bake_anim_force_startend_keying=True, bake_anim_step=1.0,
-            bake_anim_simplify_factor=0.0, global_scale=float(scale),
-            apply_scale_options="FBX_SCALE_NONE", primary_bone_axis="Y",
-            secondary_bone_axis="X", armature_nodetype="NULL", use_armature_deform_only=False)
-        if "FINISHED" not in status:
-            raise InputError(f"{path}: Blender's FBX exporter did not finish")
+        try:
+            if "reebrig_frame_range" in arm:  # bake exactly the result's frames
+                scene.frame_start, scene.frame_end = (int(v) for v in arm["reebrig_frame_range"])
+            for bone, name in zip(list(arm.data.bones), new):
+                bone.name = name
+            status = bpy.ops.export_scene.fbx(
+                filepath=tmp, use_selection=True, object_types={"ARMATURE", "MESH"},
+                add_leaf_bones=True, bake_anim=True, bake_anim_use_all_bones=True,
+                bake_anim_use_nla_strips=False, bake_anim_use_all_actions=False,
+                bake_anim_force_startend_keying=True, bake_anim_step=1.0,
+                bake_anim_simplify_factor=0.0, global_scale=float(scale),
+                apply_scale_options="FBX_SCALE_NONE", primary_bone_axis="Y",
+                secondary_bone_axis="X", armature_nodetype="NULL",
+                use_armature_deform_only=False)
+            if "FINISHED" not in status:
+                raise InputError(f"{path}: Blender's FBX exporter did not finish")
+        finally:
+            for bone, name in zip(list(arm.data.bones), old):
+                bone.name = name
+            scene.frame_start, scene.frame_end = keep_range
+            for other in view_layer.objects.selected:
+                other.select_set(False)
+            for other in selected:
+                other.select_set(True)
+            view_layer.objects.active = active
+        worst = float("nan")
+        if RESULT_TEXT_KEY in arm:
+            worst = check_fbx(tmp, arm, dict(zip(old, new)), scale=scale, what=str(path),
+                              context=context)
+        os.replace(tmp, final)
+        return worst
     finally:
-        for bone, name in zip(list(arm.data.bones), old):
-            bone.name = name
-        scene.frame_start, scene.frame_end = keep_range
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+#: ID collections an import can add to; :func:`_imported` removes what it added.
+_IMPORT_IDS = ("objects", "meshes", "armatures", "actions", "materials", "images", "textures",
+               "collections", "cameras", "lights", "node_groups")
+
+
+def _snapshot() -> dict:
+    return {key: set(getattr(bpy.data, key)) for key in _IMPORT_IDS}
+
+
+def _remove_new(before: dict) -> None:
+    for key in _IMPORT_IDS:
+        ids = getattr(bpy.data, key)
+        for block in [b for b in ids if b not in before[key]]:
+            ids.remove(block)
+
+
+def check_fbx(path: str, arm, renamed: dict, scale: float = 1.0, what: str | None = None,
+              context=None) -> float:
+    """Read an exported FBX back with Blender's FBX importer at its defaults; compare its
+    joints with ``arm``'s stored result on every frame.
+
+    Everything the import adds is removed afterwards and the scene's frame, selection and
+    active object are restored, so the user's scene is unchanged.
+
+    Parameters
+    ----------
+    path : str
+        The FBX file.
+    arm : bpy.types.Object
+        The exported ReebRig armature (its stored result is the reference).
+    renamed : dict
+        Bone name in the scene -> name in the file (the naming preset).
+    scale : float
+        The exporter's global scale.
+
+    Returns
+    -------
+    float
+        Largest joint error in body heights.
+
+    Raises
+    ------
+    StructureError
+        When a joint comes back farther than the export tolerance.
+    """
+    context = context or bpy.context
+    result = stored_result(arm)
+    scene = context.scene
+    view_layer = context.view_layer
+    keep = (scene.frame_current, list(view_layer.objects.selected), view_layer.objects.active)
+    before = _snapshot()
+    try:
+        status = bpy.ops.import_scene.fbx(filepath=str(path))
+        if "FINISHED" not in status:
+            raise InputError(f"{what or path}: Blender's FBX importer could not read it back")
+        imported = [o for o in bpy.data.objects
+                    if o not in before["objects"] and o.type == "ARMATURE"]
+        if len(imported) != 1:
+            raise InputError(f"{what or path}: the file read back holds {len(imported)} "
+                             "armatures, expected 1")
+        back = imported[0]
+        action = back.animation_data.action if back.animation_data else None
+        first = int(round(action.frame_range[0])) if action is not None else result.frames[0]
+        # The importer offsets the file's keys (its default "animation offset"): the result's
+        # first frame is the first key read back.
+        frames = [first + f - result.frames[0] for f in result.frames]
+        names = [renamed.get(n, n) for n in arm["reebrig_bone_names"]]
+        got = joint_positions(context, back, result, frames=frames, bone_names=names,
+                              leaf_suffix=FBX_LEAF_SUFFIX)
+        got = got / float(scale)
+        pose = solve_pose(result)
+        readers = joint_readers(pose, np.asarray(result.positions)[pose.rest_index])
+        return compare_joints(result, got, readers, what or str(path),
+                              rest_index=pose.rest_index,
+                              reason="the armature's keys do not give its stored result")
+    finally:
+        _remove_new(before)
+        scene.frame_set(keep[0])
+        for other in view_layer.objects.selected:
+            other.select_set(False)
+        for other in keep[1]:
+            if other.name in view_layer.objects:
+                other.select_set(True)
+        view_layer.objects.active = keep[2]
 
 
 def write_blend(path: str) -> None:

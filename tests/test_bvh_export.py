@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from core.output import bvh_export
+from core.errors import StructureError
 from core.formats.result import KinematicResult
 from stick_figure import _rot
 
@@ -137,3 +138,49 @@ def test_bad_options_name_themselves():
         bvh_export.bvh_text(result, fps=0)
     with pytest.raises(Exception, match="rest frame"):
         bvh_export.solve_pose(result, rest_frame=99)
+
+
+# --- Rigid results from a clip (fast motion): the written file's own kinematics --------------
+
+from rigid_motion import HEIGHT, loosen, rigid_clip_result  # noqa: E402
+
+
+def _largest_turn(result):
+    """Largest angle (degrees) any bone turns between consecutive frames."""
+    pos = result.positions
+    worst = 0.0
+    for j, p in enumerate(result.parents):
+        if p < 0:
+            continue
+        d = pos[:, j] - pos[:, p]
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        worst = max(worst, np.degrees(np.arccos(np.clip(np.sum(d[1:] * d[:-1], 1), -1, 1))).max())
+    return worst
+
+
+@pytest.mark.parametrize("spin", [0.0, 0.9])
+def test_bvh_of_a_rigid_fast_clip_reads_back_within_tolerance(tmp_path, spin):
+    result = rigid_clip_result(stride=15, spin=spin)
+    assert _largest_turn(result) > 40.0          # fast: bones turn tens of degrees a frame
+    path = tmp_path / "clip.bvh"
+    worst = bvh_export.write_bvh(result, path, scale=100.0)
+    assert worst < 1e-4
+    # An independent reader (this file's) agrees with the writer's own check.
+    joints, values = _parse_bvh(path.read_text())
+    assert len(values) == result.n_frames
+    assert [j["name"] for j in joints if j["name"]][:3] == ["hips", "spine", "chest"]
+    assert "JOINT shoulder.L" in path.read_text()
+
+
+def test_non_rigid_result_is_refused_and_nothing_written(tmp_path):
+    result = loosen(rigid_clip_result(frames=20), "thigh.L", 0.03, frame=12)
+    path = tmp_path / "bad.bvh"
+    with pytest.raises(StructureError) as info:
+        bvh_export.write_bvh(result, path)
+    message = str(info.value)
+    assert "\n" not in message and str(path) in message
+    assert "frame 12" in message and "not written" in message
+    assert not path.exists() and not list(tmp_path.iterdir())
+    # A slide below the tolerance (0.5% H) is accepted.
+    small = loosen(rigid_clip_result(frames=20), "thigh.L", 0.002 * HEIGHT, frame=12)
+    assert bvh_export.check_bvh_text(bvh_export.bvh_text(small), small) < 0.005

@@ -27,6 +27,13 @@ The BVH is written in the standard Y-up frame (``X = x, Y = z, Z = -y`` of Blend
 Blender's BVH importer with its default axes (forward -Z, up Y) puts every joint back.
 
 Naming presets (Blender/Rigify default, Mixamo, Unreal) rename bones at export.
+
+Every written BVH is read back first (:func:`check_bvh_text`: the file's own forward kinematics,
+as a plain BVH reader or Blender's importer computes it) and compared with the result joint by
+joint on every frame; a file that would move differently by more than :data:`EXPORT_TOLERANCE`
+of the body height is not written (:class:`~core.errors.StructureError`, one line naming the
+joint and frame). A BVH joint has one rotation for all its children and fixed offsets, so only a
+rigid result (each joint moves its children's offsets rigidly, bones keep their lengths) passes.
 """
 
 from __future__ import annotations
@@ -35,8 +42,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, StructureError
 from ..formats.result import write_text_atomic
+
+#: Largest distance, in body heights H, between a joint read back from a written file and the
+#: result's joint (issue 13: exports give back the result's joints within 0.5% H).
+EXPORT_TOLERANCE = 0.005
 
 # ---------------------------------------------------------------------------------------------
 # Naming presets
@@ -507,8 +518,134 @@ def bvh_text(result, fps: float = 30.0, scale: float = 1.0, naming: str = "blend
     return "\n".join(lines) + "\n"
 
 
+def body_height(result, rest_index: int | None = None) -> float:
+    """The normaliser H of export checks: the rest pose's vertical extent (Z up), else its
+    largest extent (the same height ``operators/armature.py`` gives the root bone)."""
+    pos = np.asarray(result.positions, dtype=float)
+    if rest_index is None:
+        rest_index = result.frames.index(int(result.extras.get("rest_frame", result.frames[0])))
+    rest = pos[rest_index]
+    return float(np.ptp(rest[:, 2])) or float(np.ptp(rest, axis=0).max()) or 1.0
+
+
+def joint_readers(pose: SkeletonPose, rest: np.ndarray) -> dict:
+    """Where each result joint is read on the written skeleton: ``{joint: (bone, "head"|"tail")}``.
+
+    A joint at a bone's head reads that head; a joint that only ends a bone reads its tail, when
+    the bone's rest tail is that joint (not the stand-in tail of a zero-length bone).
+    """
+    reader = {int(j): (b, "head") for b, j in enumerate(pose.head_joint)}
+    for b, t in enumerate(pose.tail_joint):
+        t = int(t)
+        if t >= 0 and t not in reader and np.allclose(pose.rest_tail[b], rest[t], atol=1e-12):
+            reader[t] = (b, "tail")
+    return reader
+
+
+#: Why a BVH cannot follow a result (the message of :func:`check_bvh_text`).
+BVH_LIMIT = ("a BVH joint has one rotation for all its children and fixed offsets, so it cannot "
+             "follow children that move independently or bones that change length")
+
+
+def compare_joints(result, got: np.ndarray, readers: dict, what: str,
+                   tolerance: float = EXPORT_TOLERANCE, rest_index: int | None = None,
+                   reason: str = BVH_LIMIT) -> float:
+    """Check read-back joints against the result; returns the largest error in body heights.
+
+    Parameters
+    ----------
+    result : KinematicResult
+    got : (F, J, 3) float array
+        Joints read back (NaN where not read).
+    readers : dict
+        The joints that are read (keys of :func:`joint_readers`).
+    what : str
+        The file, named in the error.
+    tolerance : float
+        Largest error allowed, in body heights.
+    rest_index : int, optional
+        Frame index of the rest pose (the body height's).
+    reason : str
+        Why the file can differ, for the message.
+
+    Raises
+    ------
+    StructureError
+        ``"<what>: ... would put <joint> x% H away from the result in frame f ...; not written"``.
+    """
+    height = body_height(result, rest_index)
+    joints = sorted(readers)
+    err = np.linalg.norm(got[:, joints] - np.asarray(result.positions)[:, joints], axis=2)
+    err = np.where(np.isfinite(err), err, np.inf) / height
+    worst = float(err.max()) if err.size else 0.0
+    if worst > tolerance:
+        f, k = np.unravel_index(int(np.argmax(err)), err.shape)
+        raise StructureError(
+            f"{what}: the file would put joint {result.joint_names[joints[k]]} "
+            f"{100 * worst:.2f}% H away from the result in frame {result.frames[f]} (limit "
+            f"{100 * tolerance:.1f}% H; {reason}); not written")
+    return worst
+
+
+def bvh_joint_positions(text: str, pose: SkeletonPose, scale: float = 1.0) -> dict:
+    """Bone heads and End-Site tails (Z-up, result units) of a BVH written by :func:`bvh_text`.
+
+    Forward kinematics of the file itself (:func:`core.synthetic.bvh.forward_kinematics`, the
+    semantics of every BVH reader). Returns ``{(bone, "head"|"tail"): (F, 3)}``.
+    """
+    from ..synthetic.bvh import forward_kinematics, parse_bvh
+    bvh = parse_bvh(text, source="written BVH")
+    pos, _ = forward_kinematics(bvh)
+    pos = pos @ _TO_Y_UP / scale          # Y-up file -> Z-up (inverse of x_y = T x_z)
+    kids = [[c for c in range(pose.n_bones) if pose.parent[c] == b] for b in range(pose.n_bones)]
+    order = []
+
+    def visit(b: int) -> None:
+        order.append(b)
+        for c in kids[b]:
+            visit(c)
+
+    visit(int(np.flatnonzero(pose.parent < 0)[0]))
+    out, k = {}, 0
+    for j in range(len(bvh.names)):
+        if bvh.is_end[j]:
+            bone = order[list(np.flatnonzero(~bvh.is_end)).index(bvh.parents[j])]
+            out[(bone, "tail")] = pos[:, j]
+        else:
+            out[(order[k], "head")] = pos[:, j]
+            k += 1
+    return out
+
+
+def check_bvh_text(text: str, result, scale: float = 1.0, rest_frame: int | None = None,
+                   what: str = "BVH", tolerance: float = EXPORT_TOLERANCE) -> float:
+    """Read a BVH written by :func:`bvh_text` back and compare it with the result on every frame.
+
+    Returns the largest joint error in body heights; raises :class:`StructureError` (see
+    :func:`compare_joints`) above ``tolerance``.
+    """
+    pose = solve_pose(result, rest_frame)
+    rest = np.asarray(result.positions, dtype=float)[pose.rest_index]
+    readers = joint_readers(pose, rest)
+    read = bvh_joint_positions(text, pose, scale)
+    got = np.full(np.shape(result.positions), np.nan)
+    for j, key in readers.items():
+        if key in read:
+            got[:, j] = read[key]
+    return compare_joints(result, got, readers, what, tolerance, pose.rest_index)
+
+
 def write_bvh(result, path, fps: float = 30.0, scale: float = 1.0, naming: str = "blender",
-              rest_frame: int | None = None) -> None:
-    """Write :func:`bvh_text` to ``path`` atomically (temporary file renamed into place)."""
+              rest_frame: int | None = None) -> float:
+    """Write :func:`bvh_text` to ``path`` atomically (temporary file renamed into place), after
+    :func:`check_bvh_text` has read it back; nothing is written when the check fails.
+
+    Returns
+    -------
+    float
+        The largest joint error of the read-back file, in body heights.
+    """
     text = bvh_text(result, fps=fps, scale=scale, naming=naming, rest_frame=rest_frame)
+    worst = check_bvh_text(text, result, scale=scale, rest_frame=rest_frame, what=str(path))
     write_text_atomic(text, path)
+    return worst
