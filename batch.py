@@ -4,7 +4,7 @@
 
     python batch.py (--meshes DIR|FILE.abc | --multiview DIR | --demo) [--json OUT.json]
                     [--blend OUT.blend] [--bvh OUT.bvh] [--fbx OUT.fbx] [--frames FIRST:LAST]
-                    [--topology human|auto] [--ends N] [--up Z|Y] [--scale S] [--fps F]
+                    [--topology human|auto] [--ends N] [--up Y|Z|auto] [--scale S] [--fps F]
                     [--jobs N] [--cache DIR] [--progress text|json] [--naming PRESET]
     blender -b --python-exit-code 1 --python batch.py -- <the same arguments>
 
@@ -78,6 +78,15 @@ class UsageError(Exception):
     pass
 
 
+def _up_choice(text: str) -> str:
+    key = text.strip().lower()
+    if key in ("y", "z"):
+        return key.upper()
+    if key in ("auto", "file"):
+        return key
+    raise argparse.ArgumentTypeError(f"expected Y, Z or auto, got {text!r}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="batch.py", description="ReebRig headless: capture -> kinematic "
                      "structure -> JSON/BVH/FBX/.blend.")
@@ -95,7 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--frames", metavar="FIRST:LAST", help="frame range (inclusive)")
     parser.add_argument("--topology", choices=("human", "auto"), default="human")
     parser.add_argument("--ends", type=int, help="expected number of end points")
-    parser.add_argument("--up", choices=("Z", "Y"), default="Z")
+    parser.add_argument("--up", type=_up_choice, default="file", metavar="Y|Z|auto",
+                        help="up axis of the files (default: the format's convention, OBJ and "
+                             "glTF Y-up, PLY and STL Z-up; auto: detected, and logged)")
     parser.add_argument("--scale", type=float, default=1.0)
     parser.add_argument("--fps", type=float, default=30.0)
     parser.add_argument("--jobs", type=int)

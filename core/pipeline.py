@@ -39,7 +39,7 @@ class PipelineOptions:
     frames: tuple | None = None         # (first, last) frame numbers, inclusive
     topology: str = "human"             # "human" | "auto"
     ends: int | None = None             # expected end-point count (overrides the mode's)
-    up: str = "Z"
+    up: str = "file"                    # "file" (the format's convention) | "Y" | "Z" | "auto"
     scale: float = 1.0
     fps: float = 30.0
     jobs: int | None = None
@@ -105,6 +105,9 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
     capture = open_source(options)
     params = frames_stage.ShapeParams(**options.extra.get("shape", {}))
     structures = []
+    note = getattr(capture, "up_note", None)
+    if note and options.kind == "meshes":
+        yield Progress("shape", 0, len(capture.frames), note, fraction("shape", 0, 1))
     for _, done, total, structure in frames_stage.analyse_sequence(
             capture, params, jobs=options.jobs, cache=options.cache):
         structures.append(structure)

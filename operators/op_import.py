@@ -6,6 +6,13 @@ from bpy_extras.io_utils import ImportHelper
 
 from ..core.errors import ReebRigError
 
+UP_ITEMS = (("FILE", "File Format", "As Blender's importers read the format: OBJ and glTF "
+                      "Y-up, PLY and STL Z-up"),
+                     ("AUTO", "Auto", "Detected from the capture (the floor the feet return to, "
+                      "the body's long axis); the report says which axis was chosen"),
+                     ("Y", "Y", "The files are Y-up (converted)"),
+                     ("Z", "Z", "The files are Z-up (Blender)"))
+
 
 class REEBRIG_OT_import_sequence(bpy.types.Operator, ImportHelper):
     """Import a mesh sequence (one file per frame, any topology) or an Alembic file"""
@@ -18,9 +25,8 @@ class REEBRIG_OT_import_sequence(bpy.types.Operator, ImportHelper):
                                 options={"HIDDEN"})
     directory: StringProperty(subtype="DIR_PATH", description="Folder holding one mesh file "
                               "per frame (the frame number is the last run of digits)")
-    up: EnumProperty(name="Up Axis", items=(("Z", "Z", "The files are Z-up (Blender)"),
-                                            ("Y", "Y", "The files are Y-up (converted)")),
-                     default="Z", description="Up axis of the files")
+    up: EnumProperty(name="Up Axis", items=UP_ITEMS, default="FILE",
+                     description="Up axis of the files")
     scale: FloatProperty(name="Scale", default=1.0, min=1e-6, soft_max=100.0,
                          description="Multiplies coordinates to get metres")
 
@@ -37,7 +43,9 @@ class REEBRIG_OT_import_sequence(bpy.types.Operator, ImportHelper):
         if settings is not None:
             settings.source = path
             settings.collection = collection
-        self.report({"INFO"}, f"{path}: imported {len(collection.all_objects)} object(s)")
+        note = collection.get("reebrig_up_note")
+        self.report({"INFO"}, f"{path}: imported {len(collection.all_objects)} object(s)"
+                    + (f"; {note}" if note else ""))
         return {"FINISHED"}
 
 

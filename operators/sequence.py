@@ -142,7 +142,7 @@ def streaming_object(name: str, numbers, files, up: str = "Z", scale: float = 1.
     return obj
 
 
-def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frames=None,
+def import_sequence(context, path: str, up: str = "file", scale: float = 1.0, frames=None,
                     report=None, stream: bool | None = None):
     """Import a mesh-sequence folder or an Alembic file; returns the new collection.
 
@@ -169,6 +169,7 @@ def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frame
 
     from ..core.capture.meshes import open_capture
     capture = open_capture(str(source), up=up, scale=scale, frames=frames)
+    up = capture.up          # the axis the format's convention or detection chose
     numbers = list(capture.frames)
     if not numbers:
         raise InputError(f"{path}: no frames")
@@ -187,6 +188,7 @@ def import_sequence(context, path: str, up: str = "Z", scale: float = 1.0, frame
     scene.collection.children.link(collection)
     collection[SOURCE_KEY] = str(source)
     collection["reebrig_up"] = up
+    collection["reebrig_up_note"] = capture.up_note
     collection["reebrig_scale"] = float(scale)
     scene.frame_start, scene.frame_end = numbers[0], numbers[-1]
     return collection

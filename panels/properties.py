@@ -4,6 +4,8 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
+from ..operators.op_import import UP_ITEMS
+
 
 class ReebRigSettings(bpy.types.PropertyGroup):
     source: StringProperty(name="Source", subtype="FILE_PATH",
@@ -20,8 +22,8 @@ class ReebRigSettings(bpy.types.PropertyGroup):
                                   description="Analyse only the frames from First to Last")
     frame_start: IntProperty(name="First", default=1, description="First frame analysed")
     frame_end: IntProperty(name="Last", default=250, description="Last frame analysed")
-    up: EnumProperty(name="Up Axis", default="Z", description="Up axis of the source files",
-                     items=(("Z", "Z", "Z-up (Blender)"), ("Y", "Y", "Y-up, converted")))
+    up: EnumProperty(name="Up Axis", default="FILE", description="Up axis of the source files",
+                     items=UP_ITEMS)
     scale: FloatProperty(name="Scale", default=1.0, min=1e-6, soft_max=100.0,
                          description="Multiplies the source's coordinates to get metres")
     topology: EnumProperty(name="Topology", default="human",

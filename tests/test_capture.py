@@ -30,12 +30,12 @@ def test_frame_numbers_from_last_digit_run():
 def test_directory_order_and_selection(tmp_path):
     d = _write(tmp_path / "seq", ["s1_f10.ply", "s1_f2.obj", "s1_f3.stl"])
     (d / "notes.txt").write_text("not a mesh")
-    cap = open_capture(d)
+    cap = open_capture(d, up="Z")          # formats of different conventions: say the axis
     assert cap.frames == [2, 3, 10]
     assert cap.name(0).endswith("s1_f2.obj")
-    assert open_capture(d, frames="3:10").frames == [3, 10]
-    assert open_capture(d, frames=(None, 3)).frames == [2, 3]
-    assert open_capture(d, frames=[10]).frames == [10]
+    assert open_capture(d, up="Z", frames="3:10").frames == [3, 10]
+    assert open_capture(d, up="Z", frames=(None, 3)).frames == [2, 3]
+    assert open_capture(d, up="Z", frames=[10]).frames == [10]
     m = cap.load(2)
     assert m.is_watertight and m.volume > 0
 

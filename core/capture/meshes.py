@@ -10,6 +10,11 @@ capture object has the protocol the per-frame stages use, shared with
 * ``load(i)`` - the frame as one closed ``trimesh.Trimesh``, Z-up metres, cleaned by
   :func:`core.capture.surface.clean_mesh` (repaired or rejected, decimated to the vertex budget).
 
+Up axis (DESIGN.md, "Space, units, time"): by default each format's convention as Blender's own
+importers read it at their defaults (:data:`FORMAT_UP`: OBJ and glTF Y-up, PLY and STL Z-up);
+``up="auto"`` detects it from the capture (:func:`detect_up`); ``up_note`` of a capture says
+which axis was chosen and why (the pipeline logs it).
+
 Objects hold only paths, options or arrays, so they pickle cheaply into a spawn process pool.
 """
 
@@ -26,10 +31,19 @@ import trimesh
 from ..errors import InputError
 from .surface import clean_mesh
 
-__all__ = ["MESH_SUFFIXES", "frame_number", "parse_frames", "select_frames",
-           "MeshDirectoryCapture", "MeshArraysCapture", "open_capture", "convert_up"]
+__all__ = ["MESH_SUFFIXES", "FORMAT_UP", "frame_number", "parse_frames", "select_frames",
+           "MeshDirectoryCapture", "MeshArraysCapture", "open_capture", "convert_up",
+           "format_up", "detect_up"]
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+#: Up axis of each format as Blender's importers read it at their defaults (OBJ: forward -Z,
+#: up Y; glTF: Y-up by the format's specification; PLY and STL: forward Y, up Z). OFF has no
+#: Blender importer and no convention: Z, Blender's own. Alembic is read by Blender's importer,
+#: which converts its Y-up to Z-up itself, so ReebRig sees it Z-up.
+FORMAT_UP = {".obj": "Y", ".gltf": "Y", ".glb": "Y", ".ply": "Z", ".stl": "Z", ".off": "Z",
+             ".abc": "Z"}
+#: Accepted ``up`` values: an axis, ``"file"`` (the format's convention) or ``"auto"``.
+UP_CHOICES = ("Y", "Z", "FILE", "AUTO")
 _DIGITS = re.compile(r"(\d+)")
 
 
@@ -77,6 +91,137 @@ def convert_up(vertices: np.ndarray, up: str = "Z", scale: float = 1.0) -> np.nd
     return v * float(scale)
 
 
+def _up_key(up) -> str:
+    key = "FILE" if up is None else str(up).upper()
+    if key not in UP_CHOICES:
+        raise InputError(f"--up: expected Y, Z or auto, got {up!r}")
+    return key
+
+
+def format_up(files) -> tuple:
+    """``(axis, note)``: the up axis of the files' format (:data:`FORMAT_UP`)."""
+    suffixes = sorted({Path(f).suffix.lower() for f in files})
+    axes = {FORMAT_UP.get(sfx, "Z") for sfx in suffixes}
+    if len(axes) > 1:
+        raise InputError(f"{Path(files[0]).parent}: files of formats with different up axes "
+                         f"({', '.join(suffixes)}); give --up Y or --up Z")
+    axis = axes.pop()
+    kinds = "/".join(sfx.lstrip(".").upper() for sfx in suffixes)
+    return axis, f"up axis {axis}: {kinds} files are {axis}-up (as Blender's importer reads them)"
+
+
+#: Frames :func:`detect_up` looks at (evenly spread over the capture).
+DETECT_FRAMES = 12
+#: Slab above a frame's lowest point that counts as its contact with the floor, and the distance
+#: within which a frame's lowest point is "on the floor", as fractions of the capture's size:
+#: 2% and 1% of H are a sole's thickness and the scatter of the floor level over the frames of
+#: the five real captures (samba, crane, pdance, horse and elephant gallops).
+CONTACT_SLAB = 0.02
+FLOOR_TOLERANCE = 0.01
+#: Weights of the evidence and the smallest lead of the winner over the other axis. On the five
+#: real captures the right axis leads by 0.10 (horse) to 0.6 (pdance); lying or ambiguous
+#: bodies lead by less and are refused rather than guessed.
+FLOOR_WEIGHT, LONG_WEIGHT, DETECT_MARGIN = 0.5, 0.25, 0.05
+
+
+def up_evidence(frames_vertices) -> dict:
+    """Gravity evidence for each signed axis of raw (file-axes) vertex arrays.
+
+    Returns ``{"+X": (spread, floor, long), ...}``: ``spread`` the median over frames of the
+    horizontal size of the contact slab (feet or hooves apart, a lying back: large; a head top,
+    a rear end: small), ``floor`` the fraction of frames whose lowest point lies on the lowest
+    level of all frames (the floor the feet return to), ``long`` the first (rest) frame's size
+    along the axis over its largest size (a standing body's long axis is its up axis).
+    """
+    vs = [np.asarray(v, dtype=float) for v in frames_vertices]
+    size = max(float(np.ptp(v, axis=0).max()) for v in vs) or 1.0
+    rest = np.ptp(vs[0], axis=0)
+    out = {}
+    for axis in range(3):
+        others = [k for k in range(3) if k != axis]
+        for sign in (1.0, -1.0):
+            lows, spreads = [], []
+            for v in vs:
+                h = sign * v[:, axis]
+                low = h.min()
+                lows.append(low)
+                slab = v[h <= low + CONTACT_SLAB * size][:, others]
+                spreads.append(float(np.ptp(slab, axis=0).max()) / size if len(slab) > 1 else 0.0)
+            lows = np.array(lows)
+            floor = float(np.mean(lows - lows.min() <= FLOOR_TOLERANCE * size))
+            key = ("+" if sign > 0 else "-") + "XYZ"[axis]
+            out[key] = (float(np.median(spreads)), floor, float(rest[axis] / rest.max()))
+    return out
+
+
+def detect_up(frames_vertices, source: str = "capture") -> tuple:
+    """``(axis, note)``: the up axis (Y or Z) of a capture, from gravity (see :func:`up_evidence`).
+
+    Y and Z (up, positive) are the conventions ReebRig converts; each is scored
+    ``spread + FLOOR_WEIGHT * floor + LONG_WEIGHT * long`` and the higher wins when it leads by
+    ``DETECT_MARGIN``. A body lying along X on a Y or Z floor is found by its floor (the whole
+    side touches it) and the note says it lies along X; where neither axis leads (a static
+    capture without floor contact), or where the body's long axis is X and X is as floor-like
+    as the winner (a body standing along X), auto does not guess.
+
+    Raises
+    ------
+    InputError
+        ``"--up auto: <source>: cannot tell ...; give --up Y or --up Z"``.
+    """
+    evidence = up_evidence(frames_vertices)
+
+    def score(key):
+        spread, floor, long = evidence[key]
+        return spread + FLOOR_WEIGHT * floor + LONG_WEIGHT * long
+
+    scores = {key: score(key) for key in evidence}
+    y, z = scores["+Y"], scores["+Z"]
+    axis, lead = ("Y", y - z) if y >= z else ("Z", z - y)
+    if lead < DETECT_MARGIN:
+        raise InputError(f"--up auto: {source}: cannot tell the up axis (score Y {y:.2f}, Z "
+                         f"{z:.2f}; the floor evidence does not decide); give --up Y or --up Z")
+    long_axis = "XYZ"[int(np.argmax([evidence[f"+{a}"][2] for a in "XYZ"]))]
+    x = max(scores["+X"], scores["-X"])
+    if long_axis == "X" and x > scores["+" + axis] - DETECT_MARGIN:
+        # Standing along X (a convention neither Y nor Z converts) looks like this; lying along
+        # X on a Y or Z floor does not (the whole side touches the floor: a large spread).
+        raise InputError(f"--up auto: {source}: cannot tell the up axis (the body's long axis "
+                         f"is X and X is as floor-like as {axis}: score X {x:.2f}, Y {y:.2f}, "
+                         f"Z {z:.2f}); give --up Y or --up Z")
+    spread, floor, _ = evidence["+" + axis]
+    note = (f"up axis {axis} (auto: contact spread {spread:.2f}, on the floor in "
+            f"{100 * floor:.0f}% of the frames; score Y {y:.2f}, Z {z:.2f})")
+    if long_axis != axis:
+        note += f"; the body's long axis is {long_axis}: it lies along {long_axis} or is a " \
+                "quadruped"
+    return axis, note
+
+
+def _raw_vertices(file: str) -> np.ndarray:
+    try:
+        mesh = trimesh.load(file, force="mesh", process=False)
+    except Exception as e:  # trimesh raises many types for corrupt files
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise InputError(f"{file}: cannot read the mesh ({msg})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.vertices) == 0:
+        raise InputError(f"{file}: the file holds no triangles")
+    return np.asarray(mesh.vertices)
+
+
+def resolve_up(files, up) -> tuple:
+    """``(axis, note)`` for the ``up`` option over mesh files: given, the format's, or detected."""
+    key = _up_key(up)
+    if key in ("Y", "Z"):
+        return key, f"up axis {key} (given)"
+    if key == "FILE":
+        return format_up(files)
+    pick = np.unique(np.linspace(0, len(files) - 1, min(DETECT_FRAMES, len(files)))
+                     .round().astype(int))
+    source = str(Path(files[0]).parent) if len(files) > 1 else str(files[0])
+    return detect_up([_raw_vertices(files[i]) for i in pick], source)
+
+
 class _CaptureBase:
     """Shared loading options: axis conversion, scale, repair and vertex budget."""
 
@@ -88,6 +233,7 @@ class _CaptureBase:
         if not np.isfinite(scale) or scale <= 0:
             raise InputError(f"--scale: expected a positive number, got {scale!r}")
         self.up, self.scale = up, scale
+        self.up_note = f"up axis {up} (given)"
         self.repair = bool(repair)
         self.vertex_budget = vertex_budget
 
@@ -110,8 +256,9 @@ class MeshDirectoryCapture(_CaptureBase):
     ----------
     path : str or Path
         Directory of mesh files (or a single mesh file: a one-frame capture).
-    up : {"Z", "Y"}
-        Up axis of the files.
+    up : {"file", "Y", "Z", "auto"}
+        Up axis of the files: the format's convention (:data:`FORMAT_UP`), given, or detected
+        (:func:`detect_up`); ``up`` and ``up_note`` say which was chosen.
     scale : float
         Multiplier to metres.
     frames : see :func:`parse_frames`
@@ -121,8 +268,10 @@ class MeshDirectoryCapture(_CaptureBase):
         Decimate frames above this many vertices.
     """
 
-    def __init__(self, path, up="Z", scale=1.0, frames=None, repair=True, vertex_budget=20000):
-        super().__init__(up, scale, repair, vertex_budget)
+    def __init__(self, path, up="file", scale=1.0, frames=None, repair=True,
+                 vertex_budget=20000):
+        _up_key(up)
+        super().__init__("Z", scale, repair, vertex_budget)
         path = Path(path)
         if not path.exists():
             raise InputError(f"{path}: no such file or directory")
@@ -150,6 +299,7 @@ class MeshDirectoryCapture(_CaptureBase):
         self.path = str(path)
         self.frames = chosen
         self.files = [str(by_frame[k]) for k in chosen]
+        self.up, self.up_note = resolve_up(self.files, up)
 
     def name(self, i: int) -> str:
         """The file of frame index ``i``."""
@@ -232,13 +382,14 @@ class MeshArraysCapture(_CaptureBase):
         return self._finish(v, f, self.names[i])
 
 
-def open_capture(path, up="Z", scale=1.0, frames=None, repair=True, vertex_budget=20000):
+def open_capture(path, up="file", scale=1.0, frames=None, repair=True, vertex_budget=20000):
     """Open a mesh-sequence capture (a directory of mesh files, or one mesh file).
 
     Parameters
     ----------
     path : str or Path
-    up : {"Z", "Y"}
+    up : {"file", "Y", "Z", "auto"}
+        See :class:`MeshDirectoryCapture`.
     scale : float
     frames : None, "FIRST:LAST", (first, last) or an iterable of frame numbers
     repair : bool
