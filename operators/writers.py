@@ -198,6 +198,55 @@ def bind_mesh(context, mesh_obj, arm_obj, method: str = "REEBRIG", weights=None,
     return used
 
 
+def bind_character(context, mesh_obj, arm_obj, fit: bool = True, method: str = "AUTO") -> dict:
+    """Bind the user's own character (a mesh that is not the capture) to a ReebRig armature.
+
+    With ``fit`` the character is first placed on the armature's rest pose: scaled uniformly to
+    the armature's body height (``reebrig_height``, the rest pose's vertical extent) and moved so
+    its soles stand on the root bone's floor, centred under the pelvis. Then it is bound as
+    :func:`bind_mesh` binds (Blender's bone heat by default, ReebRig's weights where it fails).
+    The character should stand roughly in the capture's rest pose; the returned ``fit`` figure
+    (median distance of the vertices to their nearest bone, in body heights) shows how well its
+    limbs enclose the bones.
+
+    Returns
+    -------
+    dict
+        ``method`` (the weights used), ``scale`` (the uniform scale applied), ``fit``.
+    """
+    if mesh_obj.type != "MESH" or len(mesh_obj.data.vertices) == 0:
+        raise InputError(f"{mesh_obj.name}: not a mesh with vertices")
+    if "reebrig_height" not in arm_obj:
+        raise InputError(f"{arm_obj.name}: not a ReebRig armature (run Extract first)")
+    if mesh_obj.parent is arm_obj or any(m.type == "ARMATURE" and m.object is arm_obj
+                                         for m in mesh_obj.modifiers):
+        raise InputError(f"{mesh_obj.name}: already bound to {arm_obj.name}")
+    scale = 1.0
+    if fit:
+        verts, _ = mesh_arrays(mesh_obj)
+        lo, hi = verts.min(axis=0), verts.max(axis=0)
+        mesh_height = float(hi[2] - lo[2])
+        if not mesh_height > 0:
+            raise InputError(f"{mesh_obj.name}: the mesh is flat (no height to fit)")
+        world = np.array(arm_obj.matrix_world)
+        root = arm_obj.data.bones[ROOT_BONE]
+        floor = world[:3, :3] @ np.array(root.head_local) + world[:3, 3]
+        scale = float(arm_obj["reebrig_height"]) * float(np.linalg.norm(world[:3, 2])) / \
+            mesh_height
+        from mathutils import Matrix, Vector
+        centre = Vector((0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), lo[2]))
+        move = (Matrix.Translation(Vector(floor.tolist())) @ Matrix.Scale(scale, 4)
+                @ Matrix.Translation(-centre))
+        mesh_obj.matrix_world = move @ mesh_obj.matrix_world
+        context.view_layer.update()
+    used = bind_mesh(context, mesh_obj, arm_obj, method=method)
+    names, heads, tails = bone_segments(arm_obj)
+    verts, _ = mesh_arrays(mesh_obj)
+    fit_figure = float(np.median(skinning.segment_distances(verts, heads, tails).min(axis=1))
+                       / float(arm_obj["reebrig_height"]))
+    return {"method": used, "scale": scale, "fit": fit_figure}
+
+
 def _weighted_vertices(mesh_obj, names) -> np.ndarray:
     index = {g.index for g in mesh_obj.vertex_groups if g.name in names}
     return np.array([any(g.group in index and g.weight > 0 for g in v.groups)

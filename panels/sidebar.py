@@ -77,6 +77,7 @@ class REEBRIG_PT_result(_ReebRigPanel, bpy.types.Panel):
         row = layout.row(align=True)
         row.operator("reebrig.bind", icon="MOD_ARMATURE")
         row.operator("reebrig.show_structure", icon="MARKER")
+        layout.operator("reebrig.bind_character", icon="OUTLINER_OB_ARMATURE")
 
 
 class REEBRIG_PT_export(_ReebRigPanel, bpy.types.Panel):

@@ -7,7 +7,8 @@ bpy = pytest.importorskip("bpy")
 
 import batch  # noqa: E402
 
-OPERATORS = ("import_sequence", "demo_capture", "extract", "bind", "export_bvh", "export_fbx", "show_structure")
+OPERATORS = ("import_sequence", "demo_capture", "extract", "bind", "bind_character", "export_bvh",
+             "export_fbx", "show_structure")
 
 
 def test_register_unregister_twice():
