@@ -12,7 +12,8 @@ so the interface redraws and Esc cancels, the batch command and ``execute()`` dr
 5-7. per interval the initial model, graph deformation and correlation clustering, their
      integration, and the integrated structure fitted to every frame and named for
      retargeting (:mod:`core.kinematics.integrate`, with :mod:`core.human`),
-     then skinning weights of the rest frame (:mod:`core.output.skinning`).
+     then skinning weights of the rest frame (:mod:`core.output.skinning`) refined against the
+     captured frames (:mod:`core.output.refine`).
 """
 
 from __future__ import annotations
@@ -97,7 +98,7 @@ def open_source(options: PipelineOptions):
 def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, PipelineOutput]:
     """Run every stage, yielding progress; the generator's return value is the output."""
     from .kinematics import integrate
-    from .output import skinning
+    from .output import refine, skinning
     from .shape import frames as frames_stage
     from .shape import topology
 
@@ -133,17 +134,45 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
         fraction.close)
 
     rest_mesh = capture.load(rest_index)
-    bones = result.bones()
-    rest = result.positions[rest_index]
-    weights = skinning.skin_weights(rest_mesh.vertices, rest_mesh.faces,
-                                    np.array([rest[a] for a, _ in bones]),
-                                    np.array([rest[b] for _, b in bones]))
-    yield Progress("skinning", 1, 1, "skinning weights of the rest frame",
+    pose, rotation, translation = refine.bone_motions(result)
+    vertices = np.asarray(rest_mesh.vertices)
+    weights = skinning.skin_weights(vertices, rest_mesh.faces, pose.rest_head, pose.rest_tail)
+    fit = _refine_frames(result, capture, int(options.extra.get("refine_frames", REFINE_FRAMES)))
+    surfaces = []
+    for k, frame in enumerate(fit):
+        surfaces.append(capture.load(capture.frames.index(frame)))
+        yield Progress("skinning", k + 1, len(fit) + 1, f"captured surface of frame {frame}",
+                       fraction("skinning", k + 1, len(fit) + 1))
+    if surfaces:
+        rows = [result.frames.index(f) for f in fit]
+        weights = refine.refine_weights(
+            vertices, rest_mesh.faces, weights, rotation[rows], translation[rows], surfaces,
+            refine_height(rest_mesh),
+            bone_distance=skinning.segment_distances(vertices, pose.rest_head, pose.rest_tail))
+    yield Progress("skinning", 1, 1, f"skinning weights fitted to {len(fit)} captured frames",
                    fraction("skinning", 1, 1))
     fraction.close("skinning")
     return PipelineOutput(result=result, rest_mesh=rest_mesh, skin_weights=weights,
-                          bone_names=[result.joint_names[a] for a, _ in bones],
-                          structures=structures)
+                          bone_names=list(pose.bone_names), structures=structures)
+
+
+#: Captured frames the bind is refined against (evenly spread; the rest frame's weights are the
+#: start). 24 frames keep the refinement to about a minute on a 20k-vertex mesh.
+REFINE_FRAMES = 24
+
+
+def _refine_frames(result, capture, count: int) -> list:
+    """Frame numbers (in both the result and the capture) the bind is fitted to."""
+    frames = [f for f in result.frames if f in set(capture.frames)]
+    if count <= 0 or len(frames) < 2:
+        return []
+    pick = np.unique(np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int))
+    return [frames[i] for i in pick]
+
+
+def refine_height(mesh) -> float:
+    """Body height H of a rest mesh for the refinement's distances (its vertical extent)."""
+    return float(np.ptp(np.asarray(mesh.vertices)[:, 2])) or 1.0
 
 
 def run_pipeline(options: PipelineOptions,

@@ -1,0 +1,241 @@
+"""Skinning weights refined against the captured frames, and the checks of a bind.
+
+Weights from the rest frame alone (:mod:`core.output.skinning`) do not know how the surface
+moves: a skirt between the legs, a loose sleeve. The captured frames do. Skinning decomposition
+(Dem Bones: Le & Deng, "Smooth Skinning Decomposition with Rigid Bones", 2012) fits each
+vertex's weights to the frames by non-negative least squares given vertex correspondence; a
+capture whose topology changes per frame has none, so here each frame's target for a vertex is
+the nearest point of that frame's captured surface to the vertex as the current weights pose it
+(the iterative-closest-point form of the same fit):
+
+1. pose the rest mesh on every sampled frame by linear blend skinning with the result's bone
+   motions (:func:`bone_motions`, the rotations the armature and the BVH carry);
+2. for each vertex and frame, the nearest captured surface point whose normal agrees (a vertex
+   on the skirt's inside is not pulled onto the leg's outside), farther than ``max_distance``
+   rejected;
+3. per vertex, non-negative least squares over its ``candidates`` most influential bones,
+   with a soft sum-to-one row and a pull toward the previous weights (``prior``), so a vertex
+   seen on few frames keeps what it had;
+4. a few steps of mesh-Laplacian smoothing, so neighbouring vertices follow the same bones and
+   faces do not stretch (loose garments follow the nearest limb without tearing).
+
+:func:`stretched_faces` finds faces whose edges grow beyond a factor of their rest length and
+:func:`chamfer` measures a posed mesh against a captured surface; ``bench/bench_bind.py`` prints
+both per capture.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+from scipy.optimize import nnls
+from scipy.spatial import cKDTree
+
+from ..errors import InputError
+from .bvh_export import solve_pose
+from .skinning import vertex_adjacency
+
+
+#: Length (in H) that one unit of weight is worth in the soft rows of the fit: 2% H, the size of
+#: the chamfer the bind is asked to reach (1-2% H), so the prior and the sum-to-one rows weigh
+#: about as much as a frame's misfit of that size.
+REG_LENGTH = 0.02
+
+
+def bone_motions(result, rest_frame: int | None = None):
+    """Per-frame rigid motions of the result's bones (the armature's deform bones).
+
+    Returns
+    -------
+    pose : core.output.bvh_export.SkeletonPose
+    rotation : (F, B, 3, 3) float array
+    translation : (F, B, 3) float array
+        A rest point ``x`` carried by bone ``b`` is at ``rotation[f, b] @ x + translation[f, b]``.
+    """
+    pose = solve_pose(result, rest_frame)
+    rotation = pose.rotation
+    translation = pose.head - np.einsum("fbij,bj->fbi", rotation, pose.rest_head)
+    return pose, rotation, translation
+
+
+def skin(vertices: np.ndarray, weights: np.ndarray, rotation: np.ndarray,
+         translation: np.ndarray) -> np.ndarray:
+    """Linear blend skinning of rest ``vertices`` (V, 3) on one frame: (V, 3).
+
+    ``rotation`` (B, 3, 3) and ``translation`` (B, 3) are that frame's bone motions; this is
+    what Blender's Armature modifier computes (without preserve volume).
+    """
+    moved = np.einsum("bij,vj->vbi", rotation, vertices) + translation[None]
+    return np.einsum("vb,vbi->vi", weights, moved)
+
+
+def stretched_faces(faces: np.ndarray, rest: np.ndarray, posed: np.ndarray,
+                    limit: float = 3.0, min_length: float | None = None):
+    """Faces with an edge longer than ``limit`` times its rest length.
+
+    Parameters
+    ----------
+    faces : (T, 3) int array
+    rest, posed : (V, 3) float arrays
+    limit : float
+        The stretch that counts as a tear (issue 13: 3x).
+    min_length : float, optional
+        Rest lengths below this count as this long (default half the median rest edge): the
+        sliver edges marching cubes leaves, a few percent of a normal edge, would otherwise
+        read as torn when they merely grow to a normal edge's length.
+
+    Returns
+    -------
+    mask : (T,) bool array
+    ratio : (T,) float array
+        Each face's largest posed / rest edge-length ratio.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    pairs = ((0, 1), (1, 2), (2, 0))
+    r0 = np.stack([np.linalg.norm(rest[faces[:, a]] - rest[faces[:, b]], axis=1)
+                   for a, b in pairs], axis=1)
+    r1 = np.stack([np.linalg.norm(posed[faces[:, a]] - posed[faces[:, b]], axis=1)
+                   for a, b in pairs], axis=1)
+    if min_length is None:
+        min_length = 0.5 * float(np.median(r0)) if r0.size else 0.0
+    ratio = (r1 / np.maximum(r0, max(min_length, 1e-12))).max(axis=1)
+    return ratio > limit, ratio
+
+
+def chamfer(mesh_a, mesh_b, samples: int = 20000, seed: int = 0) -> float:
+    """Mean symmetric chamfer distance between two trimesh surfaces (area-uniform samples):
+    ``(mean d(a -> b) + mean d(b -> a)) / 2``, nearest neighbours among the other's samples."""
+    import trimesh
+    rng = np.random.default_rng(seed)
+    pa = trimesh.sample.sample_surface(mesh_a, samples, seed=int(rng.integers(1 << 31)))[0]
+    pb = trimesh.sample.sample_surface(mesh_b, samples, seed=int(rng.integers(1 << 31)))[0]
+    da = cKDTree(pb).query(pa)[0]
+    db = cKDTree(pa).query(pb)[0]
+    return 0.5 * (float(da.mean()) + float(db.mean()))
+
+
+def _surface_samples(mesh, count: int, seed: int):
+    """Points and normals of a captured surface: its vertices plus area-uniform samples."""
+    import trimesh
+    pts, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    points = np.vstack([np.asarray(mesh.vertices), pts])
+    normals = np.vstack([np.asarray(mesh.vertex_normals), np.asarray(mesh.face_normals)[face]])
+    return points, normals
+
+
+def _vertex_normals(vertices, faces):
+    import trimesh
+    return np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals)
+
+
+def smooth_weights(weights: np.ndarray, faces: np.ndarray, steps: int = 3,
+                   rate: float = 0.5) -> np.ndarray:
+    """Mesh-Laplacian diffusion of weights (rows renormalised)."""
+    adj = vertex_adjacency(len(weights), faces)
+    degree = np.asarray(adj.sum(axis=1)).ravel()
+    mean_op = sparse.diags(np.where(degree > 0, 1.0 / np.maximum(degree, 1), 0.0)) @ adj
+    has = (degree > 0)[:, None]
+    for _ in range(int(steps)):
+        weights = np.where(has, (1 - rate) * weights + rate * (mean_op @ weights), weights)
+    total = weights.sum(axis=1, keepdims=True)
+    return weights / np.where(total > 0, total, 1.0)
+
+
+def refine_weights(vertices, faces, weights, rotation, translation, surfaces, height: float,
+                   iterations: int = 2, candidates: int = 4, max_distance: float = 0.05,
+                   prior: float = 0.3, sum_weight: float = 3.0, smooth_steps: int = 3,
+                   samples: int = 30000, bone_distance=None, progress=None) -> np.ndarray:
+    """Weights (V, B) fitted to captured surfaces without vertex correspondence.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float array
+        The rest mesh (the rest frame's captured surface).
+    faces : (T, 3) int array
+    weights : (V, B) float array
+        Starting weights (rows sum to 1), e.g. :func:`core.output.skinning.skin_weights`.
+    rotation, translation : (F, B, 3, 3), (F, B, 3) float arrays
+        Bone motions of the ``F`` frames of ``surfaces`` (:func:`bone_motions`, those rows).
+    surfaces : sequence of trimesh.Trimesh
+        The captured surface of each of those frames.
+    height : float
+        Body height H; ``max_distance`` is in its units.
+    iterations : int
+        Rounds of closest points + least squares.
+    candidates : int
+        Bones a vertex may depend on (its most influential ones by the starting weights and
+        its nearest by distance).
+    max_distance : float
+        Farthest accepted closest point, in H (5% H: farther means the surface there is another
+        part of the body or missing).
+    prior : float
+        Weight of the pull toward the previous weights (see :data:`REG_LENGTH`).
+    sum_weight : float
+        Weight of the sum-to-one row (see :data:`REG_LENGTH`).
+    smooth_steps : int
+        Laplacian smoothing steps after each round.
+    samples : int
+        Surface samples per frame added to its vertices for the closest-point search.
+    bone_distance : (V, B) float array, optional
+        Rest distance of each vertex to each bone: candidates beyond a vertex's weighted bones
+        are its nearest ones.
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each frame of each round.
+
+    Returns
+    -------
+    (V, B) float array
+    """
+    vertices = np.asarray(vertices, dtype=float)
+    weights = np.asarray(weights, dtype=float)
+    n_v, n_b = weights.shape
+    n_f = len(surfaces)
+    if rotation.shape[:2] != (n_f, n_b) or len(vertices) != n_v:
+        raise InputError(f"refine: {n_f} surfaces, {n_b} bones and {n_v} vertices do not match "
+                         f"motions {rotation.shape[:2]}")
+    k = min(int(candidates), n_b)
+    clouds = [_surface_samples(s, samples, seed=f) for f, s in enumerate(surfaces)]
+    trees = [cKDTree(p) for p, _ in clouds]
+    limit = max_distance * height
+    for it in range(int(iterations)):
+        key = weights if bone_distance is None else weights - 1e-6 * bone_distance / height
+        cand = np.argsort(-key, axis=1)[:, :k]
+        targets = np.full((n_f, n_v, 3), np.nan)
+        for f in range(n_f):
+            posed = skin(vertices, weights, rotation[f], translation[f])
+            normals = _vertex_normals(posed, faces)
+            dist, idx = trees[f].query(posed, k=8, distance_upper_bound=limit)
+            points, snormals = clouds[f]
+            ok = np.isfinite(dist)
+            idx_c = np.where(ok, idx, 0)
+            agree = np.einsum("vkc,vc->vk", snormals[idx_c], normals) > 0.0
+            good = ok & agree
+            first = np.argmax(good, axis=1)
+            has = good[np.arange(n_v), first]
+            chosen = idx_c[np.arange(n_v), first]
+            targets[f, has] = points[chosen[has]]
+            if progress is not None:
+                progress(it * n_f + f + 1, int(iterations) * n_f)
+        new = np.zeros_like(weights)
+        seen = np.isfinite(targets[..., 0])          # (F, V)
+        for v in range(n_v):
+            frames = np.flatnonzero(seen[:, v])
+            c = cand[v]
+            w0 = weights[v, c]
+            if frames.size == 0:
+                new[v, c] = w0
+                continue
+            # (F', 3, K): the vertex carried by each candidate bone on each seen frame.
+            carried = (np.einsum("fkij,j->fik", rotation[frames][:, c], vertices[v])
+                       + np.swapaxes(translation[frames][:, c], 1, 2))
+            # Soft rows in length units: a unit of weight costs ``REG_LENGTH * H`` per frame.
+            scale = REG_LENGTH * height * np.sqrt(frames.size)
+            a = np.vstack([carried.reshape(-1, k), sum_weight * scale * np.ones((1, k)),
+                           prior * scale * np.eye(k)])
+            b = np.concatenate([targets[frames, v].ravel(), [sum_weight * scale],
+                                prior * scale * w0])
+            sol, _ = nnls(a, b)
+            total = sol.sum()
+            new[v, c] = sol / total if total > 1e-9 else w0
+        weights = smooth_weights(new, faces, steps=smooth_steps)
+    return weights

@@ -1,0 +1,90 @@
+"""Bind checks and weights refined against captured frames (core/output/refine.py)."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from core.formats.result import KinematicResult
+from core.output import refine, skinning
+from core.synthetic import body
+from core.synthetic.captures import walk
+
+HEIGHT = 1.75
+
+
+def test_stretched_face_detector():
+    rest = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], dtype=float)
+    faces = np.array([[0, 1, 2], [1, 3, 2]])
+    posed = rest.copy()
+    posed[3] = [4.0, 1.0, 0.0]                  # edge 3-2 grows from 1 to 4, 1-3 to sqrt(10)
+    mask, ratio = refine.stretched_faces(faces, rest, posed)
+    assert list(mask) == [False, True]
+    assert ratio[0] == pytest.approx(1.0) and ratio[1] == pytest.approx(4.0)
+    mask, _ = refine.stretched_faces(faces, rest, posed, limit=4.5)
+    assert not mask.any()
+    # A rigid motion stretches nothing.
+    turn = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    assert refine.stretched_faces(faces, rest, rest @ turn.T + 5)[1] == pytest.approx([1, 1])
+
+
+def _walk_result(frames):
+    """The synthetic walk as a rigid result (joints reordered parents-first)."""
+    motion = walk(frames=frames)
+    parents = [-1 if p is None else body.JOINTS.index(p) for p in body.FK_PARENTS]
+    order, todo = [], [parents.index(-1)]
+    while todo:
+        j = todo.pop(0)
+        order.append(j)
+        todo = [c for c in range(len(parents)) if parents[c] == j] + todo
+    result = KinematicResult(frames=list(range(1, frames + 1)),
+                             joint_names=[body.JOINTS[j] for j in order],
+                             parents=[-1 if parents[j] < 0 else order.index(parents[j])
+                                      for j in order],
+                             positions=motion.positions[:, order], extras={"rest_frame": 1})
+    return result, motion.positions
+
+
+def test_skin_is_rigid_for_one_bone():
+    rot = np.array([[[0, -1, 0], [1, 0, 0], [0, 0, 1.0]]])
+    verts = np.random.default_rng(0).normal(size=(5, 3))
+    out = refine.skin(verts, np.ones((5, 1)), rot, np.array([[1.0, 2, 3]]))
+    assert np.allclose(out, verts @ rot[0].T + [1, 2, 3])
+
+
+def test_refinement_fits_a_synthetic_capture_without_correspondence():
+    """Blurred starting weights pose the rest mesh badly on a walk; fitted to the frames' own
+    surfaces (marching cubes per frame: no vertex correspondence) the chamfer drops."""
+    result, canonical = _walk_result(24)
+    shape = body.Body(HEIGHT, voxel=HEIGHT / 40)
+    rest = shape.mesh(canonical[0])
+    fit = list(range(0, 24, 4))
+    surfaces = [shape.mesh(canonical[f]) for f in fit]
+    pose, rot, trans = refine.bone_motions(result)
+    verts = np.asarray(rest.vertices)
+    blurred = skinning.skin_weights(verts, rest.faces, pose.rest_head, pose.rest_tail,
+                                    sharpness=0.7, smooth_steps=10)
+
+    def score(weights, frames):
+        out = []
+        for f in frames:
+            posed = trimesh.Trimesh(refine.skin(verts, weights, rot[f], trans[f]), rest.faces,
+                                    process=False)
+            out.append(refine.chamfer(posed, shape.mesh(canonical[f]), samples=4000) / HEIGHT)
+        return np.array(out)
+
+    check = [2, 10, 18, 22]                          # frames not among the fitted ones
+    before = score(blurred, check)
+    refined = refine.refine_weights(
+        verts, rest.faces, blurred, rot[fit], trans[fit], surfaces, HEIGHT, samples=8000,
+        bone_distance=skinning.segment_distances(verts, pose.rest_head, pose.rest_tail))
+    after = score(refined, check)
+    assert refined.shape == blurred.shape
+    assert np.all(refined >= 0) and np.allclose(refined.sum(axis=1), 1.0)
+    print("before", before, "after", after)
+    assert after.mean() < 0.75 * before.mean(), (before, after)
+    assert after.max() < 0.02
+    posed = refine.skin(verts, refined, rot[check[0]], trans[check[0]])
+    ratio = refine.stretched_faces(rest.faces, verts, posed)[1]
+    ratio0 = refine.stretched_faces(rest.faces, verts, refine.skin(verts, blurred, rot[check[0]], trans[check[0]]))[1]
+    print("ratio", ratio.max(), ratio0.max(), np.sort(ratio)[-10:], len(ratio))
+    assert ratio.max() < 3.0
