@@ -116,3 +116,12 @@ def test_default_follows_the_format_and_auto_reads_the_files(tmp_path):
         resolve_up(sorted(str(p) for p in z_files.iterdir()), "file")
     with pytest.raises(InputError, match="--up"):
         open_capture(y_files, up="X")
+
+
+def test_pipeline_logs_the_chosen_axis_first(tmp_path):
+    from core.pipeline import PipelineOptions, iter_pipeline
+    folder = _write(tmp_path / "obj", ".obj", _rotate(_walk_frames(6), TO_Y_UP))
+    first = next(iter_pipeline(PipelineOptions(source=str(folder), up="auto", jobs=1)))
+    assert first.message.startswith("up axis Y (auto")
+    first = next(iter_pipeline(PipelineOptions(source=str(folder), jobs=1)))
+    assert first.message == "up axis Y: OBJ files are Y-up (as Blender's importer reads them)"
