@@ -174,8 +174,11 @@ def test_fbx_export_with_preset_reimports(ctx, tmp_path):
     from bpy_extras import anim_utils
     bag = anim_utils.animdata_get_channelbag_for_assigned_slot(imported[0].animation_data)
     assert {len(c.keyframe_points) for c in bag.fcurves} == {result.n_frames}
-    assert not any(b.name.endswith("_end") and b.name not in ("head_end",) and
-                   b.name.startswith(("thigh", "calf")) for b in bones)  # no leaf bones added
+    # Leaf bones carry the chain ends (head top, hand and toe tips) and only those.
+    ends = sorted(b.name for b in bones if not b.children)
+    assert ends and all(name.endswith("_end") for name in ends)
+    assert "head_end" in ends and not any(b.name.startswith(("thigh", "calf")) and
+                                          b.name.endswith("_end") for b in bones)
     # BVH through the operator too.
     ctx.view_layer.objects.active = arm
     bvh = tmp_path / "rig.bvh"
