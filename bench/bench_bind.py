@@ -5,7 +5,8 @@ For each capture (a folder of ``REALDATA``) and its result JSON (``batch.py --js
 posed on every ``--every``-th frame by linear blend skinning (what the Armature modifier does),
 first with the rest-frame weights (:func:`core.output.skinning.skin_weights`, as Extract binds
 today) and then with the weights refined against the captured frames
-(:func:`core.output.refine.refine_weights`). Printed per capture, in % of the body height H (the
+(:func:`core.output.refine.refine_weights`, then :func:`core.output.refine.relax_stretch`, as
+the pipeline binds). Printed per capture, in % of the body height H (the
 rest mesh's vertical extent): the mean and worst-frame symmetric chamfer to the captured surface
 (``--samples`` points a side) and the largest face stretch (posed / rest edge length) with the
 number of faces stretched beyond 3x.
@@ -69,6 +70,7 @@ def bench(name, folder, result_path, every, fit_frames, samples):
     refined = refine.refine_weights(
         verts, rest.faces, weights, rot[idx], trans[idx], surfaces, height,
         bone_distance=skinning.segment_distances(verts, pose.rest_head, pose.rest_tail))
+    refined = refine.relax_stretch(verts, rest.faces, refined, rot[idx], trans[idx])
     t_fit = time.time() - t1
     after = evaluate(capture, rest, refined, rot, trans, result, frames, samples)
     for label, (ch, ratio, count) in (("rest-frame weights", before), ("refined", after)):

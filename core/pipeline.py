@@ -149,6 +149,8 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
             vertices, rest_mesh.faces, weights, rotation[rows], translation[rows], surfaces,
             refine_height(rest_mesh),
             bone_distance=skinning.segment_distances(vertices, pose.rest_head, pose.rest_tail))
+        weights = refine.relax_stretch(vertices, rest_mesh.faces, weights, rotation[rows],
+                                       translation[rows])
     yield Progress("skinning", 1, 1, f"skinning weights fitted to {len(fit)} captured frames",
                    fraction("skinning", 1, 1))
     fraction.close("skinning")

@@ -80,11 +80,30 @@ def test_refinement_fits_a_synthetic_capture_without_correspondence():
     after = score(refined, check)
     assert refined.shape == blurred.shape
     assert np.all(refined >= 0) and np.allclose(refined.sum(axis=1), 1.0)
-    print("before", before, "after", after)
     assert after.mean() < 0.75 * before.mean(), (before, after)
     assert after.max() < 0.02
     posed = refine.skin(verts, refined, rot[check[0]], trans[check[0]])
     ratio = refine.stretched_faces(rest.faces, verts, posed)[1]
-    ratio0 = refine.stretched_faces(rest.faces, verts, refine.skin(verts, blurred, rot[check[0]], trans[check[0]]))[1]
-    print("ratio", ratio.max(), ratio0.max(), np.sort(ratio)[-10:], len(ratio))
     assert ratio.max() < 3.0
+
+
+def test_relax_stretch_evens_out_weights_across_a_tear():
+    """A strip whose two halves follow two bones that part: the middle faces tear; relaxed,
+    the weights blend across the strip and no face stretches beyond 3x."""
+    xs = np.linspace(-1.0, 1.0, 21)
+    ys = np.array([0.0, 0.1])
+    verts = np.array([[x, y, 0.0] for y in ys for x in xs])
+    n = len(xs)
+    faces = np.array([[i, i + 1, n + i] for i in range(n - 1)]
+                     + [[i + 1, n + i + 1, n + i] for i in range(n - 1)])
+    weights = np.stack([(verts[:, 0] < 0), (verts[:, 0] >= 0)], axis=1).astype(float)
+    rot = np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy()
+    trans = np.array([[[-0.6, 0.0, 0.0], [0.6, 0.0, 0.0]]])       # the halves part by 1.2
+    posed = refine.skin(verts, weights, rot[0], trans[0])
+    assert refine.stretched_faces(faces, verts, posed)[0].any()
+    relaxed = refine.relax_stretch(verts, faces, weights, rot, trans)
+    posed = refine.skin(verts, relaxed, rot[0], trans[0])
+    assert not refine.stretched_faces(faces, verts, posed)[0].any()
+    assert np.all(relaxed >= 0) and np.allclose(relaxed.sum(axis=1), 1.0)
+    # Far from the tear the weights are unchanged.
+    assert relaxed[0, 0] == pytest.approx(1.0) and relaxed[n - 1, 1] == pytest.approx(1.0)

@@ -16,8 +16,9 @@ the nearest point of that frame's captured surface to the vertex as the current 
 3. per vertex, non-negative least squares over its ``candidates`` most influential bones,
    with a soft sum-to-one row and a pull toward the previous weights (``prior``), so a vertex
    seen on few frames keeps what it had;
-4. a few steps of mesh-Laplacian smoothing, so neighbouring vertices follow the same bones and
-   faces do not stretch (loose garments follow the nearest limb without tearing).
+4. a few steps of mesh-Laplacian smoothing, so neighbouring vertices follow the same bones;
+5. :func:`relax_stretch`: where faces still stretch on the fitted frames, the weights are
+   evened out until they bend instead (loose garments follow the nearby limbs without tearing).
 
 :func:`stretched_faces` finds faces whose edges grow beyond a factor of their rest length and
 :func:`chamfer` measures a posed mesh against a captured surface; ``bench/bench_bind.py`` prints
@@ -141,9 +142,42 @@ def smooth_weights(weights: np.ndarray, faces: np.ndarray, steps: int = 3,
     return weights / np.where(total > 0, total, 1.0)
 
 
+def relax_stretch(vertices, faces, weights, rotation, translation, limit: float = 2.0,
+                  rounds: int = 30, steps: int = 4) -> np.ndarray:
+    """Even out the weights where faces stretch: vertices of edges longer than ``limit`` times
+    their rest length on any of the given frames take their neighbours' mean weights (a few
+    Laplacian steps restricted to them and their one-ring), round after round.
+
+    Neighbouring vertices that follow different bones pull a face long (a skirt between the
+    legs); following a blend of them it bends instead. ``limit`` is below the tear criterion
+    (3x) so the rounds stop with a margin (samba: 2.5 and 12 rounds leave 778 faces beyond 3x,
+    2.0 and 30 rounds 128; the rest join parts that touch in the rest frame, a hand fused to
+    the hip).
+    """
+    weights = np.array(weights, dtype=float, copy=True)
+    faces = np.asarray(faces, dtype=np.int64)
+    adj = vertex_adjacency(len(weights), faces)
+    degree = np.asarray(adj.sum(axis=1)).ravel()
+    mean_op = sparse.diags(np.where(degree > 0, 1.0 / np.maximum(degree, 1), 0.0)) @ adj
+    for _ in range(int(rounds)):
+        flagged = np.zeros(len(weights), dtype=bool)
+        for f in range(len(rotation)):
+            posed = skin(vertices, weights, rotation[f], translation[f])
+            mask, _ = stretched_faces(faces, vertices, posed, limit=limit)
+            flagged[faces[mask].ravel()] = True
+        if not flagged.any():
+            break
+        region = flagged | (adj @ flagged.astype(float) > 0)
+        for _ in range(int(steps)):
+            averaged = mean_op @ weights
+            weights[region] = averaged[region]
+    total = weights.sum(axis=1, keepdims=True)
+    return weights / np.where(total > 0, total, 1.0)
+
+
 def refine_weights(vertices, faces, weights, rotation, translation, surfaces, height: float,
-                   iterations: int = 2, candidates: int = 4, max_distance: float = 0.05,
-                   prior: float = 0.3, sum_weight: float = 3.0, smooth_steps: int = 3,
+                   iterations: int = 3, candidates: int = 6, max_distance: float = 0.05,
+                   prior: float = 0.05, sum_weight: float = 3.0, smooth_steps: int = 3,
                    samples: int = 30000, bone_distance=None, progress=None) -> np.ndarray:
     """Weights (V, B) fitted to captured surfaces without vertex correspondence.
 
@@ -161,7 +195,8 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
     height : float
         Body height H; ``max_distance`` is in its units.
     iterations : int
-        Rounds of closest points + least squares.
+        Rounds of closest points + least squares (3, 6 candidates and prior 0.05 measured best
+        on samba among those tried: mean chamfer 1.62% H against 1.77% H with 2, 4 and 0.3).
     candidates : int
         Bones a vertex may depend on (its most influential ones by the starting weights and
         its nearest by distance).
