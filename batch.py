@@ -303,7 +303,7 @@ def write_outputs(pkg, output, args, outputs: Outputs) -> None:
         core_module("formats.result").write_result(result, outputs.temp(args.json))
     if args.bvh:
         core_module("output.bvh_export").write_bvh(
-            result, outputs.temp(args.bvh), fps=args.fps, naming=args.naming)
+            result, outputs.temp(args.bvh), fps=args.fps, naming=args.naming, name=args.bvh)
     if args.blend or args.fbx or args.render:
         import bpy
         writers = import_module(f"{pkg.__name__}.operators.writers")
@@ -311,7 +311,7 @@ def write_outputs(pkg, output, args, outputs: Outputs) -> None:
         scene_objects = writers.scene_from_output(output, fps=args.fps)
         if args.fbx:
             writers.write_fbx(outputs.temp(args.fbx), scene_objects, naming=args.naming,
-                              fps=args.fps)
+                              fps=args.fps, name=args.fbx)
         if args.blend:
             writers.write_blend(outputs.temp(args.blend))
         if args.render:

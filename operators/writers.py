@@ -303,7 +303,7 @@ def _weights_for_bones(weights, weight_names, bone_names, n_vertices):
 
 
 def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | None = None,
-              scale: float = 1.0, context=None) -> float:
+              scale: float = 1.0, context=None, name: str | None = None) -> float:
     """FBX through Blender's exporter with retargeting settings (baked keys on every frame).
 
     Leaf bones (``<bone>_end``, Blender's exporter's) carry the end joints (head top, hand and
@@ -314,7 +314,8 @@ def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | No
     name, read back with Blender's FBX importer at its default options (:func:`check_fbx`) and
     renamed into place only when every joint of the stored result comes back within
     ``EXPORT_TOLERANCE`` of the body height on every frame; otherwise nothing is written and a
-    :class:`~core.errors.StructureError` names the joint and frame.
+    :class:`~core.errors.StructureError` names the file (``name``, default ``path``), the joint
+    and the frame.
 
     Returns
     -------
@@ -369,8 +370,8 @@ def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | No
             view_layer.objects.active = active
         worst = float("nan")
         if RESULT_TEXT_KEY in arm:
-            worst = check_fbx(tmp, arm, dict(zip(old, new)), scale=scale, what=str(path),
-                              context=context)
+            worst = check_fbx(tmp, arm, dict(zip(old, new)), scale=scale,
+                              what=name or str(path), context=context)
         os.replace(tmp, final)
         return worst
     finally:

@@ -141,3 +141,22 @@ def test_real_capture_without_structure_exits_3(tmp_path):
     progress = [json.loads(line) for line in done.stderr.strip().splitlines()[:-1]]
     assert progress and all(0.0 <= p["fraction"] <= 1.0 for p in progress)
     assert list(out.iterdir()) == []
+
+
+def test_bvh_that_would_move_differently_exits_3_without_files(monkeypatch, tmp_path, capsys):
+    """A result whose hips move the thighs independently of the spine (non-rigid): the BVH
+    writer refuses with one line naming the file, joint and frame; nothing is written."""
+    from rigid_motion import loosen, rigid_clip_result
+    pipeline = batch.core_module("pipeline")
+    result_mod = batch.core_module("formats.result")
+    base = loosen(rigid_clip_result(frames=12), "thigh.L", 0.04, frame=6)
+    result = result_mod.KinematicResult(base.frames, base.joint_names, base.parents,
+                                        base.positions, base.intervals, extras=base.extras)
+    monkeypatch.setattr(pipeline, "run_pipeline",
+                        lambda options, on_progress=None: pipeline.PipelineOutput(result=result))
+    outs = [tmp_path / "r.json", tmp_path / "r.bvh"]
+    argv = ["batch.py", "--meshes", str(tmp_path), "--json", str(outs[0]), "--bvh", str(outs[1])]
+    assert batch.main(argv) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "r.bvh" in err[0] and "frame 6" in err[0] and "not written" in err[0]
+    assert not list(tmp_path.iterdir())

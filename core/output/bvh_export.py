@@ -636,9 +636,12 @@ def check_bvh_text(text: str, result, scale: float = 1.0, rest_frame: int | None
 
 
 def write_bvh(result, path, fps: float = 30.0, scale: float = 1.0, naming: str = "blender",
-              rest_frame: int | None = None) -> float:
+              rest_frame: int | None = None, name: str | None = None) -> float:
     """Write :func:`bvh_text` to ``path`` atomically (temporary file renamed into place), after
     :func:`check_bvh_text` has read it back; nothing is written when the check fails.
+
+    ``name`` is the file named in the error (default ``path``; the batch command writes to a
+    temporary path and names the user's).
 
     Returns
     -------
@@ -646,6 +649,6 @@ def write_bvh(result, path, fps: float = 30.0, scale: float = 1.0, naming: str =
         The largest joint error of the read-back file, in body heights.
     """
     text = bvh_text(result, fps=fps, scale=scale, naming=naming, rest_frame=rest_frame)
-    worst = check_bvh_text(text, result, scale=scale, rest_frame=rest_frame, what=str(path))
+    worst = check_bvh_text(text, result, scale=scale, rest_frame=rest_frame, what=name or str(path))
     write_text_atomic(text, path)
     return worst
