@@ -27,8 +27,8 @@ from .errors import InputError
 from .formats.result import KinematicResult
 
 # Relative weight of each stage in the overall progress fraction.
-STAGE_WEIGHTS = {"shape": 0.70, "intervals": 0.02, "structure": 0.18, "motion": 0.08,
-                 "skinning": 0.02}
+STAGE_WEIGHTS = {"shape": 0.66, "intervals": 0.02, "structure": 0.18, "motion": 0.08,
+                 "skinning": 0.06}   # skinning: loading and fitting the captured frames
 
 
 @dataclass
