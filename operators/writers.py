@@ -8,17 +8,22 @@ functions.
 from __future__ import annotations
 
 import json
+import os
+import tempfile
+from pathlib import Path
 
 import bpy
 import numpy as np
 
 from ..core.output import skinning
-from ..core.output.bvh_export import preset_names
+from ..core.output.bvh_export import compare_joints, joint_readers, preset_names, solve_pose
 from ..core.errors import InputError
 from ..core.formats.result import result_from_dict
-from .armature import ROOT_BONE, build_armature
+from .armature import ROOT_BONE, build_armature, joint_positions
 
 RESULT_TEXT_KEY = "reebrig_result_text"
+#: Name suffix of the leaf bones Blender's FBX exporter adds (``add_leaf_bones``).
+FBX_LEAF_SUFFIX = "_end"
 GRAPHS_TEXT_KEY = "reebrig_graphs_text"
 
 
@@ -193,6 +198,55 @@ def bind_mesh(context, mesh_obj, arm_obj, method: str = "REEBRIG", weights=None,
     return used
 
 
+def bind_character(context, mesh_obj, arm_obj, fit: bool = True, method: str = "AUTO") -> dict:
+    """Bind the user's own character (a mesh that is not the capture) to a ReebRig armature.
+
+    With ``fit`` the character is first placed on the armature's rest pose: scaled uniformly to
+    the armature's body height (``reebrig_height``, the rest pose's vertical extent) and moved so
+    its soles stand on the root bone's floor, centred under the pelvis. Then it is bound as
+    :func:`bind_mesh` binds (Blender's bone heat by default, ReebRig's weights where it fails).
+    The character should stand roughly in the capture's rest pose; the returned ``fit`` figure
+    (median distance of the vertices to their nearest bone, in body heights) shows how well its
+    limbs enclose the bones.
+
+    Returns
+    -------
+    dict
+        ``method`` (the weights used), ``scale`` (the uniform scale applied), ``fit``.
+    """
+    if mesh_obj.type != "MESH" or len(mesh_obj.data.vertices) == 0:
+        raise InputError(f"{mesh_obj.name}: not a mesh with vertices")
+    if "reebrig_height" not in arm_obj:
+        raise InputError(f"{arm_obj.name}: not a ReebRig armature (run Extract first)")
+    if mesh_obj.parent is arm_obj or any(m.type == "ARMATURE" and m.object is arm_obj
+                                         for m in mesh_obj.modifiers):
+        raise InputError(f"{mesh_obj.name}: already bound to {arm_obj.name}")
+    scale = 1.0
+    if fit:
+        verts, _ = mesh_arrays(mesh_obj)
+        lo, hi = verts.min(axis=0), verts.max(axis=0)
+        mesh_height = float(hi[2] - lo[2])
+        if not mesh_height > 0:
+            raise InputError(f"{mesh_obj.name}: the mesh is flat (no height to fit)")
+        world = np.array(arm_obj.matrix_world)
+        root = arm_obj.data.bones[ROOT_BONE]
+        floor = world[:3, :3] @ np.array(root.head_local) + world[:3, 3]
+        scale = float(arm_obj["reebrig_height"]) * float(np.linalg.norm(world[:3, 2])) / \
+            mesh_height
+        from mathutils import Matrix, Vector
+        centre = Vector((0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), lo[2]))
+        move = (Matrix.Translation(Vector(floor.tolist())) @ Matrix.Scale(scale, 4)
+                @ Matrix.Translation(-centre))
+        mesh_obj.matrix_world = move @ mesh_obj.matrix_world
+        context.view_layer.update()
+    used = bind_mesh(context, mesh_obj, arm_obj, method=method)
+    names, heads, tails = bone_segments(arm_obj)
+    verts, _ = mesh_arrays(mesh_obj)
+    fit_figure = float(np.median(skinning.segment_distances(verts, heads, tails).min(axis=1))
+                       / float(arm_obj["reebrig_height"]))
+    return {"method": used, "scale": scale, "fit": fit_figure}
+
+
 def _weighted_vertices(mesh_obj, names) -> np.ndarray:
     index = {g.index for g in mesh_obj.vertex_groups if g.name in names}
     return np.array([any(g.group in index and g.weight > 0 for g in v.groups)
@@ -249,11 +303,25 @@ def _weights_for_bones(weights, weight_names, bone_names, n_vertices):
 
 
 def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | None = None,
-              scale: float = 1.0, context=None) -> None:
-    """FBX through Blender's exporter with retargeting settings (no leaf bones, baked keys).
+              scale: float = 1.0, context=None, name: str | None = None) -> float:
+    """FBX through Blender's exporter with retargeting settings (baked keys on every frame).
+
+    Leaf bones (``<bone>_end``, Blender's exporter's) carry the end joints (head top, hand and
+    toe tips): an FBX bone has no length, so without them the importer invents the ends.
 
     Bones are renamed for the preset only for the export (vertex groups and keys follow the
-    rename) and renamed back afterwards.
+    rename) and renamed back afterwards. The file is written beside ``path`` under a temporary
+    name, read back with Blender's FBX importer at its default options (:func:`check_fbx`) and
+    renamed into place only when every joint of the stored result comes back within
+    ``EXPORT_TOLERANCE`` of the body height on every frame; otherwise nothing is written and a
+    :class:`~core.errors.StructureError` names the file (``name``, default ``path``), the joint
+    and the frame.
+
+    Returns
+    -------
+    float
+        The largest joint error of the read-back file in body heights (NaN for an armature
+        without a stored result, which is not checked).
     """
     context = context or bpy.context
     arm = objects["armature"]
@@ -262,32 +330,139 @@ def write_fbx(path: str, objects: dict, naming: str = "blender", fps: float | No
     old = [b.name for b in arm.data.bones]
     new = preset_names(old, naming)
     view_layer = context.view_layer
-    for other in view_layer.objects.selected:
+    selected = [o for o in view_layer.objects.selected]
+    active = view_layer.objects.active
+    for other in selected:
         other.select_set(False)
     for obj in objects.values():
         obj.select_set(True)
     view_layer.objects.active = arm
     scene = context.scene
     keep_range = (scene.frame_start, scene.frame_end)
+    final = Path(path).resolve()
+    fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=".fbx", dir=final.parent)
+    os.close(fd)
     try:
-        if "reebrig_frame_range" in arm:  # bake exactly the result's frames
-            scene.frame_start, scene.frame_end = (int(v) for v in arm["reebrig_frame_range"])
-        for bone, name in zip(list(arm.data.bones), new):
-            bone.name = name
-        status = bpy.ops.export_scene.fbx(
-            filepath=str(path), use_selection=True, object_types={"ARMATURE", "MESH"},
-            add_leaf_bones=False, bake_anim=True, bake_anim_use_all_bones=True,
-            bake_anim_use_nla_strips=False, bake_anim_use_all_actions=False,
-            bake_anim_force_startend_keying=True, bake_anim_step=1.0,
-            bake_anim_simplify_factor=0.0, global_scale=float(scale),
-            apply_scale_options="FBX_SCALE_NONE", primary_bone_axis="Y",
-            secondary_bone_axis="X", armature_nodetype="NULL", use_armature_deform_only=False)
-        if "FINISHED" not in status:
-            raise InputError(f"{path}: Blender's FBX exporter did not finish")
+        try:
+            if "reebrig_frame_range" in arm:  # bake exactly the result's frames
+                scene.frame_start, scene.frame_end = (int(v) for v in arm["reebrig_frame_range"])
+            for bone, name in zip(list(arm.data.bones), new):
+                bone.name = name
+            status = bpy.ops.export_scene.fbx(
+                filepath=tmp, use_selection=True, object_types={"ARMATURE", "MESH"},
+                add_leaf_bones=True, bake_anim=True, bake_anim_use_all_bones=True,
+                bake_anim_use_nla_strips=False, bake_anim_use_all_actions=False,
+                bake_anim_force_startend_keying=True, bake_anim_step=1.0,
+                bake_anim_simplify_factor=0.0, global_scale=float(scale),
+                apply_scale_options="FBX_SCALE_NONE", primary_bone_axis="Y",
+                secondary_bone_axis="X", armature_nodetype="NULL",
+                use_armature_deform_only=False)
+            if "FINISHED" not in status:
+                raise InputError(f"{path}: Blender's FBX exporter did not finish")
+        finally:
+            for bone, name in zip(list(arm.data.bones), old):
+                bone.name = name
+            scene.frame_start, scene.frame_end = keep_range
+            for other in view_layer.objects.selected:
+                other.select_set(False)
+            for other in selected:
+                other.select_set(True)
+            view_layer.objects.active = active
+        worst = float("nan")
+        if RESULT_TEXT_KEY in arm:
+            worst = check_fbx(tmp, arm, dict(zip(old, new)), scale=scale,
+                              what=name or str(path), context=context)
+        os.replace(tmp, final)
+        return worst
     finally:
-        for bone, name in zip(list(arm.data.bones), old):
-            bone.name = name
-        scene.frame_start, scene.frame_end = keep_range
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+#: ID collections an import can add to; :func:`_imported` removes what it added.
+_IMPORT_IDS = ("objects", "meshes", "armatures", "actions", "materials", "images", "textures",
+               "collections", "cameras", "lights", "node_groups")
+
+
+def _snapshot() -> dict:
+    return {key: set(getattr(bpy.data, key)) for key in _IMPORT_IDS}
+
+
+def _remove_new(before: dict) -> None:
+    for key in _IMPORT_IDS:
+        ids = getattr(bpy.data, key)
+        for block in [b for b in ids if b not in before[key]]:
+            ids.remove(block)
+
+
+def check_fbx(path: str, arm, renamed: dict, scale: float = 1.0, what: str | None = None,
+              context=None) -> float:
+    """Read an exported FBX back with Blender's FBX importer at its defaults; compare its
+    joints with ``arm``'s stored result on every frame.
+
+    Everything the import adds is removed afterwards and the scene's frame, selection and
+    active object are restored, so the user's scene is unchanged.
+
+    Parameters
+    ----------
+    path : str
+        The FBX file.
+    arm : bpy.types.Object
+        The exported ReebRig armature (its stored result is the reference).
+    renamed : dict
+        Bone name in the scene -> name in the file (the naming preset).
+    scale : float
+        The exporter's global scale.
+
+    Returns
+    -------
+    float
+        Largest joint error in body heights.
+
+    Raises
+    ------
+    StructureError
+        When a joint comes back farther than the export tolerance.
+    """
+    context = context or bpy.context
+    result = stored_result(arm)
+    scene = context.scene
+    view_layer = context.view_layer
+    keep = (scene.frame_current, list(view_layer.objects.selected), view_layer.objects.active)
+    before = _snapshot()
+    try:
+        status = bpy.ops.import_scene.fbx(filepath=str(path))
+        if "FINISHED" not in status:
+            raise InputError(f"{what or path}: Blender's FBX importer could not read it back")
+        imported = [o for o in bpy.data.objects
+                    if o not in before["objects"] and o.type == "ARMATURE"]
+        if len(imported) != 1:
+            raise InputError(f"{what or path}: the file read back holds {len(imported)} "
+                             "armatures, expected 1")
+        back = imported[0]
+        action = back.animation_data.action if back.animation_data else None
+        first = int(round(action.frame_range[0])) if action is not None else result.frames[0]
+        # The importer offsets the file's keys (its default "animation offset"): the result's
+        # first frame is the first key read back.
+        frames = [first + f - result.frames[0] for f in result.frames]
+        names = [renamed.get(n, n) for n in arm["reebrig_bone_names"]]
+        got = joint_positions(context, back, result, frames=frames, bone_names=names,
+                              leaf_suffix=FBX_LEAF_SUFFIX)
+        got = got / float(scale)
+        pose = solve_pose(result)
+        readers = joint_readers(pose, np.asarray(result.positions)[pose.rest_index])
+        return compare_joints(result, got, readers, what or str(path),
+                              rest_index=pose.rest_index,
+                              reason="the armature's keys do not give its stored result")
+    finally:
+        _remove_new(before)
+        scene.frame_set(keep[0])
+        for other in view_layer.objects.selected:
+            other.select_set(False)
+        for other in keep[1]:
+            if other.name in view_layer.objects:
+                other.select_set(True)
+        view_layer.objects.active = keep[2]
 
 
 def write_blend(path: str) -> None:

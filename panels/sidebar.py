@@ -91,6 +91,7 @@ class REEBRIG_PT_result(_ReebRigPanel, bpy.types.Panel):
         row = layout.row(align=True)
         row.operator("reebrig.bind", icon="MOD_ARMATURE")
         row.operator("reebrig.show_structure", icon="MARKER")
+        layout.operator("reebrig.bind_character", icon="USER")
         layout.prop(s, "truth")
         layout.operator("reebrig.report", icon="TEXT")
         layout.operator("reebrig.rigify", icon="OUTLINER_OB_ARMATURE")
