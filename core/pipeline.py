@@ -46,6 +46,8 @@ class PipelineOptions:
     cache: str | None = None
     rest_frame: int | None = None
     extra: dict = field(default_factory=dict)
+    executor: object = None             # core.workers.Executor of the per-frame and
+                                        # per-interval work (default: local processes)
 
 
 @dataclass
@@ -106,7 +108,8 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
     params = frames_stage.ShapeParams(**options.extra.get("shape", {}))
     structures = []
     for _, done, total, structure in frames_stage.analyse_sequence(
-            capture, params, jobs=options.jobs, cache=options.cache):
+            capture, params, jobs=options.jobs, cache=options.cache,
+            executor=options.executor):
         structures.append(structure)
         yield Progress("shape", done, total, f"shape structure of frame {structure.frame}",
                        fraction("shape", done, total))

@@ -10,6 +10,10 @@ library function, is the pool's initializer). Run that way, it registers the pac
 parent's name from the parent's folder, and only then unpickles and calls the real
 initializer. The file imports nothing but the standard library, so it works both as a module of
 the package (in the parent) and as a plain script (in the worker).
+
+:class:`Executor` is the little the stages ask of a pool: ``submit``, ``slots``, ``cancel``,
+``close``. :class:`LocalExecutor` is the spawn pool below; ``core.cluster.DaskExecutor`` puts
+the same calls on a ``dask.distributed`` cluster (the batch command's ``--scheduler``).
 """
 
 from __future__ import annotations
@@ -99,6 +103,59 @@ def process_pool(jobs: int, initializer=None, initargs=()) -> ProcessPoolExecuto
     return ProcessPoolExecutor(max_workers=jobs, mp_context=_spawn_context(),
                                initializer=runpy.run_path,
                                initargs=bootstrap_args(initializer, initargs))
+
+
+class Executor:
+    """What the per-frame and per-interval stages need of a pool of workers.
+
+    ``submit(fn, *args, key=None)`` returns a future (``result()``, ``cancel()``); ``key``
+    names the work by its content where that is known (the cache key), so a cluster runs work
+    of one key once even when it is asked twice. ``slots`` is how many calls run at once (the
+    stages keep about twice that many in flight). ``lost`` are the exceptions of ``result()``
+    that mean the pool itself failed, after which the caller finishes in its own process.
+    ``ships_state`` is False when ``submit`` may leave out what the pool's initializer gave
+    every worker (:func:`process_pool`), True when every call must carry it.
+    """
+
+    lost: tuple = ()
+    ships_state: bool = True
+
+    @property
+    def slots(self) -> int:
+        raise NotImplementedError
+
+    def submit(self, fn, *args, key=None):
+        raise NotImplementedError
+
+    def cancel(self, futures) -> None:
+        for future in futures:
+            future.cancel()
+
+    def close(self) -> None:
+        """Cancel what is still queued; the pool's owner decides whether it stops."""
+
+
+class LocalExecutor(Executor):
+    """:func:`process_pool` as an :class:`Executor`; closing it shuts the pool down."""
+
+    ships_state = False
+
+    def __init__(self, jobs: int, initializer=None, initargs=()):
+        from concurrent.futures.process import BrokenProcessPool
+
+        self._jobs = int(jobs)
+        self._pool = process_pool(jobs, initializer, initargs)
+        self.lost = (BrokenProcessPool, pickle.PicklingError, EOFError, OSError, RuntimeError)
+
+    @property
+    def slots(self) -> int:
+        return self._jobs
+
+    def submit(self, fn, *args, key=None):
+        return self._pool.submit(fn, *args)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _boot(globals_: dict) -> None:

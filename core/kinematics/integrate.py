@@ -399,6 +399,23 @@ def interval_model(structures, indices, cluster_params=None, deform_params=None,
                          model_edges=model_edges, tracks=tracks, piece=piece)
 
 
+def interval_models(structures, runs, cluster_params=None, deform_params=None, executor=None):
+    """:func:`interval_model` of each run of frame indices, in order; the runs are independent,
+    so with an executor (``core.workers.Executor``) they run at once, each task carrying only
+    its own frames' structures. The models are the serial run's, to the byte."""
+    if executor is None or len(runs) < 2:
+        for indices in runs:
+            yield interval_model(structures, indices, cluster_params, deform_params)
+        return
+    futures = [executor.submit(interval_model, {i: structures[i] for i in indices}, indices,
+                               cluster_params, deform_params) for indices in runs]
+    try:
+        for future in futures:
+            yield future.result()
+    finally:
+        executor.cancel(futures)
+
+
 def extend_ends_to_surface(model: IntervalModel, structures, reach: float = 0.3) -> None:
     """Move each end joint out along its branch's last stretch to the body's surface.
 
@@ -464,9 +481,9 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
     # --- step 5: a piecewise kinematic structure per coherent interval
     models = []
     coherent_runs = sorted((iv for iv in intervals if iv.coherent), key=lambda iv: iv.start)
-    for k, iv in enumerate(coherent_runs):
-        indices = [i for i, f in enumerate(frames) if iv.start <= f <= iv.end]
-        model = interval_model(structures, indices, cluster_params, deform_params)
+    runs = [[i for i, f in enumerate(frames) if iv.start <= f <= iv.end] for iv in coherent_runs]
+    for k, (iv, model) in enumerate(zip(coherent_runs, interval_models(
+            structures, runs, cluster_params, deform_params, options.executor))):
         model.interval = iv
         extend_ends_to_surface(model, structures)
         model.named = name_interval(model, mode)

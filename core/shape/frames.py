@@ -16,18 +16,18 @@ import hashlib
 import logging
 import os
 import pickle
+import socket
 import tempfile
 import time
-from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import networkx as nx
 import numpy as np
 import trimesh
 
 from ..capture.surface import decimate
-from ..errors import InputError, ReebRigError
-from ..workers import process_pool
+from ..errors import InputError
+from ..workers import Executor, LocalExecutor
 from .geodesic import integral_geodesic
 from .perg import Occupancy, build_perg, occupancy_from_mesh
 from .reeb import MultiResolutionSummary, build_mrg
@@ -192,29 +192,91 @@ def cache_key(capture, i: int, params: ShapeParams) -> str:
     return h.hexdigest()[:40]
 
 
+def _cache_path(cache, key, suffix=".pkl"):
+    return os.path.join(cache, key + suffix)
+
+
 def _cache_read(cache, key):
-    if cache is None:
+    if cache is None or key is None:
         return None
-    path = os.path.join(cache, key + ".pkl")
     try:
-        with open(path, "rb") as fh:
+        with open(_cache_path(cache, key), "rb") as fh:
             return pickle.load(fh)
     except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError, ValueError):
         return None
 
 
 def _cache_write(cache, key, fs):
-    if cache is None:
+    if cache is None or key is None:
         return
     os.makedirs(cache, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=cache, suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
             pickle.dump(fs, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, os.path.join(cache, key + ".pkl"))
+        os.replace(tmp, _cache_path(cache, key))
     except OSError:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+#: A lock older than this is taken over: no frame of a capture takes an hour to analyse
+#: (the 20k-vertex budget analyses in seconds, ``bench/bench_shape.py``), so its owner died
+#: on a machine whose processes this one cannot see.
+LOCK_STALE_SECONDS = 3600.0
+#: How often a worker waiting for another one's frame looks for the result.
+LOCK_POLL_SECONDS = 0.2
+
+
+def _lock_owner_gone(path) -> bool:
+    """True when the lock at ``path`` is stale: its process on this host is gone, or it is
+    older than :data:`LOCK_STALE_SECONDS`; False while it may still be in use (or vanished)."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            host, pid = fh.read().split()[:2]
+        age = time.time() - os.stat(path).st_mtime
+    except (OSError, ValueError):
+        return False  # released meanwhile, or being written
+    if age > LOCK_STALE_SECONDS:
+        return True
+    if host == socket.gethostname():
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            return True
+        except (PermissionError, ValueError, OSError):
+            return False
+    return False
+
+
+def _claim(cache, key):
+    """Wait until this process may analyse ``key``: returns the lock path it now holds, or the
+    cached structure another process wrote meanwhile."""
+    lock = _cache_path(cache, key, ".lock")
+    while True:
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            fs = _cache_read(cache, key)
+            if fs is not None:
+                return fs
+            if _lock_owner_gone(lock):
+                _log.warning("%s: stale lock, taking it over", lock)
+                try:
+                    os.unlink(lock)
+                except FileNotFoundError:
+                    pass
+                continue
+            time.sleep(LOCK_POLL_SECONDS)
+            continue
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(f"{socket.gethostname()} {os.getpid()}\n")
+        # Written between our read and our lock: nothing left to do.
+        fs = _cache_read(cache, key)
+        if fs is not None:
+            os.unlink(lock)
+            return fs
+        return lock
 
 
 _WORKER = {}
@@ -228,15 +290,31 @@ def _init_worker(capture, params):
     _WORKER["params"] = params
 
 
-def _analyse_index(i, capture=None, params=None):
+def _analyse_index(i, capture=None, params=None, cache=None, key=None):
+    """Frame ``i`` analysed, or read from the cache. With a cache, one process at a time
+    analyses a key (a lock file beside it) and writes it; the others wait and read it."""
     capture = capture if capture is not None else _WORKER["capture"]
     params = params if params is not None else _WORKER["params"]
-    t0 = time.perf_counter()
-    mesh = capture.load(i)
-    load = time.perf_counter() - t0
-    fs = analyse_mesh(mesh, params, frame=capture.frames[i], source=capture.name(i))
-    fs.timings = {"load": load, **fs.timings}
-    return fs
+    lock = None
+    if cache is not None and key is not None:
+        claimed = _claim(cache, key)
+        if not isinstance(claimed, str):
+            return claimed
+        lock = claimed
+    try:
+        t0 = time.perf_counter()
+        mesh = capture.load(i)
+        load = time.perf_counter() - t0
+        fs = analyse_mesh(mesh, params, frame=capture.frames[i], source=capture.name(i))
+        fs.timings = {"load": load, **fs.timings}
+        _cache_write(cache, key, fs)
+        return fs
+    finally:
+        if lock is not None:
+            try:
+                os.unlink(lock)
+            except FileNotFoundError:
+                pass
 
 
 def _resolve_jobs(jobs, n):
@@ -246,7 +324,7 @@ def _resolve_jobs(jobs, n):
 
 
 def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | None = None,
-                     cache: str | None = None):
+                     cache: str | None = None, executor: Executor | None = None):
     """Shape structures of every frame of a capture, in frame order.
 
     Parameters
@@ -254,9 +332,14 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
     capture : capture object (``frames``, ``name``, ``fingerprint``, ``load``)
     params : ShapeParams
     jobs : int, optional
-        Worker processes (default: all cores; 1 runs in this process).
+        Worker processes (default: all cores; 1 runs in this process). Unused with
+        ``executor``.
     cache : str, optional
-        Directory of cached per-frame structures.
+        Directory of cached per-frame structures; with ``executor`` a path its workers see
+        too (they write it).
+    executor : core.workers.Executor, optional
+        Where frames run (e.g. ``core.cluster.DaskExecutor``); the caller keeps it open.
+        Default: a local spawn pool of ``jobs`` processes.
 
     Yields
     ------
@@ -273,67 +356,69 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
         except OSError as e:
             raise InputError(f"--cache: cannot create {cache} ({e.strerror or e})") from None
         keys = [cache_key(capture, i, params) for i in range(n)]
-    cached = [_cache_read(cache, k) if k else None for k in keys]
+    cached = [_cache_read(cache, k) for k in keys]
     todo = [i for i in range(n) if cached[i] is None]
-    jobs = _resolve_jobs(jobs, max(1, len(todo)))
     done = 0
 
-    def finish(i, fs):
-        if cached[i] is None:
-            _cache_write(cache, keys[i], fs)
-        return fs
+    own = executor is None
+    if own and len(todo) > 1:
+        jobs = _resolve_jobs(jobs, len(todo))
+        if jobs > 1:
+            try:
+                executor = LocalExecutor(jobs, _init_worker, (capture, params))
+            except (OSError, ValueError, ImportError, NotImplementedError) as exc:
+                _log.warning("no worker processes (%s): the per-frame stage runs in one "
+                             "process", exc)
 
-    executor = None
-    if jobs > 1 and len(todo) > 1:
-        try:
-            executor = process_pool(jobs, _init_worker, (capture, params))
-        except (OSError, ValueError, ImportError, NotImplementedError) as exc:
-            _log.warning("no worker processes (%s): the per-frame stage runs in one process",
-                         exc)
-            executor = None
+    def submit(j):
+        if executor.ships_state:
+            return executor.submit(_analyse_index, j, capture, params, cache, keys[j],
+                                   key=None if keys[j] is None else f"reebrig-frame-{keys[j]}")
+        return executor.submit(_analyse_index, j, None, None, cache, keys[j])
+
     futures = {}
-    window = 2 * jobs
     pending = list(todo)
     try:
         for i in range(n):
-            if cached[i] is not None:
-                # The key is the content: the same surface may stand at another frame number
-                # (a motion that returns to its first pose) or in another capture.
-                cached[i].frame = int(capture.frames[i])
-                cached[i].source = capture.name(i)
-                done += 1
-                yield ("frame", done, n, cached[i])
-                continue
-            if executor is not None:
+            fs = cached[i]
+            if fs is None and executor is not None:
+                window = 2 * max(1, executor.slots)
                 while pending and len(futures) < window:
-                    j = pending.pop(0)
+                    j = pending[0]
                     try:
-                        futures[j] = executor.submit(_analyse_index, j)
-                    except (BrokenProcessPool, RuntimeError):
-                        executor = None
-                        pending.insert(0, j)
+                        futures[j] = submit(j)
+                    except executor.lost:
+                        if not own:
+                            raise
+                        executor.close()
+                        executor, own = None, False
                         break
-            fs = None
-            if i in futures:
+                    pending.pop(0)
+            if fs is None and i in futures:
                 try:
                     fs = futures.pop(i).result()
-                except (BrokenProcessPool, pickle.PicklingError, EOFError, OSError):
+                except executor.lost:
+                    if not own:
+                        raise
                     # The pool could not run (e.g. no usable interpreter): finish here.
                     _log.warning("the worker processes failed: the per-frame stage goes on "
                                  "in one process")
-                    if executor is not None:
-                        executor.shutdown(wait=False, cancel_futures=True)
-                    executor = None
+                    executor.close()
+                    executor, own = None, False
                     futures.clear()
                     fs = None
             if fs is None:
                 if i in pending:
                     pending.remove(i)
-                fs = _analyse_index(i, capture, params)
+                fs = _analyse_index(i, capture, params, cache, keys[i])
+            # The key is the content: the same surface may stand at another frame number (a
+            # motion that returns to its first pose) or in another capture. A copy, since a
+            # cluster hands back one object for one key.
+            fs = replace(fs, frame=int(capture.frames[i]), source=capture.name(i))
             done += 1
-            yield ("frame", done, n, finish(i, fs))
-    except ReebRigError:
-        raise
+            yield ("frame", done, n, fs)
     finally:
         if executor is not None:
-            executor.shutdown(wait=False, cancel_futures=True)
+            executor.cancel(list(futures.values()))
+            if own:
+                executor.close()
