@@ -6,10 +6,19 @@
                     [--blend OUT.blend] [--bvh OUT.bvh] [--fbx OUT.fbx] [--frames FIRST:LAST]
                     [--topology human|auto] [--ends N] [--up Z|Y] [--scale S] [--fps F]
                     [--jobs N] [--cache DIR] [--progress text|json] [--naming PRESET]
+                    [--scheduler tcp://HOST:PORT]
+    python batch.py --takes LIST.txt|DIR --out DIR [--formats json,bvh,fbx,blend,render]
+                    [the options above but the outputs]
     blender -b --python-exit-code 1 --python batch.py -- <the same arguments>
 
 Exit status: 0 success; 2 bad input or usage (one line naming the file or option); 3 the data
-cannot give a structure; 1 an internal error. Outputs are written to temporary files and renamed
+cannot give a structure; 1 an internal error. ``--scheduler`` runs the per-frame and
+per-interval work on a ``dask.distributed`` cluster (``core.cluster``; Dask is imported only
+then). ``--takes`` runs many captures in one call: one per line of LIST.txt (paths relative to
+the list's folder; blank lines and ``#`` comments skipped) or every sub-folder (and ``.abc``
+file) of DIR, each written to ``OUT/<take>.<format>``; each take prints one line (``take NAME:
+ok ...`` or ``take NAME: exit S: message``), a summary line closes, and the exit status is 0
+when every take succeeded, else the first failed take's. Outputs are written to temporary files and renamed
 into place only when the whole run succeeded, so a failure leaves no partial file. ``--blend``,
 ``--bvh`` and ``--fbx`` are written by the same functions as the sidebar's operators.
 """
@@ -69,6 +78,11 @@ def core_module(name: str):
     return import_module(f"{package().__name__}.core.{name}")
 
 
+#: What ``--formats`` may name: the single-capture output options.
+TAKE_FORMATS = ("json", "bvh", "fbx", "blend", "render")
+_SUFFIX = {"json": ".json", "bvh": ".bvh", "fbx": ".fbx", "blend": ".blend", "render": ".png"}
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit status 2
         raise UsageError(message)
@@ -86,6 +100,14 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--multiview", metavar="DIR", help="multi-view capture folder")
     source.add_argument("--demo", action="store_true",
                         help="generate the built-in demo capture into demo_output/ and run on it")
+    source.add_argument("--takes", metavar="LIST.txt|DIR",
+                        help="many captures: a list file (one path a line) or a folder of them")
+    parser.add_argument("--out", metavar="DIR", help="--takes: folder of the results")
+    parser.add_argument("--formats", default="json",
+                        help="--takes: outputs of each take, comma-separated from "
+                             f"{','.join(TAKE_FORMATS)} (default json)")
+    parser.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                        help="run on the dask.distributed cluster of this scheduler")
     parser.add_argument("--json", metavar="OUT.json", help="write the result JSON")
     parser.add_argument("--blend", metavar="OUT.blend", help="write a .blend with the rig")
     parser.add_argument("--bvh", metavar="OUT.bvh", help="write a Y-up BVH")
@@ -135,31 +157,53 @@ def check_args(args) -> None:
             folder = Path(value).resolve().parent
             if not folder.is_dir():
                 raise UsageError(f"--{option}: folder {folder} does not exist")
-    source = args.meshes or args.multiview
+    if args.takes is not None:
+        given = [f"--{o}" for o in TAKE_FORMATS if getattr(args, o) is not None]
+        if given:
+            raise UsageError(f"{given[0]}: with --takes, outputs go to --out (see --formats)")
+        if args.out is None:
+            raise UsageError("--takes: needs --out DIR")
+        if args.frames is not None:
+            raise UsageError("--frames: not with --takes (takes differ in their frames)")
+        formats = [f.strip() for f in args.formats.split(",") if f.strip()]
+        wrong = [f for f in formats if f not in TAKE_FORMATS]
+        if wrong or not formats:
+            raise UsageError(f"--formats: {','.join(wrong) or 'nothing'} is not one of "
+                             f"{','.join(TAKE_FORMATS)}")
+        args.formats = formats
+    elif args.out is not None:
+        raise UsageError("--out: only with --takes")
+    if args.scheduler is not None and "://" not in args.scheduler:
+        raise UsageError(f"--scheduler: expected tcp://HOST:PORT, got {args.scheduler!r}")
+    source = args.meshes or args.multiview or args.takes
     if source is not None and not Path(source).exists():
-        option = "--meshes" if args.meshes else "--multiview"
+        option = "--meshes" if args.meshes else "--multiview" if args.multiview else "--takes"
         raise UsageError(f"{option}: {source} not found")
 
 
 class Reporter:
     """Progress lines on stderr: human text or one JSON object per line."""
 
-    def __init__(self, mode: str, stream=None):
+    def __init__(self, mode: str, stream=None, take: str | None = None):
         self.mode = mode
         self.stream = stream if stream is not None else sys.stderr
+        self.take = take
         self._last = None
 
     def __call__(self, progress) -> None:
         if self.mode == "json":
-            self.stream.write(json.dumps({
-                "stage": progress.stage, "done": progress.done, "total": progress.total,
-                "message": progress.message, "fraction": round(float(progress.fraction), 4)}) + "\n")
+            item = {"stage": progress.stage, "done": progress.done, "total": progress.total,
+                    "message": progress.message, "fraction": round(float(progress.fraction), 4)}
+            if self.take is not None:
+                item = {"take": self.take, **item}
+            self.stream.write(json.dumps(item) + "\n")
         else:
             key = (progress.stage, progress.done)
             if key == self._last:
                 return
             self._last = key
-            self.stream.write(f"[{100 * progress.fraction:5.1f}%] {progress.stage}: "
+            take = "" if self.take is None else f"take {self.take}: "
+            self.stream.write(f"[{100 * progress.fraction:5.1f}%] {take}{progress.stage}: "
                               f"{progress.message}\n")
         self.stream.flush()
 
@@ -212,14 +256,117 @@ def run(args, out=None, err=None) -> int:
     """Run the parsed batch arguments; returns the exit status."""
     out = out or sys.stdout
     err = err or sys.stderr
+    executor = None
+    try:
+        try:
+            if args.demo:
+                Path(args.output_dir or ROOT / "demo_output").mkdir(parents=True, exist_ok=True)
+            check_args(args)
+            takes = read_takes(args.takes) if args.takes is not None else None
+            executor = cluster_executor(args.scheduler)
+        except UsageError as exc:
+            print(f"batch.py: {exc}", file=err)
+            return 2
+        if takes is not None:
+            return run_takes(args, takes, executor, out, err)
+        status, message = run_one(args, executor, out, err)
+        if message:
+            print(f"batch.py: {message}", file=err)
+        return status
+    except KeyboardInterrupt:
+        print("batch.py: interrupted", file=err)
+        return 1
+    finally:
+        if executor is not None:
+            executor.client.close()
+
+
+def cluster_executor(address: str | None):
+    """The ``core.cluster.DaskExecutor`` of ``--scheduler`` (None without it)."""
+    if address is None:
+        return None
+    try:
+        cluster = core_module("cluster")
+    except ImportError as exc:
+        raise UsageError(f"--scheduler: needs dask.distributed ({exc}); install "
+                         "requirements.txt") from None
+    try:
+        return cluster.connect(address)
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"--scheduler: cannot reach {address} ({exc})") from None
+
+
+def read_takes(path: str) -> list[tuple[str, str, str]]:
+    """(name, source, kind) of every take of ``--takes``: the lines of a list file (relative
+    to its folder) or the sub-folders and ``.abc`` files of a folder, in name order."""
+    where = Path(path)
+    if where.is_dir():
+        entries = sorted(p for p in where.iterdir()
+                         if not p.name.startswith(".")
+                         and (p.is_dir() or p.suffix.lower() == ".abc"))
+    else:
+        try:
+            lines = where.read_text(encoding="utf-8").splitlines()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise UsageError(f"--takes: cannot read {path} ({exc})") from None
+        entries = [where.parent / line.strip() for line in lines
+                   if line.strip() and not line.lstrip().startswith("#")]
+    if not entries:
+        raise UsageError(f"--takes: {path} names no capture")
+    takes, seen = [], {}
+    for entry in entries:
+        name = entry.stem if entry.suffix.lower() == ".abc" else entry.name
+        if name in seen:
+            raise UsageError(f"--takes: two takes named {name!r} ({seen[name]}, {entry})")
+        seen[name] = entry
+        kind = "multiview" if (entry / "cameras.json").is_file() else "meshes"
+        takes.append((name, str(entry), kind))
+    return takes
+
+
+def run_takes(args, takes, executor, out, err) -> int:
+    """Every take in turn, each its own result and its own line; the exit status is 0 when
+    all succeeded, else the first failed take's."""
+    import copy
+
+    out_dir = Path(args.out)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"batch.py: --out: cannot create {out_dir} ({exc.strerror or exc})", file=err)
+        return 2
+    failed, ran = [], 0
+    try:
+        for name, source, kind in takes:
+            take = copy.copy(args)
+            take.takes, take.meshes, take.multiview = None, None, None
+            setattr(take, kind, source)
+            for fmt in args.formats:
+                setattr(take, fmt, str(out_dir / f"{name}{_SUFFIX[fmt]}"))
+            status, message = run_one(take, executor, out, err, name=name)
+            ran += 1
+            if status:
+                failed.append((name, status))
+                print(f"take {name}: exit {status}: {message}", file=out, flush=True)
+    except KeyboardInterrupt:
+        print(f"take {takes[ran][0]}: interrupted; takes: {ran - len(failed)} of "
+              f"{len(takes)} succeeded before", file=out, flush=True)
+        return 1
+    summary = f"takes: {ran - len(failed)} of {len(takes)} succeeded"
+    if failed:
+        summary += "; failed: " + ", ".join(f"{n} (exit {s})" for n, s in failed)
+    print(summary, file=out, flush=True)
+    return failed[0][1] if failed else 0
+
+
+def run_one(args, executor, out, err, name: str | None = None) -> tuple[int, str]:
+    """One capture: (exit status, one-line message of a failure or ""); an interrupt is
+    raised on after its outputs are discarded. ``name``: a take's (its success line goes to
+    ``out`` as ``take NAME: ok: ...``)."""
     pkg = package()
-    from importlib import import_module
     user_errors = core_module("errors").ReebRigError
     outputs = Outputs()
     try:
-        if args.demo:
-            Path(args.output_dir or ROOT / "demo_output").mkdir(parents=True, exist_ok=True)
-        check_args(args)
         frames = parse_frames(args.frames)
         ground_truth = None
         source, kind = args.meshes or args.multiview, "multiview" if args.multiview else "meshes"
@@ -228,46 +375,46 @@ def run(args, out=None, err=None) -> int:
             mesh_dir, gt = demo_source(out_dir, out, jobs=args.jobs)
             source, kind = str(mesh_dir), "meshes"
             ground_truth = gt if gt.exists() else None
-            for option, name in (("json", "result.json"), ("bvh", "result.bvh")):
+            for option, file_name in (("json", "result.json"), ("bvh", "result.bvh")):
                 if getattr(args, option) is None:
-                    setattr(args, option, str(out_dir / name))
+                    setattr(args, option, str(out_dir / file_name))
+        if name is not None and not Path(source).exists():
+            raise UsageError(f"{source}: not found")
         pipeline = core_module("pipeline")
         if kind == "meshes" and str(source).lower().endswith(".abc"):
             source = alembic_capture(pkg, source, frames)
         options = pipeline.PipelineOptions(
             source=source, kind=kind, frames=frames, topology=args.topology, ends=args.ends,
             up=args.up, scale=args.scale, fps=args.fps, jobs=args.jobs, cache=args.cache,
-            rest_frame=args.rest_frame)
-        output = pipeline.run_pipeline(options, on_progress=Reporter(args.progress, err))
+            rest_frame=args.rest_frame, executor=executor)
+        output = pipeline.run_pipeline(options,
+                                       on_progress=Reporter(args.progress, err, take=name))
         write_outputs(pkg, output, args, outputs)
         outputs.commit()
         result = output.result
-        print(f"{len(result.frames)} frames, {result.n_joints} joints, "
-              f"{sum(1 for i in result.intervals if i.get('coherent'))} coherent interval(s)",
-              file=out)
+        summary = (f"{len(result.frames)} frames, {result.n_joints} joints, "
+                   f"{sum(1 for i in result.intervals if i.get('coherent'))} coherent "
+                   "interval(s)")
+        print(summary if name is None else f"take {name}: ok: {summary}", file=out, flush=True)
         if ground_truth is not None:
             evaluate = core_module("output.evaluate")
             score = evaluate.score_sequence(result, evaluate.read_ground_truth(ground_truth))
             print(score.report(), file=out)
-        return 0
+        return 0, ""
     except UsageError as exc:
         outputs.discard()
-        print(f"batch.py: {exc}", file=err)
-        return 2
+        return 2, str(exc)
     except user_errors as exc:
         outputs.discard()
-        print(f"batch.py: {exc}", file=err)
-        return exc.exit_status
+        return exc.exit_status, str(exc)
     except KeyboardInterrupt:
         outputs.discard()
-        print("batch.py: interrupted", file=err)
-        return 1
+        raise
     except Exception as exc:  # internal error: one line, details only with REEBRIG_DEBUG
         outputs.discard()
         if os.environ.get("REEBRIG_DEBUG"):
             traceback.print_exc(file=err)
-        print(f"batch.py: internal error: {type(exc).__name__}: {exc}", file=err)
-        return 1
+        return 1, f"internal error: {type(exc).__name__}: {exc}"
 
 
 def alembic_capture(pkg, path: str, frames):

@@ -12,7 +12,10 @@ and ReebRig's exceptions (``InputError``...) travel back as themselves.
 
 The plugin has to unpickle on a worker that does not have the package yet, so its class is sent
 by value (``cloudpickle.register_pickle_by_value`` on this module only): nothing it does may
-refer to the rest of the package. A worker that dies has its tasks re-run on the others by the
+refer to the rest of the package. The scheduler unpickles the tasks it is given and has no
+ReebRig either, so each call goes as bytes whose unpickling on a worker makes the call
+(:class:`_Call`). One ReebRig version at a time per cluster: a client with other sources
+replaces the workers' copy. A worker that dies has its tasks re-run on the others by the
 scheduler (``distributed.scheduler.allowed-failures`` times, then ``KilledWorker``); tasks that
 raise are not retried, since a bad frame stays bad.
 
@@ -26,6 +29,7 @@ import hashlib
 import io
 import logging
 import os
+import pickle
 import sys
 import time
 import zipfile
@@ -89,11 +93,14 @@ class ShipPackage(WorkerPlugin):
         import runpy
 
         if self.package in sys.modules:
-            if getattr(sys.modules[self.package], "__reebrig_digest__", None) != self.digest:
-                logging.getLogger("distributed.worker").warning(
-                    "%s is already imported in this worker from other sources; restart the "
-                    "worker to run the client's", self.package)
-            return
+            if getattr(sys.modules[self.package], "__reebrig_digest__", None) == self.digest:
+                return
+            # Another client's sources (an older version): this client's replace them.
+            logging.getLogger("distributed.worker").warning(
+                "%s: replacing the sources of an earlier client with this one's", self.package)
+            for name in [m for m in sys.modules
+                         if m == self.package or m.startswith(self.package + ".")]:
+                del sys.modules[name]
         folder = os.path.join(worker.local_directory, self.name, self.package.rpartition(".")[2])
         if not os.path.isfile(os.path.join(folder, "core", "workers.py")):
             tmp = f"{folder}.{os.getpid()}.tmp"
@@ -110,6 +117,17 @@ class ShipPackage(WorkerPlugin):
                        {"PACKAGE": (self.package, folder), "INIT": pickle.dumps((None, ()))},
                        run_name="<run_path>")
         sys.modules[self.package].__reebrig_digest__ = self.digest
+
+
+class _Call:
+    """``fn(*args)`` as a pickle whose unpickling makes the call (``__reduce__``), so a task
+    is ``pickle.loads(bytes)``: the scheduler sees only the standard library."""
+
+    def __init__(self, fn, args):
+        self.fn, self.args = fn, args
+
+    def __reduce__(self):
+        return self.fn, self.args
 
 
 class DaskExecutor(Executor):
@@ -137,9 +155,12 @@ class DaskExecutor(Executor):
         return max(1, count)
 
     def submit(self, fn, *args, key=None):
+        # The scheduler unpickles every task it is given, and it has no ReebRig: the call
+        # travels as bytes that only a worker (with the package registered) unpickles.
+        call = pickle.dumps(_Call(fn, args), protocol=pickle.HIGHEST_PROTOCOL)
         if key is None:
-            return self.client.submit(fn, *args, pure=False)
-        return self.client.submit(fn, *args, key=key)
+            return self.client.submit(pickle.loads, call, pure=False)
+        return self.client.submit(pickle.loads, call, key=key)
 
     def cancel(self, futures) -> None:
         if futures:

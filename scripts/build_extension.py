@@ -39,7 +39,9 @@ STAGE = BUILD / "stage"
 # need only numpy. Blender already ships requests/certifi/urllib3/idna/zstandard.
 PACKAGES = ["networkx", "scipy", "trimesh", "scikit-image", "fast-simplification",
             "pillow", "imageio", "tifffile", "lazy_loader", "packaging"]
-NEVER = {"numpy", "bpy", "pytest"}
+# Dask (dask, distributed) serves the batch command's --scheduler only (core/cluster.py, imported
+# on that path alone): the extension runs without it, so it is not bundled either.
+NEVER = {"numpy", "bpy", "pytest", "dask", "distributed"}
 
 # pip platform tags per Blender platform (pip expands each to the older compatible tags).
 PLATFORMS = {

@@ -141,3 +141,56 @@ def test_real_capture_without_structure_exits_3(tmp_path):
     progress = [json.loads(line) for line in done.stderr.strip().splitlines()[:-1]]
     assert progress and all(0.0 <= p["fraction"] <= 1.0 for p in progress)
     assert list(out.iterdir()) == []
+
+
+def test_cluster_and_takes_options_in_the_blender_form(tmp_path):
+    blender = ["blender", "-b", "--python-exit-code", "1", "--python", "batch.py", "--",
+               "--takes", "day1.txt", "--out", "results", "--scheduler", "tcp://10.0.0.5:8786",
+               "--formats", "json,bvh", "--cache", "/shared/cache"]
+    args = batch.build_parser().parse_args(batch.script_argv(blender))
+    assert (args.takes, args.out, args.scheduler) == ("day1.txt", "results",
+                                                      "tcp://10.0.0.5:8786")
+    assert args.formats == "json,bvh" and args.cache == "/shared/cache"
+    assert args.meshes is None and args.json is None
+    args = batch.build_parser().parse_args(["--meshes", "d"])
+    assert args.scheduler is None and args.takes is None  # the local run is the default
+
+
+@pytest.mark.parametrize("extra, option", [
+    (["--json", "x.json"], "--json"),            # outputs of many takes go to --out
+    ([], "--takes"),                              # no --out
+    (["--out", "o", "--formats", "json,obj"], "--formats"),
+    (["--out", "o", "--scheduler", "10.0.0.5:8786"], "--scheduler"),
+    (["--out", "o", "--frames", "1:5"], "--frames"),
+])
+def test_takes_usage_errors_exit_2_with_one_line(tmp_path, extra, option):
+    listing = tmp_path / "takes.txt"
+    listing.write_text("a\n")
+    out = _run("--takes", str(listing), *extra)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and option in lines[0], out.stderr
+
+
+def test_takes_lists_and_folders(tmp_path):
+    for name in ("walk", "run"):
+        (tmp_path / "day" / name).mkdir(parents=True)
+    (tmp_path / "day" / "run" / "cameras.json").write_text("{}")
+    (tmp_path / "day" / "notes.txt").write_text("")
+    assert batch.read_takes(str(tmp_path / "day")) == [
+        ("run", str(tmp_path / "day" / "run"), "multiview"),
+        ("walk", str(tmp_path / "day" / "walk"), "meshes")]
+    listing = tmp_path / "day" / "list.txt"
+    listing.write_text("# takes\nwalk\n\n  run  \n")
+    assert [t[0] for t in batch.read_takes(str(listing))] == ["walk", "run"]
+    listing.write_text("walk\nother/walk\n")
+    with pytest.raises(batch.UsageError, match="two takes named 'walk'"):
+        batch.read_takes(str(listing))
+
+
+def test_the_local_path_never_imports_dask():
+    code = ("import sys, batch; batch.core_module('pipeline'); batch.core_module('shape.frames');"
+            "batch.core_module('kinematics.integrate'); batch.core_module('workers');"
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'dask', 'distributed'}))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stderr

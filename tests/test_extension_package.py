@@ -37,6 +37,7 @@ def test_pinned_wheels_never_include_numpy():
     reqs = build_extension.pinned(build_extension.PACKAGES + ["numpy", "bpy"])
     names = {r.split("==")[0].lower() for r in reqs}
     assert "numpy" not in names and "bpy" not in names
+    assert not {"dask", "distributed"} & (set(build_extension.PACKAGES) | names)
     assert {"networkx", "scipy", "trimesh", "scikit-image"} <= names
     assert "scipy==1.17.1" in reqs
 
@@ -66,6 +67,7 @@ def test_linux_zip_has_code_and_wheels_but_no_numpy(linux_zip):
     assert any(w.startswith("wheels/trimesh-") for w in wheels)
     assert any(w.startswith("wheels/scikit_image-") for w in wheels)
     assert not any("numpy" in w for w in wheels)
+    assert not any(w.startswith(("wheels/dask-", "wheels/distributed-")) for w in wheels)
     assert not any("win_amd64" in w or "macosx" in w for w in wheels)
     assert not any(n.startswith(("tests/", ".venv/", "build/")) for n in names)
     assert 'platforms = [\n  "linux-x64",\n]' in manifest
