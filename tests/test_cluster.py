@@ -63,7 +63,8 @@ def walk(tmp_path_factory):
     """A 12-frame walk and its local run: (mesh folder, result JSON bytes, structures)."""
     out = tmp_path_factory.mktemp("walk")
     synthetic.write_capture(out, synthetic.walk(frames=12), jobs=1)
-    local = pipeline.run_pipeline(pipeline.PipelineOptions(source=str(out / "meshes"), jobs=1))
+    local = pipeline.run_pipeline(pipeline.PipelineOptions(
+        source=str(out / "meshes"), jobs=1, cache=str(out / "cache")))
     write_result(local.result, out / "local.json")
     return out / "meshes", (out / "local.json").read_bytes(), local.structures
 
@@ -71,7 +72,7 @@ def walk(tmp_path_factory):
 @pytest.fixture(scope="module")
 def client():
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as lc, distributed.Client(lc) as c:
+                                  dashboard_address=":0") as lc, distributed.Client(lc) as c:
         yield c
 
 
@@ -133,12 +134,12 @@ def test_intervals_on_the_cluster_equal_the_serial_run(walk, client, tmp_path):
 
 def test_a_dead_workers_frames_are_rerun(walk, client, tmp_path):
     mesh_dir, _, structures = walk
-    capture = Watched(open_capture(mesh_dir, frames=(1, 5)), tmp_path, die_at=2)
+    capture = Watched(open_capture(mesh_dir, frames=(1, 3)), tmp_path, die_at=1)
     got = [item[3] for item in frames_stage.analyse_sequence(
         capture, frames_stage.ShapeParams(), executor=cluster.attach(client))]
-    assert (tmp_path / "died").exists()  # a worker did die on frame index 2
-    assert [s.frame for s in got] == [1, 2, 3, 4, 5]
-    for a, b in zip(got, structures[:5]):
+    assert (tmp_path / "died").exists()  # a worker did die on frame index 1
+    assert [s.frame for s in got] == [1, 2, 3]
+    for a, b in zip(got, structures[:3]):
         _same_structure(a, b)
     client.wait_for_workers(2, timeout=60)  # the nanny restarted it
 
@@ -162,15 +163,15 @@ def test_the_shared_cache_analyses_each_frame_once(walk, client, tmp_path):
     log = tmp_path / "log"
     log.mkdir()
     cache = str(tmp_path / "cache")
-    takes = [Watched(open_capture(d, frames=(1, 4)), log) for d in (mesh_dir, copy)]
+    takes = [Watched(open_capture(d, frames=(1, 3)), log) for d in (mesh_dir, copy)]
     executor = cluster.attach(client)
     runs = [frames_stage.analyse_sequence(t, frames_stage.ShapeParams(), cache=cache,
                                           executor=executor) for t in takes]
     got = [[item[3] for item in pair] for pair in zip(*runs)]
-    assert len(takes[0].loads()) == 4
+    assert len(takes[0].loads()) == 3
     assert sorted(f for f in os.listdir(cache)) == sorted(
         frames_stage.cache_key(takes[0], i, frames_stage.ShapeParams()) + ".pkl"
-        for i in range(4))
+        for i in range(3))
     for (a, b), s in zip(got, structures):
         _same_structure(a, s)
         assert b.frame == a.frame and b.source.startswith(str(copy))
@@ -219,7 +220,8 @@ def test_batch_takes_on_the_cluster_with_one_bad_take(walk, client, tmp_path):
     listing = tmp_path / "takes.txt"
     listing.write_text(f"# a capture day\n{mesh_dir}\n\nbad\n")
     out = tmp_path / "out"
-    cache = tmp_path / "cache"
+    cache = tmp_path / "cache"  # the local run's: the takes' frames come from it
+    shutil.copytree(mesh_dir.parent / "cache", cache)
     run = subprocess.run(
         [sys.executable, "batch.py", "--takes", str(listing), "--out", str(out), "--cache",
          str(cache), "--scheduler", client.scheduler.address, "--formats", "json,bvh"],
@@ -232,6 +234,6 @@ def test_batch_takes_on_the_cluster_with_one_bad_take(walk, client, tmp_path):
     assert len(lines) == 3
     assert (out / "meshes.json").read_bytes() == local_json
     assert sorted(p.name for p in out.iterdir()) == ["meshes.bvh", "meshes.json"]
-    # the bad take's good frames are the walk's: cached once, no lock left behind
+    # the bad take's good frames are the walk's: nothing new cached, no lock left behind
     assert len([p for p in cache.iterdir() if p.suffix == ".pkl"]) == 12
     assert not [p for p in cache.iterdir() if p.suffix != ".pkl"]

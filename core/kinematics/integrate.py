@@ -402,7 +402,9 @@ def interval_model(structures, indices, cluster_params=None, deform_params=None,
 def interval_models(structures, runs, cluster_params=None, deform_params=None, executor=None):
     """:func:`interval_model` of each run of frame indices, in order; the runs are independent,
     so with an executor (``core.workers.Executor``) they run at once, each task carrying only
-    its own frames' structures. The models are the serial run's, to the byte."""
+    its own frames' structures. The models are the serial run's to the byte where BLAS runs
+    with as many threads (Dask's workers run one, as its nanny sets OMP_NUM_THREADS=1), to
+    round-off otherwise (3e-15 m measured against a two-thread serial run)."""
     if executor is None or len(runs) < 2:
         for indices in runs:
             yield interval_model(structures, indices, cluster_params, deform_params)
