@@ -5,8 +5,10 @@ A ``distributed.LocalCluster`` of N single-threaded worker processes on this mac
 spawn pool (``--jobs``) of the same sizes is timed too, for comparison. Both include sending
 each frame's structure back to the client. More workers than cores only share the cores: the
 figures say what the cluster path costs or gains on one machine, not what many machines give.
+The workers run with ReebRig's worker configuration (``scripts/dask/reebrig.yaml``, as the
+README starts them); ``--dask-defaults`` times Dask's own defaults instead.
 
-    .venv/bin/python bench/bench_dask.py [--frames 24] [--workers 1 2 4]
+    .venv/bin/python bench/bench_dask.py [--frames 24] [--workers 1 2 4] [--dask-defaults]
 """
 
 import argparse
@@ -34,15 +36,23 @@ def frames_per_second(capture, **kw) -> float:
 
 
 def main() -> None:
+    import dask
     from distributed import Client, LocalCluster
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=24)
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
+    parser.add_argument("--dask-defaults", action="store_true",
+                        help="workers with Dask's default configuration")
     args = parser.parse_args()
+    if not args.dask_defaults:
+        dask.config.update(dask.config.config, dask.config.collect(
+            paths=[str(ROOT / "scripts" / "dask")], env={}), priority="new")
     load = os.getloadavg()[0]
     print(f"machine: {os.cpu_count()} cores, load average {load:.1f} at the start; "
-          f"walk of {args.frames} frames")
+          f"walk of {args.frames} frames; workers with "
+          f"{'Dask defaults' if args.dask_defaults else 'scripts/dask/reebrig.yaml'}; "
+          "local pool of 1 = in this process")
     with tempfile.TemporaryDirectory() as tmp:
         synthetic.write_capture(tmp, synthetic.walk(frames=args.frames), jobs=1)
         capture = open_capture(os.path.join(tmp, "meshes"))

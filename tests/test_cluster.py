@@ -69,10 +69,26 @@ def walk(tmp_path_factory):
     return out / "meshes", (out / "local.json").read_bytes(), local.structures
 
 
+def _dotted(config, prefix=""):
+    for key, value in config.items():
+        if isinstance(value, dict):
+            yield from _dotted(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
+
+
 @pytest.fixture(scope="module")
 def client():
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=":0") as lc, distributed.Client(lc) as c:
+    """Two single-threaded worker processes with the README's worker configuration."""
+    import dask
+
+    config = dask.config.collect(paths=[str(ROOT / "scripts" / "dask")], env={})
+    with dask.config.set(dict(_dotted(config))), \
+            distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                     dashboard_address=":0") as lc, \
+            distributed.Client(lc) as c:
+        assert c.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_") == dict.fromkeys(
+            c.nthreads(), None)
         yield c
 
 
