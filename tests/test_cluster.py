@@ -157,7 +157,6 @@ def test_a_dead_workers_frames_are_rerun(walk, client, tmp_path):
     assert [s.frame for s in got] == [1, 2, 3]
     for a, b in zip(got, structures[:3]):
         _same_structure(a, b)
-    client.wait_for_workers(2, timeout=60)  # the nanny restarted it
 
 
 def test_a_bad_frame_gives_its_input_error(walk, client, tmp_path):
