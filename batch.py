@@ -6,9 +6,11 @@
                     [--blend OUT.blend] [--bvh OUT.bvh] [--fbx OUT.fbx] [--frames FIRST:LAST]
                     [--topology human|auto] [--ends N] [--up Z|Y] [--scale S] [--fps F]
                     [--jobs N] [--cache DIR] [--progress text|json] [--naming PRESET]
-                    [--scheduler tcp://HOST:PORT]
-    python batch.py --takes LIST.txt|DIR --out DIR [--formats json,bvh,fbx,blend,render]
-                    [the options above but the outputs]
+                    [--report OUT.html [--truth ground_truth.json]]
+                    [--rigify] [--scheduler tcp://HOST:PORT]
+    python batch.py --takes LIST.txt|DIR --out DIR
+                    [--formats json,bvh,fbx,blend,render,report] [the options above but the
+                    outputs, --frames and --truth]
     blender -b --python-exit-code 1 --python batch.py -- <the same arguments>
 
 Exit status: 0 success; 2 bad input or usage (one line naming the file or option); 3 the data
@@ -79,8 +81,9 @@ def core_module(name: str):
 
 
 #: What ``--formats`` may name: the single-capture output options.
-TAKE_FORMATS = ("json", "bvh", "fbx", "blend", "render")
-_SUFFIX = {"json": ".json", "bvh": ".bvh", "fbx": ".fbx", "blend": ".blend", "render": ".png"}
+TAKE_FORMATS = ("json", "bvh", "fbx", "blend", "render", "report")
+_SUFFIX = {"json": ".json", "bvh": ".bvh", "fbx": ".fbx", "blend": ".blend", "render": ".png",
+           "report": ".html"}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -114,6 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--fbx", metavar="OUT.fbx", help="write an FBX")
     parser.add_argument("--render", metavar="OUT.png",
                         help="write a Workbench still of the armature over the bound mesh")
+    parser.add_argument("--report", metavar="OUT.html",
+                        help="write the quality report (one self-contained HTML page)")
+    parser.add_argument("--truth", metavar="ground_truth.json",
+                        help="score against this ground truth (printed; in --report)")
     parser.add_argument("--frames", metavar="FIRST:LAST", help="frame range (inclusive)")
     parser.add_argument("--topology", choices=("human", "auto"), default="human")
     parser.add_argument("--ends", type=int, help="expected number of end points")
@@ -126,6 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--progress", choices=("text", "json"), default="text")
     parser.add_argument("--naming", choices=("blender", "mixamo", "unreal"), default="blender",
                         help="bone naming preset of the BVH/FBX")
+    parser.add_argument("--rigify", action="store_true",
+                        help="--blend: add a Rigify rig (IK/FK controls) keyed on every frame; "
+                        "a non-human result keeps the plain armature, with a note")
     parser.add_argument("--output-dir", metavar="DIR", help="--demo: where to write (default demo_output/)")
     return parser
 
@@ -151,28 +161,38 @@ def check_args(args) -> None:
         raise UsageError(f"--ends: must be at least 1, got {args.ends}")
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs: must be at least 1, got {args.jobs}")
-    for option in ("json", "blend", "bvh", "fbx", "render"):
+    for option in ("json", "blend", "bvh", "fbx", "render", "report"):
         value = getattr(args, option)
         if value is not None:
             folder = Path(value).resolve().parent
             if not folder.is_dir():
                 raise UsageError(f"--{option}: folder {folder} does not exist")
+    if args.truth is not None and not Path(args.truth).is_file():
+        raise UsageError(f"--truth: {args.truth} not found")
     if args.takes is not None:
         given = [f"--{o}" for o in TAKE_FORMATS if getattr(args, o) is not None]
         if given:
             raise UsageError(f"{given[0]}: with --takes, outputs go to --out (see --formats)")
         if args.out is None:
             raise UsageError("--takes: needs --out DIR")
-        if args.frames is not None:
-            raise UsageError("--frames: not with --takes (takes differ in their frames)")
+        for option in ("frames", "truth"):
+            if getattr(args, option) is not None:
+                raise UsageError(f"--{option}: not with --takes (one for every take)")
         formats = [f.strip() for f in args.formats.split(",") if f.strip()]
         wrong = [f for f in formats if f not in TAKE_FORMATS]
         if wrong or not formats:
             raise UsageError(f"--formats: {','.join(wrong) or 'nothing'} is not one of "
                              f"{','.join(TAKE_FORMATS)}")
         args.formats = formats
-    elif args.out is not None:
-        raise UsageError("--out: only with --takes")
+        if args.rigify and "blend" not in formats:
+            raise UsageError("--rigify: needs blend in --formats (the Rigify rig is written "
+                             "into the .blend)")
+    else:
+        if args.out is not None:
+            raise UsageError("--out: only with --takes")
+        if args.rigify and not args.blend:
+            raise UsageError("--rigify: needs --blend (the Rigify rig is written into the "
+                             ".blend)")
     if args.scheduler is not None and "://" not in args.scheduler:
         raise UsageError(f"--scheduler: expected tcp://HOST:PORT, got {args.scheduler!r}")
     source = args.meshes or args.multiview or args.takes
@@ -368,13 +388,14 @@ def run_one(args, executor, out, err, name: str | None = None) -> tuple[int, str
     outputs = Outputs()
     try:
         frames = parse_frames(args.frames)
-        ground_truth = None
+        ground_truth = Path(args.truth) if args.truth else None
         source, kind = args.meshes or args.multiview, "multiview" if args.multiview else "meshes"
         if args.demo:
             out_dir = Path(args.output_dir or ROOT / "demo_output").resolve()
             mesh_dir, gt = demo_source(out_dir, out, jobs=args.jobs)
             source, kind = str(mesh_dir), "meshes"
-            ground_truth = gt if gt.exists() else None
+            if ground_truth is None and gt.exists():
+                ground_truth = gt
             for option, file_name in (("json", "result.json"), ("bvh", "result.bvh")):
                 if getattr(args, option) is None:
                     setattr(args, option, str(out_dir / file_name))
@@ -387,19 +408,21 @@ def run_one(args, executor, out, err, name: str | None = None) -> tuple[int, str
             source=source, kind=kind, frames=frames, topology=args.topology, ends=args.ends,
             up=args.up, scale=args.scale, fps=args.fps, jobs=args.jobs, cache=args.cache,
             rest_frame=args.rest_frame, executor=executor)
+        # read before the run, so a bad file fails at once
+        truth = None if ground_truth is None else \
+            core_module("output.evaluate").read_ground_truth(ground_truth)
         output = pipeline.run_pipeline(options,
                                        on_progress=Reporter(args.progress, err, take=name))
-        write_outputs(pkg, output, args, outputs)
+        write_outputs(pkg, output, args, outputs, truth=truth, out=out)
         outputs.commit()
         result = output.result
         summary = (f"{len(result.frames)} frames, {result.n_joints} joints, "
                    f"{sum(1 for i in result.intervals if i.get('coherent'))} coherent "
                    "interval(s)")
         print(summary if name is None else f"take {name}: ok: {summary}", file=out, flush=True)
-        if ground_truth is not None:
+        if truth is not None:
             evaluate = core_module("output.evaluate")
-            score = evaluate.score_sequence(result, evaluate.read_ground_truth(ground_truth))
-            print(score.report(), file=out)
+            print(evaluate.score_sequence(result, truth).report(), file=out)
         return 0, ""
     except UsageError as exc:
         outputs.discard()
@@ -431,7 +454,7 @@ def alembic_capture(pkg, path: str, frames):
     return sequence.capture_from_scene(bpy.context, collection, frames=frames)
 
 
-def write_outputs(pkg, output, args, outputs: Outputs) -> None:
+def write_outputs(pkg, output, args, outputs: Outputs, truth=None, out=None) -> None:
     """Write every requested output to temporary files (committed by the caller)."""
     from importlib import import_module
     result = output.result
@@ -448,12 +471,41 @@ def write_outputs(pkg, output, args, outputs: Outputs) -> None:
         if args.fbx:
             writers.write_fbx(outputs.temp(args.fbx), scene_objects, naming=args.naming,
                               fps=args.fps)
+        if args.rigify:
+            add_rigify(pkg, scene_objects["armature"], result, out)
         if args.blend:
             writers.write_blend(outputs.temp(args.blend))
         if args.render:
             frames = result.frames
             writers.render_preview(outputs.temp(args.render), scene_objects,
                                    frame=frames[len(frames) // 2])
+    if args.report:
+        write_report(pkg, output, outputs.temp(args.report), truth)
+
+
+def write_report(pkg, output, path: str, truth=None) -> None:
+    """The quality report: with Workbench stills where Blender (bpy) is there, else without."""
+    from importlib import import_module
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        core_module("output.report").write_report(path, output.result, truth)
+        return
+    renders = import_module(f"{pkg.__name__}.operators.report_renders")
+    renders.write_report(path, output.result, output.rest_mesh, truth, output.capture)
+
+
+def add_rigify(pkg, armature, result, out=None) -> None:
+    """The Rigify rig of ``--rigify``; a non-human result keeps the plain armature (one note)."""
+    import bpy
+    from importlib import import_module
+    rigify_rig = import_module(f"{pkg.__name__}.operators.rigify_rig")
+    try:
+        _, rig = rigify_rig.build_rigify(bpy.context, armature, result)
+    except rigify_rig.NotHuman as exc:
+        print(f"rigify: {exc}: the .blend has the plain armature only", file=out)
+        return
+    print(f"rigify: {rig.name} keyed on {result.n_frames} frames", file=out)
 
 
 def main(argv: list[str] | None = None, out=None, err=None) -> int:

@@ -36,12 +36,16 @@ STAGE = BUILD / "stage"
 # Run-time dependencies bundled as wheels (pinned from requirements.txt where listed there).
 # numpy is never bundled: Blender ships its own and two copies break the interpreter.
 # scikit-image needs imageio, tifffile, lazy_loader, packaging and pillow; trimesh and networkx
-# need only numpy. Blender already ships requests/certifi/urllib3/idna/zstandard.
+# need only numpy. Blender already ships requests/certifi/urllib3/idna/zstandard. matplotlib
+# (the quality report) needs contourpy, cycler, fonttools, kiwisolver, pyparsing, python-dateutil
+# (which needs tzdata), packaging and pillow.
 PACKAGES = ["networkx", "scipy", "trimesh", "scikit-image", "fast-simplification",
-            "pillow", "imageio", "tifffile", "lazy_loader", "packaging"]
+            "pillow", "imageio", "tifffile", "lazy_loader", "packaging", "matplotlib",
+            "contourpy", "cycler", "fonttools", "kiwisolver", "pyparsing", "python-dateutil",
+            "tzdata"]
 # Dask (dask, distributed) serves the batch command's --scheduler only (core/cluster.py, imported
 # on that path alone): the extension runs without it, so it is not bundled either.
-NEVER = {"numpy", "bpy", "pytest", "dask", "distributed"}
+NEVER = {"numpy", "bpy", "pytest", "playwright", "dask", "distributed"}
 
 # pip platform tags per Blender platform (pip expands each to the older compatible tags).
 PLATFORMS = {
