@@ -162,11 +162,14 @@ def test_cluster_and_takes_options_in_the_blender_form(tmp_path):
     (["--out", "o", "--formats", "json,obj"], "--formats"),
     (["--out", "o", "--scheduler", "10.0.0.5:8786"], "--scheduler"),
     (["--out", "o", "--frames", "1:5"], "--frames"),
+    (["--out", "o", "--truth", "takes.txt"], "--truth"),   # one truth cannot fit every take
+    (["--out", "o", "--rigify"], "--rigify"),              # needs blend in --formats
 ])
 def test_takes_usage_errors_exit_2_with_one_line(tmp_path, extra, option):
     listing = tmp_path / "takes.txt"
     listing.write_text("a\n")
-    out = _run("--takes", str(listing), *extra)
+    out = subprocess.run([sys.executable, str(ROOT / "batch.py"), "--takes", str(listing),
+                          *extra], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(lines) == 1 and option in lines[0], out.stderr
 
