@@ -136,20 +136,19 @@ class Executor:
 
 
 class LocalExecutor(Executor):
-    """:func:`process_pool` as an :class:`Executor`; closing it shuts the pool down."""
+    """A :func:`process_pool` as an :class:`Executor`; closing it shuts the pool down."""
 
     ships_state = False
 
-    def __init__(self, jobs: int, initializer=None, initargs=()):
+    def __init__(self, pool: ProcessPoolExecutor):
         from concurrent.futures.process import BrokenProcessPool
 
-        self._jobs = int(jobs)
-        self._pool = process_pool(jobs, initializer, initargs)
+        self._pool = pool
         self.lost = (BrokenProcessPool, pickle.PicklingError, EOFError, OSError, RuntimeError)
 
     @property
     def slots(self) -> int:
-        return self._jobs
+        return self._pool._max_workers
 
     def submit(self, fn, *args, key=None):
         return self._pool.submit(fn, *args)

@@ -27,7 +27,7 @@ import trimesh
 
 from ..capture.surface import decimate
 from ..errors import InputError
-from ..workers import Executor, LocalExecutor
+from ..workers import Executor, LocalExecutor, process_pool
 from .geodesic import integral_geodesic
 from .perg import Occupancy, build_perg, occupancy_from_mesh
 from .reeb import MultiResolutionSummary, build_mrg
@@ -365,7 +365,7 @@ def analyse_sequence(capture, params: ShapeParams | None = None, jobs: int | Non
         jobs = _resolve_jobs(jobs, len(todo))
         if jobs > 1:
             try:
-                executor = LocalExecutor(jobs, _init_worker, (capture, params))
+                executor = LocalExecutor(process_pool(jobs, _init_worker, (capture, params)))
             except (OSError, ValueError, ImportError, NotImplementedError) as exc:
                 _log.warning("no worker processes (%s): the per-frame stage runs in one "
                              "process", exc)
