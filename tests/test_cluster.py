@@ -1,7 +1,8 @@
 """The per-frame and per-interval work on a dask.distributed LocalCluster (two worker processes):
-results equal the local run's byte for byte, a dead worker's frames are re-run, the shared cache
+results equal the local run's byte for byte (the result JSON less its run's timings), a dead worker's frames are re-run, the shared cache
 analyses each frame once, and ``batch.py --takes --scheduler`` reports a bad take per take."""
 
+import json
 import os
 import shutil
 import socket
@@ -66,7 +67,15 @@ def walk(tmp_path_factory):
     local = pipeline.run_pipeline(pipeline.PipelineOptions(
         source=str(out / "meshes"), jobs=1, cache=str(out / "cache")))
     write_result(local.result, out / "local.json")
-    return out / "meshes", (out / "local.json").read_bytes(), local.structures
+    return out / "meshes", _measured(out / "local.json"), local.structures
+
+
+def _measured(path) -> bytes:
+    """The result JSON's bytes less its ``timings`` (seconds of this run, not results)."""
+    text = Path(path).read_text()
+    data = json.loads(text)
+    assert data.pop("timings", None) is not None
+    return json.dumps(data, separators=(",", ":")).encode()
 
 
 def _dotted(config, prefix=""):
@@ -105,7 +114,7 @@ def test_cluster_result_equals_local_byte_for_byte(walk, client, tmp_path):
         output = pipeline.run_pipeline(pipeline.PipelineOptions(
             source=str(mesh_dir), executor=cluster.attach(client)))
     write_result(output.result, tmp_path / "cluster.json")
-    assert (tmp_path / "cluster.json").read_bytes() == local_json
+    assert _measured(tmp_path / "cluster.json") == local_json
     # every frame ran as a task, on both workers
     assert len(stream.data) >= 12
     assert len({task["worker"] for task in stream.data}) == 2
@@ -247,7 +256,7 @@ def test_batch_takes_on_the_cluster_with_one_bad_take(walk, client, tmp_path):
     assert lines[1].startswith("take bad: exit 2: ") and "frame_0003.ply" in lines[1]
     assert lines[-1] == "takes: 1 of 2 succeeded; failed: bad (exit 2)"
     assert len(lines) == 3
-    assert (out / "meshes.json").read_bytes() == local_json
+    assert _measured(out / "meshes.json") == local_json
     assert sorted(p.name for p in out.iterdir()) == ["meshes.bvh", "meshes.json"]
     # the bad take's good frames are the walk's: nothing new cached, no lock left behind
     assert len([p for p in cache.iterdir() if p.suffix == ".pkl"]) == 12
