@@ -54,6 +54,8 @@ class PipelineOptions:
     max_voxels: int | None = None
     max_graph: int | None = None
     extra: dict = field(default_factory=dict)
+    executor: object = None             # core.workers.Executor of the per-frame and
+                                        # per-interval work (default: local processes)
 
     def limits(self):
         """The size guards of these options (:class:`core.capture.limits.Limits`)."""
@@ -139,7 +141,8 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
     if note and options.kind == "meshes":
         yield Progress("shape", 0, len(capture.frames), note, fraction("shape", 0, 1))
     for _, done, total, structure in frames_stage.analyse_sequence(
-            capture, params, jobs=options.jobs, cache=options.cache):
+            capture, params, jobs=options.jobs, cache=options.cache,
+            executor=options.executor):
         structures.append(structure)
         yield Progress("shape", done, total, f"shape structure of frame {structure.frame}",
                        fraction("shape", done, total))

@@ -43,7 +43,9 @@ PACKAGES = ["networkx", "scipy", "trimesh", "scikit-image", "fast-simplification
             "pillow", "imageio", "tifffile", "lazy_loader", "packaging", "matplotlib",
             "contourpy", "cycler", "fonttools", "kiwisolver", "pyparsing", "python-dateutil",
             "tzdata"]
-NEVER = {"numpy", "bpy", "pytest", "playwright"}
+# Dask (dask, distributed) serves the batch command's --scheduler only (core/cluster.py, imported
+# on that path alone): the extension runs without it, so it is not bundled either.
+NEVER = {"numpy", "bpy", "pytest", "playwright", "dask", "distributed"}
 
 # pip platform tags per Blender platform (pip expands each to the older compatible tags).
 PLATFORMS = {
