@@ -2,6 +2,7 @@
 traceback and no worker process; the --cache stays valid (a killed writer leaves no entry that a
 later run reads; unreadable entries are computed again; stale temporary files are removed)."""
 
+import json
 import os
 import pickle
 import signal
