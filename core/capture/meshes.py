@@ -7,7 +7,8 @@ capture object has the protocol the per-frame stages use, shared with
 
 * ``frames`` - frame numbers in order; ``name(i)`` - the file shown in messages;
 * ``fingerprint(i)`` - a digest of the file's content and the reading options (cache key);
-* ``load(i)`` - the frame as one closed ``trimesh.Trimesh``, Z-up metres, cleaned by
+* ``load(i)`` - the frame as one closed ``trimesh.Trimesh``, Z-up metres (plain OBJ files through
+  :func:`core.capture.obj.read_obj`, everything else through trimesh), cleaned by
   :func:`core.capture.surface.clean_mesh` (repaired or rejected, decimated to the vertex budget).
 
 Objects hold only paths, options or arrays, so they pickle cheaply into a spawn process pool.
@@ -24,6 +25,7 @@ import numpy as np
 import trimesh
 
 from ..errors import InputError
+from .obj import read_obj
 from .surface import clean_mesh
 
 __all__ = ["MESH_SUFFIXES", "frame_number", "parse_frames", "select_frames",
@@ -174,6 +176,14 @@ class MeshDirectoryCapture(_CaptureBase):
             raise InputError(f"{f}: file not found")
         if os.path.getsize(f) == 0:
             raise InputError(f"{f}: the file is empty")
+        plain = None
+        if f.lower().endswith(".obj"):
+            try:
+                plain = read_obj(f)
+            except OSError as e:
+                raise InputError(f"{f}: cannot read ({e.strerror or e})") from None
+        if plain is not None:
+            return self._finish(plain[0], plain[1], f)
         try:
             mesh = trimesh.load(f, force="mesh", process=False)
         except Exception as e:  # trimesh raises many types for corrupt files

@@ -61,6 +61,18 @@ def largest_component(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return max(parts, key=lambda m: len(m.faces))
 
 
+def face_components(mesh: trimesh.Trimesh) -> int:
+    """Number of edge-connected face components (the parts ``mesh.split`` would make), counted
+    without building them: splitting builds a submesh per part, most of a clean frame's cost."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(mesh.faces)
+    adj = np.asarray(mesh.face_adjacency)
+    g = coo_matrix((np.ones(len(adj)), (adj[:, 0], adj[:, 1])), shape=(n, n))
+    return int(connected_components(g, directed=False)[0])
+
+
 def _basic_cleanup(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """Merge duplicate vertices, drop degenerate and duplicate faces and unused vertices."""
     mesh = trimesh.Trimesh(vertices=np.asarray(mesh.vertices, dtype=float),
@@ -206,7 +218,7 @@ def clean_mesh(mesh: trimesh.Trimesh, repair: bool = True, vertex_budget: int | 
     out = _basic_cleanup(mesh)
     if len(out.faces) == 0:
         raise InputError(f"{source}: the mesh has only degenerate faces")
-    parts = out.split(only_watertight=False)
+    parts = out.split(only_watertight=False) if face_components(out) > 1 else [out]
     if len(parts) > 1:
         if not repair:
             raise InputError(f"{source}: the mesh has {len(parts)} separate parts")

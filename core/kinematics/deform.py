@@ -178,9 +178,20 @@ def spring_pairs(n: int, edges, hops: int = 2, return_hops: bool = False):
     return (pairs, hop[i, j].astype(int)) if return_hops else pairs
 
 
-def _spread(points: np.ndarray, anchors: np.ndarray, drifts: np.ndarray, sigma: float) -> np.ndarray:
-    """Eq. 2 term: drift vectors at ``anchors`` averaged at ``points`` with weights exp(-d/sigma)."""
-    d = np.sqrt(((points[:, None, :] - anchors[None, :, :]) ** 2).sum(-1))
+def _distances(points: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """(P, A) Euclidean distances; the coordinates' squares summed in order x, y, z (as
+    ``((p - a) ** 2).sum(-1)`` does), without a reduction over a length-3 axis."""
+    diff = points[:, None, :] - anchors[None, :, :]
+    sq = diff * diff
+    return np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2])
+
+
+def _spread(points: np.ndarray, anchors: np.ndarray, drifts: np.ndarray, sigma: float,
+            d: np.ndarray | None = None) -> np.ndarray:
+    """Eq. 2 term: drift vectors at ``anchors`` averaged at ``points`` with weights exp(-d/sigma)
+    (``d``: their distances, when already known)."""
+    if d is None:
+        d = _distances(points, anchors)
     w = np.exp(-(d - d.min(axis=1, keepdims=True)) / sigma)  # shift: no underflow at small sigma
     return (w @ drifts) / w.sum(axis=1, keepdims=True)
 
@@ -210,7 +221,10 @@ def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
     f_a = target[nn_t] - model
     _, nn_m = cKDTree(model).query(target)           # target -> model pairs (n_a, n_b)
     f_b = target - model[nn_m]
-    return _spread(model, model, f_a, sigma) + _spread(model, model[nn_m], f_b, sigma)
+    # Both terms' anchors are model nodes: one node-to-node distance matrix serves both.
+    d = _distances(model, model)
+    return _spread(model, model, f_a, sigma, d) + _spread(model, model[nn_m], f_b, sigma,
+                                                           d[:, nn_m])
 
 
 def _as_inside(inside):
@@ -535,6 +549,8 @@ def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start
         te = target_edges[t] if target_edges is not None else None
         out[t] = deform_graph(rest, model_edges, targets[t], body, params, start_pos=out[s],
                               target_edges=te)
+        if hasattr(body, "release"):
+            body.release()  # memory flat in the interval's length (Occupancy: field rebuilt)
         if progress is not None:
             progress(done, f - 1)
     return out

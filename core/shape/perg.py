@@ -23,6 +23,8 @@ signed distance from scipy.ndimage's Euclidean distance transform.
 
 from __future__ import annotations
 
+import zlib
+
 import networkx as nx
 import numpy as np
 import trimesh
@@ -47,8 +49,14 @@ class Occupancy:
 
     Notes
     -----
-    The grid is stored bit-packed (``grid`` unpacks it); the distance field behind
-    :meth:`signed_distance` is computed on first use and not pickled.
+    The grid is stored bit-packed (``grid`` unpacks it). The distance field behind
+    :meth:`signed_distance` is computed on first use and then also kept zlib-compressed (about a
+    third of its float16 size; a samba frame's 0.54 MB field takes 0.18 MB): :meth:`release`
+    drops the unpacked grid and field, the compressed field is pickled with the grid, and the
+    next use decompresses it (a few milliseconds) instead of running the distance transform
+    again (tens of milliseconds). Each frame's field is thus computed once, in the per-frame
+    stage's worker, and the later stages that test every frame several times (deformation,
+    end extension, motion fit) hold only the frames they are working on unpacked.
     """
 
     def __init__(self, origin, pitch: float, grid: np.ndarray):
@@ -59,12 +67,14 @@ class Occupancy:
         self._bits = np.packbits(grid.ravel())
         self._grid = None
         self._sdf = None
+        self._sdfz = None
 
     def __getstate__(self):
         return {"origin": self.origin, "pitch": self.pitch, "shape": self.shape,
-                "_bits": self._bits}
+                "_bits": self._bits, "_sdfz": self._sdfz}
 
     def __setstate__(self, state):
+        self._sdfz = None
         self.__dict__.update(state)
         self._grid = None
         self._sdf = None
@@ -78,7 +88,8 @@ class Occupancy:
         return self._grid
 
     def release(self):
-        """Drop the unpacked grid and distance field (they are rebuilt on demand)."""
+        """Drop the unpacked grid and distance field (rebuilt on demand; the field from its
+        compressed copy)."""
         self._grid = None
         self._sdf = None
 
@@ -101,13 +112,18 @@ class Occupancy:
         The nearest inside voxel of an outside voxel, and the nearest outside voxel of an inside
         one, are next to the inside boundary layer, so one Euclidean distance transform to that
         layer gives both signs: d - 1/2 voxel outside, -(d + 1/2) inside."""
+        if self._sdf is None and self._sdfz is not None:
+            self._sdf = np.frombuffer(zlib.decompress(self._sdfz),
+                                      dtype=np.float16).reshape(self.shape)
         if self._sdf is None:
             g = np.pad(self.grid, 1)
             layer = g & ~ndimage.binary_erosion(g)
             d = ndimage.distance_transform_edt(~layer)
             sdf = np.where(g, -(d + 0.5), d - 0.5) * self.pitch
             # Kept as float16 (half the memory; ~1e-3 relative precision is plenty here).
-            self._sdf = sdf[1:-1, 1:-1, 1:-1].astype(np.float16)
+            self._sdf = np.ascontiguousarray(sdf[1:-1, 1:-1, 1:-1], dtype=np.float16)
+            # Level 1: most of the size gain of higher levels for a fraction of their time.
+            self._sdfz = zlib.compress(self._sdf.tobytes(), 1)
         return self._sdf
 
     def signed_distance(self, points) -> np.ndarray:
