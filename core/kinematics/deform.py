@@ -576,13 +576,17 @@ def pose_similarity(targets: Sequence, scale: float | None = None) -> np.ndarray
     (F, F) symmetric array in (0, 1], ones on the diagonal.
     """
     pts = [_check_positions(t, f"targets[{i}]") for i, t in enumerate(targets)]
-    trees = [cKDTree(p) for p in pts]
     f = len(pts)
-    ch = np.zeros((f, f))
-    for a in range(f):
-        for b in range(a + 1, f):
-            d = 0.5 * (trees[b].query(pts[a])[0].mean() + trees[a].query(pts[b])[0].mean())
-            ch[a, b] = ch[b, a] = d
+    # One query per frame of every frame's nodes (F tree queries instead of F^2 small ones);
+    # near[b][a] is the mean distance of frame a's nodes to frame b's.
+    stacked = np.vstack(pts)
+    bounds = np.cumsum([0] + [len(p) for p in pts])
+    near = np.empty((f, f))
+    for b in range(f):
+        dist = cKDTree(pts[b]).query(stacked, workers=-1)[0]
+        near[b] = np.add.reduceat(dist, bounds[:-1]) / np.diff(bounds)
+    ch = 0.5 * (near + near.T)
+    np.fill_diagonal(ch, 0.0)
     if scale is None:
         off = ch[np.triu_indices(f, 1)]
         scale = float(np.median(off)) if len(off) else 1.0

@@ -366,18 +366,12 @@ def _is_subdivision(g: nx.Graph, node, children, h: _Hierarchy, cut: dict) -> bo
     return len(set(points)) == len(points)
 
 
-def _inside_path(occ: Occupancy, a, b, margin: float):
-    """Shortest path between two inside points through voxels deeper than ``margin``."""
+def _voxel_graph(occ: Occupancy, inside: np.ndarray, sdf: np.ndarray):
+    """Cells (C, 3), cell ids over the grid (-1 outside) and the 26-neighbour graph of the
+    ``inside`` voxels, steps weighted by length over depth (deep voxels are preferred)."""
     from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
 
-    sdf = occ.distance_field().astype(np.float32)
-    inside = sdf < -margin
-    ia = np.round((np.asarray(a) - occ.origin) / occ.pitch).astype(int)
-    ib = np.round((np.asarray(b) - occ.origin) / occ.pitch).astype(int)
     shape = np.array(occ.shape)
-    ia, ib = np.clip(ia, 0, shape - 1), np.clip(ib, 0, shape - 1)
-    inside[tuple(ia)] = inside[tuple(ib)] = True
     ids = -np.ones(occ.shape, dtype=np.int64)
     cells = np.argwhere(inside)
     ids[tuple(cells.T)] = np.arange(len(cells))
@@ -391,12 +385,35 @@ def _inside_path(occ: Occupancy, a, b, margin: float):
         ok = nid >= 0
         rows.append(np.flatnonzero(ok))
         cols.append(nid[ok])
-        # Prefer deep voxels: weight by step length over depth.
         depth = -sdf[tuple(cells[ok].T)] - sdf[tuple(cells[nid[ok]].T)]
         w.append(np.linalg.norm(off) / np.maximum(depth, 1e-3 * occ.pitch) * occ.pitch)
     m = len(cells)
     graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
                        shape=(m, m)).tocsr()
+    return cells, ids, graph
+
+
+def _inside_path(occ: Occupancy, a, b, margin: float, cache: dict | None = None):
+    """Shortest path between two inside points through voxels deeper than ``margin``.
+
+    ``cache`` keeps the voxel graph of the deep voxels between calls on one occupancy: it serves
+    every segment whose two end voxels are deep already (the graph is then exactly the one this
+    segment would build); other segments build their own with their ends added."""
+    from scipy.sparse.csgraph import dijkstra
+
+    sdf = occ.distance_field().astype(np.float32)
+    inside = sdf < -margin
+    ia = np.round((np.asarray(a) - occ.origin) / occ.pitch).astype(int)
+    ib = np.round((np.asarray(b) - occ.origin) / occ.pitch).astype(int)
+    shape = np.array(occ.shape)
+    ia, ib = np.clip(ia, 0, shape - 1), np.clip(ib, 0, shape - 1)
+    if cache is not None and inside[tuple(ia)] and inside[tuple(ib)]:
+        if "graph" not in cache:
+            cache["graph"] = _voxel_graph(occ, inside, sdf)
+        cells, ids, graph = cache["graph"]
+    else:
+        inside[tuple(ia)] = inside[tuple(ib)] = True
+        cells, ids, graph = _voxel_graph(occ, inside, sdf)
     sa, sb = ids[tuple(ia)], ids[tuple(ib)]
     _, pred = dijkstra(graph, directed=False, indices=sa, return_predecessors=True)
     if pred[sb] < 0 and sa != sb:
@@ -421,6 +438,7 @@ def _route_inside(perg: nx.Graph, occ: Occupancy, margin: float, n_fine: int, R:
 
     Waypoints are keyed (R, n_fine + k), have ``via=True``, no area and the interpolated mu."""
     extra = 0
+    cache = {}
     edges = sorted(perg.edges(data=True))
     ok = segments_inside(occ, np.array([perg.nodes[a]["pos"] for a, _, _ in edges]).reshape(-1, 3),
                          np.array([perg.nodes[b]["pos"] for _, b, _ in edges]).reshape(-1, 3),
@@ -429,7 +447,7 @@ def _route_inside(perg: nx.Graph, occ: Occupancy, margin: float, n_fine: int, R:
         if good:
             continue
         pa, pb = perg.nodes[a]["pos"], perg.nodes[b]["pos"]
-        pts = _inside_path(occ, pa, pb, margin)
+        pts = _inside_path(occ, pa, pb, margin, cache)
         if pts is None or len(pts) <= 2:
             continue
         perg.remove_edge(a, b)

@@ -377,23 +377,29 @@ class MultiResolutionReeb:
     def _prune(self, lvl: Level):
         """Merge small tip branches into their branch point, the smallest (by mu span) first, so
         of two small branches at one junction (heel and toes) the larger one stays."""
-        g = lvl.graph()
+        # Plain adjacency dicts (node -> {neighbour: loops}): the same walk as on the level's
+        # networkx graph, without its per-call overhead (this loop runs once per merge).
+        adj = {i: {} for i in range(lvl.n_regions)}
+        for (a, b), m in lvl.edges.items():
+            adj[a][b] = m
+            adj[b][a] = m
+        mu_lo, mu_hi, region_area = lvl.mu[:, 0], lvl.mu[:, 1], lvl.area
         mapping = np.arange(lvl.n_regions)
         while True:
             best = None
-            for leaf in sorted(n for n in g.nodes if g.degree(n) == 1):
+            for leaf in sorted(n for n, nb in adj.items() if len(nb) == 1):
                 chain = [leaf]
-                prev, cur = leaf, next(iter(g.neighbors(leaf)))
-                while g.degree(cur) == 2 and sum(d["loops"] for _, _, d in g.edges(cur, data=True)) == 2:
+                prev, cur = leaf, next(iter(adj[leaf]))
+                while len(adj[cur]) == 2 and sum(adj[cur].values()) == 2:
                     chain.append(cur)
-                    prev, cur = cur, next(n for n in g.neighbors(cur) if n != prev)
-                if g.degree(cur) < 3 or g[chain[-1]][cur]["loops"] != 1:
+                    prev, cur = cur, next(n for n in adj[cur] if n != prev)
+                if len(adj[cur]) < 3 or adj[chain[-1]][cur] != 1:
                     continue  # a path (nothing to prune) or part of a loop
-                span = float(lvl.mu[chain, 1].max() - lvl.mu[chain, 0].min())
-                area = float(lvl.area[chain].sum())
+                span = float(mu_hi[chain].max() - mu_lo[chain].min())
+                area = float(region_area[chain].sum())
                 # A branch that descends from its branch point ends at a minimum of mu (the
                 # middle of the body), not at a tip: it is never an end of the structure.
-                descending = self.prune_minima and lvl.mu[leaf, 0] < lvl.mu[cur, 0]
+                descending = self.prune_minima and mu_lo[leaf] < mu_lo[cur]
                 if area >= self.prune_area and span >= self.prune_mu and not descending:
                     continue
                 if descending:
@@ -405,7 +411,9 @@ class MultiResolutionReeb:
             _, chain, cur = best
             for c in chain:
                 mapping[mapping == c] = cur
-                g.remove_node(c)
+                for nb in adj.pop(c):
+                    if nb in adj:
+                        del adj[nb][c]
         if np.all(mapping == np.arange(lvl.n_regions)):
             return
         self._relabel(lvl, mapping)
