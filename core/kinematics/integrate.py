@@ -410,6 +410,7 @@ def extend_ends_to_surface(model: IntervalModel, structures, reach: float = 0.3)
     occupancies = [structures[i].occupancy for i in model.indices]
     step = 0.5 * occupancies[0].pitch
     reach_steps = step * np.arange(1, int(reach / step) + 1)
+    ends = []
     for j, kind in enumerate(piece.kind):
         if kind != "end":
             continue
@@ -419,7 +420,11 @@ def extend_ends_to_surface(model: IntervalModel, structures, reach: float = 0.3)
         back = nodes[max(0, len(nodes) - 4)]
         tangent = model.tracks[:, nodes[-1]] - model.tracks[:, back]
         tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
-        for f, occupancy in enumerate(occupancies):
+        ends.append((j, tangent))
+    # Frame by frame, each frame's distance field released after its ends (memory flat in the
+    # interval's length).
+    for f, occupancy in enumerate(occupancies):
+        for j, tangent in ends:
             start = piece.positions[f, j]
             samples = start + reach_steps[:, None] * tangent[f]
             sd = occupancy.signed_distance(np.vstack([start, samples]))
@@ -431,6 +436,8 @@ def extend_ends_to_surface(model: IntervalModel, structures, reach: float = 0.3)
             d0, d1 = sd[k], sd[k + 1]
             crossing = s0 + (reach_steps[k] - s0) * (-d0) / max(d1 - d0, 1e-12)
             piece.positions[f, j] = start + crossing * tangent[f]
+        occupancy.release()
+    for j, _ in ends:
         piece.rest[j] = piece.positions[piece.reference, j]
 
 
@@ -516,6 +523,7 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
         nodes = deform.deform_graph(model.tracks[model.piece.reference], model.model_edges,
                                     target_pos, structures[i].occupancy, incoherent_params,
                                     start_pos=last_nodes[source], target_edges=target_edges)
+        structures[i].occupancy.release()
         last_nodes[i] = nodes
         place(m, [i], nodes[None], INCOHERENT_WEIGHT)
         if done % 5 == 0 or done == len(order):

@@ -375,17 +375,30 @@ def _voxel_graph(occ: Occupancy, inside: np.ndarray, sdf: np.ndarray):
     ids = -np.ones(occ.shape, dtype=np.int64)
     cells = np.argwhere(inside)
     ids[tuple(cells.T)] = np.arange(len(cells))
+    flat_ids = ids.ravel()
+    flat_sdf = sdf.ravel()
+    flat = np.ravel_multi_index(tuple(cells.T), occ.shape)
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    cell_sdf = flat_sdf[flat]
     rows, cols, w = [], [], []
     for off in np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
                          if (i, j, k) > (0, 0, 0)]):
-        nb = cells + off
-        ok = np.all((nb >= 0) & (nb < shape), axis=1)
-        nid = np.full(len(cells), -1)
-        nid[ok] = ids[tuple(nb[ok].T)]
-        ok = nid >= 0
-        rows.append(np.flatnonzero(ok))
-        cols.append(nid[ok])
-        depth = -sdf[tuple(cells[ok].T)] - sdf[tuple(cells[nid[ok]].T)]
+        # In-grid neighbours by axis (a flat offset alone would wrap around the grid's faces).
+        ok = np.ones(len(cells), dtype=bool)
+        for axis in range(3):
+            if off[axis] < 0:
+                ok &= cells[:, axis] > 0
+            elif off[axis] > 0:
+                ok &= cells[:, axis] < shape[axis] - 1
+        src = np.flatnonzero(ok)
+        nflat = flat[src] + int(off @ strides)
+        nid = flat_ids[nflat]
+        hit = nid >= 0
+        src, nid, nflat = src[hit], nid[hit], nflat[hit]
+        rows.append(src)
+        cols.append(nid)
+        # Prefer deep voxels: weight by step length over depth.
+        depth = -cell_sdf[src] - flat_sdf[nflat]
         w.append(np.linalg.norm(off) / np.maximum(depth, 1e-3 * occ.pitch) * occ.pitch)
     m = len(cells)
     graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
@@ -401,13 +414,19 @@ def _inside_path(occ: Occupancy, a, b, margin: float, cache: dict | None = None)
     segment would build); other segments build their own with their ends added."""
     from scipy.sparse.csgraph import dijkstra
 
-    sdf = occ.distance_field().astype(np.float32)
-    inside = sdf < -margin
+    if cache is not None and "sdf" in cache:
+        sdf, deep = cache["sdf"]
+    else:
+        sdf = occ.distance_field().astype(np.float32)
+        deep = sdf < -margin
+        if cache is not None:
+            cache["sdf"] = (sdf, deep)
+    inside = deep.copy()
     ia = np.round((np.asarray(a) - occ.origin) / occ.pitch).astype(int)
     ib = np.round((np.asarray(b) - occ.origin) / occ.pitch).astype(int)
     shape = np.array(occ.shape)
     ia, ib = np.clip(ia, 0, shape - 1), np.clip(ib, 0, shape - 1)
-    if cache is not None and inside[tuple(ia)] and inside[tuple(ib)]:
+    if cache is not None and deep[tuple(ia)] and deep[tuple(ib)]:
         if "graph" not in cache:
             cache["graph"] = _voxel_graph(occ, inside, sdf)
         cells, ids, graph = cache["graph"]
@@ -423,14 +442,34 @@ def _inside_path(occ: Occupancy, a, b, margin: float, cache: dict | None = None)
         path.append(pred[path[-1]])
     pts = occ.origin + cells[path[::-1]] * occ.pitch
     pts[0], pts[-1] = a, b
-    # Keep only the waypoints needed for straight inside segments.
+    # Keep only the waypoints needed for straight inside segments: from each kept waypoint,
+    # the farthest one reachable in a straight inside segment (all candidates tested at once).
     keep = [0]
     while keep[-1] < len(pts) - 1:
-        j = len(pts) - 1
-        while j > keep[-1] + 1 and not segment_inside(occ, pts[keep[-1]], pts[j], tol=-0.25 * margin):
-            j -= 1
-        keep.append(j)
+        k = keep[-1]
+        far = np.arange(k + 2, len(pts))
+        ok = _segments_inside_exact(occ, pts[k], pts[far], tol=-0.25 * margin)
+        keep.append(int(far[ok][-1]) if ok.any() else k + 1)
     return pts[keep]
+
+
+def _segments_inside_exact(occ: Occupancy, a, ends, tol: float) -> np.ndarray:
+    """:func:`segment_inside` from ``a`` to each of ``ends`` in one signed-distance call, with
+    the same sample points (``np.linspace``'s: i * (1 / (n - 1)), the last exactly 1)."""
+    a = np.asarray(a, dtype=float)
+    ends = np.asarray(ends, dtype=float).reshape(-1, 3)
+    if len(ends) == 0:
+        return np.zeros(0, dtype=bool)
+    step = occ.pitch * 0.5
+    n = np.maximum(2, np.ceil(np.linalg.norm(ends - a, axis=1) / step).astype(int) + 1)
+    owner = np.repeat(np.arange(len(ends)), n)
+    first = np.cumsum(n) - n
+    i = np.arange(int(n.sum())) - first[owner]
+    t = i * (1.0 / (n[owner] - 1))
+    t[first + n - 1] = 1.0
+    pts = a + t[:, None] * (ends[owner] - a)
+    bad = ~(occ.signed_distance(pts) < tol)
+    return np.bincount(owner, weights=bad, minlength=len(ends)) == 0
 
 
 def _route_inside(perg: nx.Graph, occ: Occupancy, margin: float, n_fine: int, R: int):
