@@ -11,7 +11,8 @@ stays the reference reader.
 Numbers come out exactly as ``float()`` gives them: a decimal ``[-]digits[.digits]`` of at most
 15 significant digits is an exact integer over an exact power of ten (at most 10**22), so one
 division rounds it correctly (Clinger's fast path); other numbers (exponents, 17-digit
-exports) go through ``float()`` itself.
+exports) go through ``float()`` itself, or numpy's correctly rounded text parser when they are
+many.
 """
 
 from __future__ import annotations
@@ -63,10 +64,9 @@ def parse_numbers(buf: np.ndarray):
     n_digits = length - (dot_at >= 0) - neg
     slow |= (n_digits <= 0) | (n_digits > 15)
     if slow.mean() > _SLOW_SHARE:
-        try:
-            return np.array([float(buf[a:b].tobytes()) for a, b in zip(begin, end)])
-        except ValueError:
-            return None
+        # numpy's own text parser (correctly rounded, as float() is).
+        values = np.fromstring(buf.tobytes(), dtype=np.float64, sep=" ")
+        return values if len(values) == n else None
     dpos = np.flatnonzero(is_digit)
     tok = tok_of(dpos)
     dot = dot_at[tok]

@@ -276,6 +276,11 @@ class _Hierarchy:
             self.anc[r - 1] = mrg.levels[r].parent[self.anc[r]]
         fine = mrg.levels[R]
         self.fine_edges = [(a, b, m) for (a, b), m in fine.edges.items()]
+        # The fine edges at each finest region (indices into fine_edges, ascending).
+        self.incident = {}
+        for e, (a, b, _) in enumerate(self.fine_edges):
+            self.incident.setdefault(a, []).append(e)
+            self.incident.setdefault(b, []).append(e)
 
     def _positions(self, lvl):
         loops = self.mrg.region_loops(lvl)
@@ -333,16 +338,19 @@ def _is_subdivision(g: nx.Graph, node, children, h: _Hierarchy, cut: dict) -> bo
         return False
     if len(children) == 1:
         return True
-    trial = dict(cut)
+    # The cut with ``node`` replaced by its children: only fine edges at ``node``'s regions
+    # can touch a child, so only those are visited (in the same order as all of them).
+    moved = {}
     for c in children:
         for f in _descendants_fine(h, c):
-            trial[int(f)] = c
+            moved[int(f)] = c
     sub = nx.Graph()
     sub.add_nodes_from(children)
     attach = {m: [] for m in nbrs}
     cs = set(children)
-    for a, b, mult in h.fine_edges:
-        ka, kb = trial[a], trial[b]
+    for e in sorted({e for f in moved for e in h.incident.get(f, ())}):
+        a, b, mult = h.fine_edges[e]
+        ka, kb = moved.get(a, cut[a]), moved.get(b, cut[b])
         if ka == kb:
             continue
         if ka in cs and kb in cs:
