@@ -33,12 +33,45 @@ def test_occupancy_of_sphere():
 def test_occupancy_pickles_packed():
     mesh = trimesh.creation.box(extents=[0.4, 0.3, 0.2])
     occ = perg.occupancy_from_mesh(mesh, 0.01)
-    occ.signed_distance([[0, 0, 0]])
+    assert len(pickle.dumps(occ)) < occ.grid.size / 4  # bit-packed, no distance field yet
+    pts = np.random.default_rng(0).uniform(-0.3, 0.3, (200, 3))
+    sd = occ.signed_distance(pts)
     data = pickle.dumps(occ)
-    assert len(data) < occ.grid.size / 4  # bit-packed, no distance field
+    # with its distance field compressed: well under the float16 field's own size
+    assert len(data) < occ.distance_field().nbytes / 2
     back = pickle.loads(data)
     assert np.array_equal(back.grid, occ.grid) and back.pitch == occ.pitch
     assert np.allclose(back.origin, occ.origin)
+    # the field comes back from its compressed copy, the same to the bit
+    assert np.array_equal(back.signed_distance(pts), sd)
+    occ.release()
+    assert occ._sdf is None and occ._grid is None
+    assert np.array_equal(occ.signed_distance(pts), sd)
+
+
+def test_segments_inside_exact_matches_segment_inside():
+    mesh = trimesh.creation.icosphere(3, radius=0.5)
+    occ = perg.occupancy_from_mesh(mesh, 0.02)
+    rng = np.random.default_rng(1)
+    a = np.array([0.1, -0.05, 0.0])
+    ends = rng.uniform(-0.6, 0.6, (300, 3))
+    for tol in (0.0, -0.01):
+        got = perg._segments_inside_exact(occ, a, ends, tol=tol)
+        want = [perg.segment_inside(occ, a, b, tol=tol) for b in ends]
+        assert got.tolist() == want
+        assert 0 < got.sum() < len(ends)  # both outcomes are exercised
+
+
+def test_inside_path_cache_gives_the_same_path():
+    occ = perg.occupancy_from_mesh(trimesh.creation.capsule(height=0.6, radius=0.08), 0.01)
+    a, b = np.array([0.0, 0.0, -0.25]), np.array([0.03, 0.0, 0.25])
+    cache = {}
+    first = perg._inside_path(occ, a, b, 0.0025, cache)
+    again = perg._inside_path(occ, a, b, 0.0025, cache)
+    plain = perg._inside_path(occ, a, b, 0.0025)
+    assert "graph" in cache  # both ends deep: the cached graph served
+    assert len(plain) >= 2 and np.allclose(plain[[0, -1]], [a, b])
+    assert np.array_equal(first, plain) and np.array_equal(again, plain)
 
 
 def _frame(motion, f, voxel=None):

@@ -4,7 +4,7 @@ trimesh's OBJ loader builds Python objects per line and handles materials, textu
 and groups; a capture frame of 10k vertices takes it about 0.1 s. Capture frames are almost
 always plain ``v x y z`` and ``f a b c`` lines (the five real captures of the benchmark all
 are), and numpy parses those from the bytes directly: :func:`read_obj` reads such files and
-returns None for anything else (statements other than ``v``/``f``, face corners with slashes,
+returns None for anything else (statements other than ``v``, ``f`` and ones a surface ignores,
 negative indices, polygons, ragged vertex lines), so the caller falls back to trimesh, which
 stays the reference reader.
 
@@ -17,6 +17,8 @@ many.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 __all__ = ["read_obj", "parse_numbers"]
@@ -25,7 +27,9 @@ _POW10F = 10.0 ** np.arange(23)
 _POW10I = 10 ** np.arange(16, dtype=np.int64)
 #: Above this share of tokens needing ``float()``, ``float()`` parses all of them.
 _SLOW_SHARE = 0.05
-_SPACE, _NL, _DOT, _MINUS = 32, 10, 46, 45
+_SPACE, _NL, _DOT, _MINUS, _SLASH = 32, 10, 46, 45, 47
+#: Statements a closed triangle surface does without.
+_IGNORED = {b"vn", b"vt", b"vp", b"o", b"g", b"s", b"usemtl", b"mtllib"}
 
 
 def parse_numbers(buf: np.ndarray):
@@ -64,8 +68,11 @@ def parse_numbers(buf: np.ndarray):
     n_digits = length - (dot_at >= 0) - neg
     slow |= (n_digits <= 0) | (n_digits > 15)
     if slow.mean() > _SLOW_SHARE:
-        # numpy's own text parser (correctly rounded, as float() is).
-        values = np.fromstring(buf.tobytes(), dtype=np.float64, sep=" ")
+        # numpy's own text parser (correctly rounded, as float() is); it stops at the first
+        # token it cannot read (and warns about it), which the count then shows.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            values = np.fromstring(buf.tobytes(), dtype=np.float64, sep=" ")
         return values if len(values) == n else None
     dpos = np.flatnonzero(is_digit)
     tok = tok_of(dpos)
@@ -126,13 +133,25 @@ def read_obj(path: str):
     is_v = (lead == ord("v")) & (second == _SPACE)
     is_f = (lead == ord("f")) & (second == _SPACE)
     blank = lead <= _SPACE
-    if not np.all(is_v | is_f | blank):
-        return None
+    other = np.flatnonzero(~(is_v | is_f | blank))
+    for i in other:
+        # Statements a surface can ignore (comments, normals, texture coordinates, groups,
+        # materials); anything else is not a plain triangle file.
+        word = data[start[i]:start[i] + 8].split(None, 1)[0]
+        if not (word.startswith(b"#") or word in _IGNORED):
+            return None
     length = np.diff(np.r_[start, len(buf)])
     body = buf.copy()
     body[start] = _SPACE  # the statement letters
     verts = parse_numbers(_lines_of(body, start, length, is_v))
     fbuf = _lines_of(body, start, length, is_f)
+    slash = fbuf == _SLASH
+    if slash.any():
+        # v/vt/vn corners: only the vertex index counts; blank the rest of each corner.
+        char = fbuf > _SPACE
+        token = np.cumsum(char & ~np.r_[False, char[:-1]])
+        last = np.maximum.accumulate(np.where(slash, token, 0))
+        fbuf = np.where(char & (last == token), np.uint8(_SPACE), fbuf)
     if np.any((fbuf == _DOT) | (fbuf == _MINUS)):
         return None  # relative or non-integer indices
     faces = parse_numbers(fbuf)

@@ -50,13 +50,14 @@ class Occupancy:
     Notes
     -----
     The grid is stored bit-packed (``grid`` unpacks it). The distance field behind
-    :meth:`signed_distance` is computed on first use and then also kept zlib-compressed (about a
-    third of its float16 size; a samba frame's 0.54 MB field takes 0.18 MB): :meth:`release`
-    drops the unpacked grid and field, the compressed field is pickled with the grid, and the
-    next use decompresses it (a few milliseconds) instead of running the distance transform
-    again (tens of milliseconds). Each frame's field is thus computed once, in the per-frame
-    stage's worker, and the later stages that test every frame several times (deformation,
-    end extension, motion fit) hold only the frames they are working on unpacked.
+    :meth:`signed_distance` is computed on first use and then also kept compressed (the
+    transform's squared voxel distances, differenced and zlib-compressed: about a quarter of
+    the float16 field: 0.15-0.3 MB for samba's 0.6-1.3 MB fields): :meth:`release` drops
+    the unpacked grid and field, the compressed copy is pickled with the grid, and the next use
+    rebuilds the same field from it (a few milliseconds) instead of running the distance
+    transform again (tens of milliseconds). Each frame's field is thus computed once, in the
+    per-frame stage's worker, and the later stages that test every frame (deformation, end
+    extension, motion fit) hold only the frames they are working on unpacked.
     """
 
     def __init__(self, origin, pitch: float, grid: np.ndarray):
@@ -67,14 +68,14 @@ class Occupancy:
         self._bits = np.packbits(grid.ravel())
         self._grid = None
         self._sdf = None
-        self._sdfz = None
+        self._edtz = None
 
     def __getstate__(self):
         return {"origin": self.origin, "pitch": self.pitch, "shape": self.shape,
-                "_bits": self._bits, "_sdfz": self._sdfz}
+                "_bits": self._bits, "_edtz": self._edtz}
 
     def __setstate__(self, state):
-        self._sdfz = None
+        self._edtz = None
         self.__dict__.update(state)
         self._grid = None
         self._sdf = None
@@ -112,19 +113,31 @@ class Occupancy:
         The nearest inside voxel of an outside voxel, and the nearest outside voxel of an inside
         one, are next to the inside boundary layer, so one Euclidean distance transform to that
         layer gives both signs: d - 1/2 voxel outside, -(d + 1/2) inside."""
-        if self._sdf is None and self._sdfz is not None:
-            self._sdf = np.frombuffer(zlib.decompress(self._sdfz),
-                                      dtype=np.float16).reshape(self.shape)
+        if self._sdf is None and self._edtz is not None:
+            k = np.frombuffer(zlib.decompress(self._edtz), dtype=np.uint16).reshape(self.shape)
+            # uint16 sums wrap like the differences did: exact for k < 2**16.
+            k = np.cumsum(k, axis=2, dtype=np.uint16)
+            self._sdf = self._signed(np.sqrt(k.astype(np.float64)))
         if self._sdf is None:
             g = np.pad(self.grid, 1)
             layer = g & ~ndimage.binary_erosion(g)
-            d = ndimage.distance_transform_edt(~layer)
-            sdf = np.where(g, -(d + 0.5), d - 0.5) * self.pitch
-            # Kept as float16 (half the memory; ~1e-3 relative precision is plenty here).
-            self._sdf = np.ascontiguousarray(sdf[1:-1, 1:-1, 1:-1], dtype=np.float16)
-            # Level 1: most of the size gain of higher levels for a fraction of their time.
-            self._sdfz = zlib.compress(self._sdf.tobytes(), 1)
+            d = ndimage.distance_transform_edt(~layer)[1:-1, 1:-1, 1:-1]
+            self._sdf = self._signed(d)
+            # The transform's distances are square roots of whole squared voxel distances k:
+            # k (differenced along z, where it changes slowly) compresses to about a quarter of
+            # the float16 field, and gives the field back to the bit.
+            k = np.rint(d * d)
+            if k.max() < 2 ** 16 and np.array_equal(np.sqrt(k), d):
+                dk = np.diff(k.astype(np.uint16), axis=2, prepend=np.uint16(0))
+                # Level 1: most of the size gain of higher levels for a fraction of their time.
+                self._edtz = zlib.compress(dk.tobytes(), 1)
         return self._sdf
+
+    def _signed(self, d: np.ndarray) -> np.ndarray:
+        """The float16 signed field from the distances ``d`` to the inside boundary layer."""
+        sdf = np.where(self.grid, -(d + 0.5), d - 0.5) * self.pitch
+        # Kept as float16 (half the memory; ~1e-3 relative precision is plenty here).
+        return np.ascontiguousarray(sdf, dtype=np.float16)
 
     def signed_distance(self, points) -> np.ndarray:
         """Approximate signed distance (negative inside), trilinear in the voxel distance field;
