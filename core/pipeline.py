@@ -17,6 +17,8 @@ so the interface redraws and Esc cancels, the batch command and ``execute()`` dr
 
 from __future__ import annotations
 
+import hashlib
+import time
 from dataclasses import dataclass, field
 from typing import Callable, Generator
 
@@ -45,7 +47,19 @@ class PipelineOptions:
     jobs: int | None = None
     cache: str | None = None
     rest_frame: int | None = None
+    # Size guards (core.capture.limits; None: the default, 0: no guard).
+    max_vertices: int | None = None
+    max_total_vertices: int | None = None
+    max_voxels: int | None = None
+    max_graph: int | None = None
     extra: dict = field(default_factory=dict)
+
+    def limits(self):
+        """The size guards of these options (:class:`core.capture.limits.Limits`)."""
+        from .capture.limits import Limits
+        return Limits.from_options(max_vertices=self.max_vertices,
+                                   max_total_vertices=self.max_total_vertices,
+                                   max_voxels=self.max_voxels, max_graph=self.max_graph)
 
 
 @dataclass
@@ -64,6 +78,7 @@ class PipelineOutput:
     skin_weights: np.ndarray | None = None
     bone_names: list = field(default_factory=list)
     structures: list = field(default_factory=list)   # per-frame summaries (for Show Structure)
+    capture: object = None              # the capture object the run read (frames, load)
 
 
 class _Fraction:
@@ -71,27 +86,40 @@ class _Fraction:
 
     def __init__(self):
         self.finished = 0.0
+        self.timings = {}               # wall-clock seconds per stage, in order
+        self._since = time.perf_counter()
 
     def __call__(self, stage: str, done: int, total: int) -> float:
         return min(1.0, self.finished + STAGE_WEIGHTS[stage] * (done / max(total, 1)))
 
     def close(self, stage: str) -> None:
         self.finished += STAGE_WEIGHTS[stage]
+        now = time.perf_counter()
+        self.timings[stage] = now - self._since
+        self._since = now
 
 
 def open_source(options: PipelineOptions):
-    """The capture object for the options: a given object, a mesh folder or a multi-view folder."""
+    """The capture object for the options: a given object, a mesh folder or a multi-view folder,
+    with the frames x vertices guard checked (``check_size``) before any frame is analysed."""
+    limits = options.limits()
     if hasattr(options.source, "load") and hasattr(options.source, "frames"):
-        return options.source
-    if options.kind == "meshes":
+        capture = options.source
+        if hasattr(capture, "limits"):
+            capture.limits = limits
+    elif options.kind == "meshes":
         from .capture.meshes import open_capture
-        return open_capture(options.source, up=options.up, scale=options.scale,
-                            frames=options.frames)
-    if options.kind == "multiview":
+        capture = open_capture(options.source, up=options.up, scale=options.scale,
+                               frames=options.frames, limits=limits)
+    elif options.kind == "multiview":
         from .capture.multiview import MultiViewCapture
-        return MultiViewCapture(options.source, frames=options.frames,
-                                **options.extra.get("multiview", {}))
-    raise InputError(f"--kind: unknown source kind {options.kind!r} (meshes or multiview)")
+        capture = MultiViewCapture(options.source, frames=options.frames, limits=limits,
+                                   **options.extra.get("multiview", {}))
+    else:
+        raise InputError(f"--kind: unknown source kind {options.kind!r} (meshes or multiview)")
+    if hasattr(capture, "check_size"):
+        capture.check_size()
+    return capture
 
 
 def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, PipelineOutput]:
@@ -103,7 +131,8 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
 
     fraction = _Fraction()
     capture = open_source(options)
-    params = frames_stage.ShapeParams(**options.extra.get("shape", {}))
+    params = frames_stage.ShapeParams(**{"max_graph": options.limits().max_graph,
+                                         **options.extra.get("shape", {})})
     structures = []
     for _, done, total, structure in frames_stage.analyse_sequence(
             capture, params, jobs=options.jobs, cache=options.cache):
@@ -116,7 +145,8 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
     coherent = topology.classify(structures, mode=options.topology, ends=options.ends)
     min_length = int(options.extra.get("min_interval", 5))
     intervals = topology.coherent_intervals(frame_numbers, coherent, min_length,
-                                           topologies=structures)
+                                           topologies=structures, mode=options.topology,
+                                           ends=options.ends)
     yield Progress("intervals", 1, 1,
                    f"{sum(coherent)} of {len(coherent)} frames topologically coherent, "
                    f"{sum(1 for i in intervals if i.coherent)} coherent intervals",
@@ -138,9 +168,36 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
     yield Progress("skinning", 1, 1, "skinning weights of the rest frame",
                    fraction("skinning", 1, 1))
     fraction.close("skinning")
+    result.extras.update(run_extras(capture, structures, fraction.timings))
     return PipelineOutput(result=result, rest_mesh=rest_mesh, skin_weights=weights,
                           bone_names=[result.joint_names[a] for a, _ in bones],
-                          structures=structures)
+                          structures=structures, capture=capture)
+
+
+def run_extras(capture, structures, timings) -> dict:
+    """What the run knows besides the structure, for the result's extras (the quality report).
+
+    ``topology``: per frame the pERG's end and branch-point counts, branch degrees, cycles,
+    loops (cycles or surface genus) and signature; ``timings``: wall-clock seconds per stage
+    (while the interface steps the pipeline this includes its idle time between steps) and the
+    per-frame shape stages summed over frames (worker seconds); ``input``: the capture's name,
+    frame count and a SHA-1 over the frames' content fingerprints.
+    """
+    digest = hashlib.sha1()
+    for i in range(len(capture.frames)):
+        digest.update(str(capture.fingerprint(i)).encode())
+    shape_stages = {}
+    for s in structures:
+        for key, seconds in (s.timings or {}).items():
+            shape_stages[key] = shape_stages.get(key, 0.0) + float(seconds)
+    topology = [{"frame": int(s.frame), "ends": len(s.topology.ends),
+                 "branches": sorted((int(k) for k in s.topology.branches.values()), reverse=True),
+                 "cycles": int(s.topology.cycles), "loops": int(s.topology.loops),
+                 "signature": s.topology.signature} for s in structures]
+    return {"topology": topology,
+            "timings": {"stages": dict(timings), "shape_per_frame_total": shape_stages},
+            "input": {"source": str(getattr(capture, "path", "") or "in-memory capture"),
+                      "frames": len(capture.frames), "fingerprint": digest.hexdigest()}}
 
 
 def run_pipeline(options: PipelineOptions,

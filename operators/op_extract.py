@@ -6,6 +6,8 @@ window redraws, the progress bar and status text follow each stage and frame, an
 once the pipeline has finished, so an error or a cancel leaves it as it was.
 """
 
+import re
+
 import bpy
 
 from ..core import pipeline
@@ -35,7 +37,9 @@ def pipeline_options(context):
         topology=s.topology, ends=s.ends or None, up=up, scale=scale,
         fps=context.scene.render.fps / context.scene.render.fps_base,
         jobs=s.jobs or None, cache=bpy.path.abspath(s.cache) if s.cache else None,
-        rest_frame=s.rest_frame if s.rest_frame >= 0 else None)
+        rest_frame=s.rest_frame if s.rest_frame >= 0 else None,
+        max_vertices=s.max_vertices, max_total_vertices=s.max_total_vertices,
+        max_voxels=s.max_voxels, max_graph=s.max_graph)
 
 
 def apply_output(context, output):
@@ -58,6 +62,36 @@ def apply_output(context, output):
         raise
     s.armature = objects["armature"]
     return objects
+
+
+#: The batch options that core's messages name, as the sidebar calls them.
+UI_NAMES = {
+    "--topology auto": "Topology 'Auto'", "--topology": "Topology", "--ends": "End Points",
+    "--frames": "Frame Range", "--cache": "Cache", "--rest-frame": "Rest Frame",
+    "--max-vertices": "Size Guards > Vertices per Frame",
+    "--max-total-vertices": "Size Guards > Frames x Vertices",
+    "--max-voxels": "Size Guards > Hull Voxels", "--max-graph": "Size Guards > Reeb Regions",
+    "--scale": "Scale", "--up": "Up Axis", "--meshes": "Source", "--multiview": "Source"}
+
+
+def ui_message(text: str) -> str:
+    """A core message with the batch options it names replaced by the sidebar's names."""
+    for option in sorted(UI_NAMES, key=len, reverse=True):
+        text = re.sub(re.escape(option) + r"\b(?!-)", UI_NAMES[option], text)
+    return text
+
+
+def report_error(operator, exc):
+    """One line in the interface, never a traceback; ``{'CANCELLED'}`` (no undo step)."""
+    if isinstance(exc, ReebRigError):
+        operator.report({"ERROR"}, ui_message(str(exc)))
+    else:  # a bug: one line too; the traceback on the console only with REEBRIG_DEBUG
+        import os
+        import traceback
+        if os.environ.get("REEBRIG_DEBUG"):
+            traceback.print_exc()
+        operator.report({"ERROR"}, f"ReebRig internal error: {type(exc).__name__}: {exc}")
+    return {"CANCELLED"}
 
 
 def report_done(operator, objects, result):
@@ -85,9 +119,8 @@ class REEBRIG_OT_extract(bpy.types.Operator):
         try:
             output = pipeline.run_pipeline(pipeline_options(context))
             objects = apply_output(context, output)
-        except ReebRigError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        except Exception as exc:
+            return report_error(self, exc)
         return report_done(self, objects, output.result)
 
     def invoke(self, context, event):
@@ -95,9 +128,8 @@ class REEBRIG_OT_extract(bpy.types.Operator):
             return self.execute(context)
         try:
             self._generator = pipeline.iter_pipeline(pipeline_options(context))
-        except ReebRigError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        except Exception as exc:
+            return report_error(self, exc)
         wm = context.window_manager
         wm.progress_begin(0, 1000)
         self._timer = wm.event_timer_add(0.01, window=context.window)
@@ -117,14 +149,12 @@ class REEBRIG_OT_extract(bpy.types.Operator):
             self._finish(context)
             try:
                 objects = apply_output(context, stop.value)
-            except ReebRigError as exc:
-                self.report({"ERROR"}, str(exc))
-                return {"CANCELLED"}
+            except Exception as exc:
+                return report_error(self, exc)
             return report_done(self, objects, stop.value.result)
-        except ReebRigError as exc:
+        except Exception as exc:
             self._finish(context)
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            return report_error(self, exc)
         context.window_manager.progress_update(int(1000 * progress.fraction))
         context.workspace.status_text_set(
             f"ReebRig {100 * progress.fraction:.0f}% - {progress.stage}: {progress.message} "
