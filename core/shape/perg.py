@@ -23,6 +23,8 @@ signed distance from scipy.ndimage's Euclidean distance transform.
 
 from __future__ import annotations
 
+import zlib
+
 import networkx as nx
 import numpy as np
 import trimesh
@@ -47,8 +49,15 @@ class Occupancy:
 
     Notes
     -----
-    The grid is stored bit-packed (``grid`` unpacks it); the distance field behind
-    :meth:`signed_distance` is computed on first use and not pickled.
+    The grid is stored bit-packed (``grid`` unpacks it). The distance field behind
+    :meth:`signed_distance` is computed on first use and then also kept compressed (the
+    transform's squared voxel distances, differenced and zlib-compressed: about a quarter of
+    the float16 field: 0.15-0.3 MB for samba's 0.6-1.3 MB fields): :meth:`release` drops
+    the unpacked grid and field, the compressed copy is pickled with the grid, and the next use
+    rebuilds the same field from it (a few milliseconds) instead of running the distance
+    transform again (tens of milliseconds). Each frame's field is thus computed once, in the
+    per-frame stage's worker, and the later stages that test every frame (deformation, end
+    extension, motion fit) hold only the frames they are working on unpacked.
     """
 
     def __init__(self, origin, pitch: float, grid: np.ndarray):
@@ -59,12 +68,14 @@ class Occupancy:
         self._bits = np.packbits(grid.ravel())
         self._grid = None
         self._sdf = None
+        self._edtz = None
 
     def __getstate__(self):
         return {"origin": self.origin, "pitch": self.pitch, "shape": self.shape,
-                "_bits": self._bits}
+                "_bits": self._bits, "_edtz": self._edtz}
 
     def __setstate__(self, state):
+        self._edtz = None
         self.__dict__.update(state)
         self._grid = None
         self._sdf = None
@@ -78,7 +89,8 @@ class Occupancy:
         return self._grid
 
     def release(self):
-        """Drop the unpacked grid and distance field (they are rebuilt on demand)."""
+        """Drop the unpacked grid and distance field (rebuilt on demand; the field from its
+        compressed copy)."""
         self._grid = None
         self._sdf = None
 
@@ -101,14 +113,31 @@ class Occupancy:
         The nearest inside voxel of an outside voxel, and the nearest outside voxel of an inside
         one, are next to the inside boundary layer, so one Euclidean distance transform to that
         layer gives both signs: d - 1/2 voxel outside, -(d + 1/2) inside."""
+        if self._sdf is None and self._edtz is not None:
+            k = np.frombuffer(zlib.decompress(self._edtz), dtype=np.uint16).reshape(self.shape)
+            # uint16 sums wrap like the differences did: exact for k < 2**16.
+            k = np.cumsum(k, axis=2, dtype=np.uint16)
+            self._sdf = self._signed(np.sqrt(k.astype(np.float64)))
         if self._sdf is None:
             g = np.pad(self.grid, 1)
             layer = g & ~ndimage.binary_erosion(g)
-            d = ndimage.distance_transform_edt(~layer)
-            sdf = np.where(g, -(d + 0.5), d - 0.5) * self.pitch
-            # Kept as float16 (half the memory; ~1e-3 relative precision is plenty here).
-            self._sdf = sdf[1:-1, 1:-1, 1:-1].astype(np.float16)
+            d = ndimage.distance_transform_edt(~layer)[1:-1, 1:-1, 1:-1]
+            self._sdf = self._signed(d)
+            # The transform's distances are square roots of whole squared voxel distances k:
+            # k (differenced along z, where it changes slowly) compresses to about a quarter of
+            # the float16 field, and gives the field back to the bit.
+            k = np.rint(d * d)
+            if k.max() < 2 ** 16 and np.array_equal(np.sqrt(k), d):
+                dk = np.diff(k.astype(np.uint16), axis=2, prepend=np.uint16(0))
+                # Level 1: most of the size gain of higher levels for a fraction of their time.
+                self._edtz = zlib.compress(dk.tobytes(), 1)
         return self._sdf
+
+    def _signed(self, d: np.ndarray) -> np.ndarray:
+        """The float16 signed field from the distances ``d`` to the inside boundary layer."""
+        sdf = np.where(self.grid, -(d + 0.5), d - 0.5) * self.pitch
+        # Kept as float16 (half the memory; ~1e-3 relative precision is plenty here).
+        return np.ascontiguousarray(sdf, dtype=np.float16)
 
     def signed_distance(self, points) -> np.ndarray:
         """Approximate signed distance (negative inside), trilinear in the voxel distance field;
@@ -260,6 +289,11 @@ class _Hierarchy:
             self.anc[r - 1] = mrg.levels[r].parent[self.anc[r]]
         fine = mrg.levels[R]
         self.fine_edges = [(a, b, m) for (a, b), m in fine.edges.items()]
+        # The fine edges at each finest region (indices into fine_edges, ascending).
+        self.incident = {}
+        for e, (a, b, _) in enumerate(self.fine_edges):
+            self.incident.setdefault(a, []).append(e)
+            self.incident.setdefault(b, []).append(e)
 
     def _positions(self, lvl):
         loops = self.mrg.region_loops(lvl)
@@ -317,16 +351,19 @@ def _is_subdivision(g: nx.Graph, node, children, h: _Hierarchy, cut: dict) -> bo
         return False
     if len(children) == 1:
         return True
-    trial = dict(cut)
+    # The cut with ``node`` replaced by its children: only fine edges at ``node``'s regions
+    # can touch a child, so only those are visited (in the same order as all of them).
+    moved = {}
     for c in children:
         for f in _descendants_fine(h, c):
-            trial[int(f)] = c
+            moved[int(f)] = c
     sub = nx.Graph()
     sub.add_nodes_from(children)
     attach = {m: [] for m in nbrs}
     cs = set(children)
-    for a, b, mult in h.fine_edges:
-        ka, kb = trial[a], trial[b]
+    for e in sorted({e for f in moved for e in h.incident.get(f, ())}):
+        a, b, mult = h.fine_edges[e]
+        ka, kb = moved.get(a, cut[a]), moved.get(b, cut[b])
         if ka == kb:
             continue
         if ka in cs and kb in cs:
@@ -350,37 +387,73 @@ def _is_subdivision(g: nx.Graph, node, children, h: _Hierarchy, cut: dict) -> bo
     return len(set(points)) == len(points)
 
 
-def _inside_path(occ: Occupancy, a, b, margin: float):
-    """Shortest path between two inside points through voxels deeper than ``margin``."""
+def _voxel_graph(occ: Occupancy, inside: np.ndarray, sdf: np.ndarray):
+    """Cells (C, 3), cell ids over the grid (-1 outside) and the 26-neighbour graph of the
+    ``inside`` voxels, steps weighted by length over depth (deep voxels are preferred)."""
     from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
 
-    sdf = occ.distance_field().astype(np.float32)
-    inside = sdf < -margin
-    ia = np.round((np.asarray(a) - occ.origin) / occ.pitch).astype(int)
-    ib = np.round((np.asarray(b) - occ.origin) / occ.pitch).astype(int)
     shape = np.array(occ.shape)
-    ia, ib = np.clip(ia, 0, shape - 1), np.clip(ib, 0, shape - 1)
-    inside[tuple(ia)] = inside[tuple(ib)] = True
     ids = -np.ones(occ.shape, dtype=np.int64)
     cells = np.argwhere(inside)
     ids[tuple(cells.T)] = np.arange(len(cells))
+    flat_ids = ids.ravel()
+    flat_sdf = sdf.ravel()
+    flat = np.ravel_multi_index(tuple(cells.T), occ.shape)
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    cell_sdf = flat_sdf[flat]
     rows, cols, w = [], [], []
     for off in np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
                          if (i, j, k) > (0, 0, 0)]):
-        nb = cells + off
-        ok = np.all((nb >= 0) & (nb < shape), axis=1)
-        nid = np.full(len(cells), -1)
-        nid[ok] = ids[tuple(nb[ok].T)]
-        ok = nid >= 0
-        rows.append(np.flatnonzero(ok))
-        cols.append(nid[ok])
+        # In-grid neighbours by axis (a flat offset alone would wrap around the grid's faces).
+        ok = np.ones(len(cells), dtype=bool)
+        for axis in range(3):
+            if off[axis] < 0:
+                ok &= cells[:, axis] > 0
+            elif off[axis] > 0:
+                ok &= cells[:, axis] < shape[axis] - 1
+        src = np.flatnonzero(ok)
+        nflat = flat[src] + int(off @ strides)
+        nid = flat_ids[nflat]
+        hit = nid >= 0
+        src, nid, nflat = src[hit], nid[hit], nflat[hit]
+        rows.append(src)
+        cols.append(nid)
         # Prefer deep voxels: weight by step length over depth.
-        depth = -sdf[tuple(cells[ok].T)] - sdf[tuple(cells[nid[ok]].T)]
+        depth = -cell_sdf[src] - flat_sdf[nflat]
         w.append(np.linalg.norm(off) / np.maximum(depth, 1e-3 * occ.pitch) * occ.pitch)
     m = len(cells)
     graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
                        shape=(m, m)).tocsr()
+    return cells, ids, graph
+
+
+def _inside_path(occ: Occupancy, a, b, margin: float, cache: dict | None = None):
+    """Shortest path between two inside points through voxels deeper than ``margin``.
+
+    ``cache`` keeps the voxel graph of the deep voxels between calls on one occupancy: it serves
+    every segment whose two end voxels are deep already (the graph is then exactly the one this
+    segment would build); other segments build their own with their ends added."""
+    from scipy.sparse.csgraph import dijkstra
+
+    if cache is not None and "sdf" in cache:
+        sdf, deep = cache["sdf"]
+    else:
+        sdf = occ.distance_field().astype(np.float32)
+        deep = sdf < -margin
+        if cache is not None:
+            cache["sdf"] = (sdf, deep)
+    inside = deep.copy()
+    ia = np.round((np.asarray(a) - occ.origin) / occ.pitch).astype(int)
+    ib = np.round((np.asarray(b) - occ.origin) / occ.pitch).astype(int)
+    shape = np.array(occ.shape)
+    ia, ib = np.clip(ia, 0, shape - 1), np.clip(ib, 0, shape - 1)
+    if cache is not None and deep[tuple(ia)] and deep[tuple(ib)]:
+        if "graph" not in cache:
+            cache["graph"] = _voxel_graph(occ, inside, sdf)
+        cells, ids, graph = cache["graph"]
+    else:
+        inside[tuple(ia)] = inside[tuple(ib)] = True
+        cells, ids, graph = _voxel_graph(occ, inside, sdf)
     sa, sb = ids[tuple(ia)], ids[tuple(ib)]
     _, pred = dijkstra(graph, directed=False, indices=sa, return_predecessors=True)
     if pred[sb] < 0 and sa != sb:
@@ -390,14 +463,34 @@ def _inside_path(occ: Occupancy, a, b, margin: float):
         path.append(pred[path[-1]])
     pts = occ.origin + cells[path[::-1]] * occ.pitch
     pts[0], pts[-1] = a, b
-    # Keep only the waypoints needed for straight inside segments.
+    # Keep only the waypoints needed for straight inside segments: from each kept waypoint,
+    # the farthest one reachable in a straight inside segment (all candidates tested at once).
     keep = [0]
     while keep[-1] < len(pts) - 1:
-        j = len(pts) - 1
-        while j > keep[-1] + 1 and not segment_inside(occ, pts[keep[-1]], pts[j], tol=-0.25 * margin):
-            j -= 1
-        keep.append(j)
+        k = keep[-1]
+        far = np.arange(k + 2, len(pts))
+        ok = _segments_inside_exact(occ, pts[k], pts[far], tol=-0.25 * margin)
+        keep.append(int(far[ok][-1]) if ok.any() else k + 1)
     return pts[keep]
+
+
+def _segments_inside_exact(occ: Occupancy, a, ends, tol: float) -> np.ndarray:
+    """:func:`segment_inside` from ``a`` to each of ``ends`` in one signed-distance call, with
+    the same sample points (``np.linspace``'s: i * (1 / (n - 1)), the last exactly 1)."""
+    a = np.asarray(a, dtype=float)
+    ends = np.asarray(ends, dtype=float).reshape(-1, 3)
+    if len(ends) == 0:
+        return np.zeros(0, dtype=bool)
+    step = occ.pitch * 0.5
+    n = np.maximum(2, np.ceil(np.linalg.norm(ends - a, axis=1) / step).astype(int) + 1)
+    owner = np.repeat(np.arange(len(ends)), n)
+    first = np.cumsum(n) - n
+    i = np.arange(int(n.sum())) - first[owner]
+    t = i * (1.0 / (n[owner] - 1))
+    t[first + n - 1] = 1.0
+    pts = a + t[:, None] * (ends[owner] - a)
+    bad = ~(occ.signed_distance(pts) < tol)
+    return np.bincount(owner, weights=bad, minlength=len(ends)) == 0
 
 
 def _route_inside(perg: nx.Graph, occ: Occupancy, margin: float, n_fine: int, R: int):
@@ -405,6 +498,7 @@ def _route_inside(perg: nx.Graph, occ: Occupancy, margin: float, n_fine: int, R:
 
     Waypoints are keyed (R, n_fine + k), have ``via=True``, no area and the interpolated mu."""
     extra = 0
+    cache = {}
     edges = sorted(perg.edges(data=True))
     ok = segments_inside(occ, np.array([perg.nodes[a]["pos"] for a, _, _ in edges]).reshape(-1, 3),
                          np.array([perg.nodes[b]["pos"] for _, b, _ in edges]).reshape(-1, 3),
@@ -413,7 +507,7 @@ def _route_inside(perg: nx.Graph, occ: Occupancy, margin: float, n_fine: int, R:
         if good:
             continue
         pa, pb = perg.nodes[a]["pos"], perg.nodes[b]["pos"]
-        pts = _inside_path(occ, pa, pb, margin)
+        pts = _inside_path(occ, pa, pb, margin, cache)
         if pts is None or len(pts) <= 2:
             continue
         perg.remove_edge(a, b)
