@@ -67,9 +67,9 @@ def test_signal_mid_run_leaves_nothing(how, tmp_path):
         start_new_session=True)
     lines = []
     try:
-        for line in proc.stderr:  # wait for the first finished frame
-            lines.append(line)
-            if '"stage": "shape"' in line:
+        for line in proc.stderr:  # wait for the first finished frame (the first shape line,
+            lines.append(line)    # done 0, only names the up axis)
+            if '"stage": "shape"' in line and json.loads(line)["done"] >= 1:
                 break
         workers = _children(proc.pid)
         assert workers, "the per-frame stage runs in worker processes"
