@@ -16,7 +16,7 @@ import bpy
 import numpy as np
 
 from ..core.output import report as report_core
-from .writers import mesh_from_arrays
+from .writers import mesh_from_arrays, workbench_still
 
 # A body seen from the front or the side in portrait; the report shows two side by side.
 SIZE = (480, 640)
@@ -80,16 +80,8 @@ def render_still(vertices, faces, joints, direction, size=SIZE):
         cam.matrix_world = Matrix.Translation(cam.location) @ rotation.to_matrix().to_4x4()
         scene.collection.objects.link(cam)
         made.append(cam)
-        scene.camera = cam
-        scene.render.engine = "BLENDER_WORKBENCH"
-        shading = scene.display.shading
-        shading.light = "STUDIO"
-        shading.color_type = "OBJECT"
-        shading.show_xray = False
-        scene.render.resolution_x, scene.render.resolution_y = size
+        workbench_still(scene, cam, size)
         scene.render.resolution_percentage = 100
-        scene.render.film_transparent = False
-        scene.render.image_settings.file_format = "PNG"
         bpy.ops.render.render(scene=scene.name)
         bpy.data.images["Render Result"].save_render(path, scene=scene)
         with open(path, "rb") as handle:

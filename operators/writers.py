@@ -497,6 +497,22 @@ def _bone_sticks(arm_obj, name: str):
     return obj
 
 
+def workbench_still(scene, camera, size, xray: float | None = None) -> None:
+    """Set ``scene`` up for a Workbench PNG still through ``camera`` at ``size`` pixels: studio
+    light, object colours, opaque background; ``xray`` the X-ray alpha (None: solid)."""
+    scene.camera = camera
+    scene.render.engine = "BLENDER_WORKBENCH"
+    shading = scene.display.shading
+    shading.light = "STUDIO"
+    shading.color_type = "OBJECT"
+    shading.show_xray = xray is not None
+    if xray is not None:
+        shading.xray_alpha = xray
+    scene.render.resolution_x, scene.render.resolution_y = size
+    scene.render.film_transparent = False
+    scene.render.image_settings.file_format = "PNG"
+
+
 def render_preview(path: str, objects: dict, frame: int | None = None, size=(960, 960),
                    context=None) -> None:
     """A Workbench still of the armature (as bone sticks) over its bound mesh, from the front.
@@ -539,17 +555,8 @@ def render_preview(path: str, objects: dict, frame: int | None = None, size=(960
         cam_data.clip_end = 100.0 * float(hi[2] - lo[2] + 1.0)
         scene.collection.objects.link(cam)
         temp.append(cam)
-        scene.camera = cam
-        scene.render.engine = "BLENDER_WORKBENCH"
-        shading = scene.display.shading
-        shading.light = "STUDIO"
-        shading.color_type = "OBJECT"
-        shading.show_xray = True
-        shading.xray_alpha = 0.4
-        scene.render.resolution_x, scene.render.resolution_y = size
-        scene.render.film_transparent = False
+        workbench_still(scene, cam, size, xray=0.4)
         scene.render.filepath = str(path)
-        scene.render.image_settings.file_format = "PNG"
         bpy.ops.render.render(write_still=True)
     finally:
         for obj in temp:
