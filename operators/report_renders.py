@@ -16,7 +16,7 @@ import bpy
 import numpy as np
 
 from ..core.output import report as report_core
-from .writers import mesh_from_arrays, workbench_still
+from .writers import mesh_from_arrays, remove_objects, workbench_still
 
 # A body seen from the front or the side in portrait; the report shows two side by side.
 SIZE = (480, 640)
@@ -92,13 +92,7 @@ def render_still(vertices, faces, joints, direction, size=SIZE):
             px.append((x * size[0], (1.0 - y) * size[1]))
         return png, np.array(px)
     finally:
-        for obj in made:
-            data = obj.data
-            bpy.data.objects.remove(obj)
-            if isinstance(data, bpy.types.Mesh):
-                bpy.data.meshes.remove(data)
-            elif isinstance(data, bpy.types.Camera):
-                bpy.data.cameras.remove(data)
+        remove_objects(made)
         bpy.data.scenes.remove(scene)
         bpy.data.worlds.remove(world)
         if os.path.exists(path):

@@ -497,6 +497,17 @@ def _bone_sticks(arm_obj, name: str):
     return obj
 
 
+def remove_objects(objects) -> None:
+    """Remove temporary objects and their mesh or camera data."""
+    for obj in objects:
+        data = obj.data
+        bpy.data.objects.remove(obj)
+        if isinstance(data, bpy.types.Mesh):
+            bpy.data.meshes.remove(data)
+        elif isinstance(data, bpy.types.Camera):
+            bpy.data.cameras.remove(data)
+
+
 def workbench_still(scene, camera, size, xray: float | None = None) -> None:
     """Set ``scene`` up for a Workbench PNG still through ``camera`` at ``size`` pixels: studio
     light, object colours, opaque background; ``xray`` the X-ray alpha (None: solid)."""
@@ -559,13 +570,7 @@ def render_preview(path: str, objects: dict, frame: int | None = None, size=(960
         scene.render.filepath = str(path)
         bpy.ops.render.render(write_still=True)
     finally:
-        for obj in temp:
-            data = obj.data
-            bpy.data.objects.remove(obj)
-            if isinstance(data, bpy.types.Mesh):
-                bpy.data.meshes.remove(data)
-            elif isinstance(data, bpy.types.Camera):
-                bpy.data.cameras.remove(data)
+        remove_objects(temp)
         (frame0, camera, engine, filepath, rx, ry) = keep
         scene.camera, scene.render.engine, scene.render.filepath = camera, engine, filepath
         scene.render.resolution_x, scene.render.resolution_y = rx, ry
