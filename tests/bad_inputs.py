@@ -123,13 +123,14 @@ def _no_mesh_files(tmp, base):
 # the last frame, after a good one (the run stops in the middle of the sequence).
 
 def _empty_file(tmp, base):
-    d = balls(tmp / "seq", 2)
+    # an OBJ sequence (a folder mixing OBJ and PLY, which have other up axes, is refused first)
+    d = balls(tmp / "seq", 2, name="ball_{:02d}.obj")
     (d / "ball_00.obj").write_bytes(b"")
     return Built(source=str(d), expect=["ball_00.obj", "empty"])
 
 
 def _garbage_obj(tmp, base):
-    d = balls(tmp / "seq", 2)
+    d = balls(tmp / "seq", 2, name="ball_{:02d}.obj")
     (d / "ball_00.obj").write_text("this is not\na wavefront file {{}}\n")
     return Built(source=str(d), expect=["ball_00.obj"])
 

@@ -111,7 +111,9 @@ def test_escape_on_a_real_run_stops_workers_and_changes_nothing(scene, tmp_path)
     generator = pipeline.iter_pipeline(op_extract.pipeline_options(bpy.context))
     cls, op, fctx, reports = _modal_harness(generator)
     before = scene_state()
-    assert cls.modal(op, fctx, SimpleNamespace(type="TIMER")) == {"RUNNING_MODAL"}
+    # the first step only names the up axis; the next one waits for the first analysed frame
+    for _ in range(2):
+        assert cls.modal(op, fctx, SimpleNamespace(type="TIMER")) == {"RUNNING_MODAL"}
     assert multiprocessing.active_children(), "the per-frame stage runs in worker processes"
     assert cls.modal(op, fctx, SimpleNamespace(type="ESC")) == {"CANCELLED"}
     assert generator.gi_frame is None
