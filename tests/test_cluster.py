@@ -71,11 +71,11 @@ def walk(tmp_path_factory):
 
 
 def _measured(path) -> bytes:
-    """The result JSON's bytes less its ``timings`` (seconds of this run, not results)."""
-    text = Path(path).read_text()
-    data = json.loads(text)
-    assert data.pop("timings", None) is not None
-    return json.dumps(data, separators=(",", ":")).encode()
+    """The result JSON's bytes (the run's wall-clock timings stay out of the file,
+    ``core.formats.result.RUN_ONLY``, so two runs compare byte for byte)."""
+    data = Path(path).read_bytes()
+    assert "timings" not in json.loads(data)
+    return data
 
 
 def _dotted(config, prefix=""):
