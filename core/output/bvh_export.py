@@ -513,7 +513,9 @@ def bvh_text(result, fps: float = 30.0, scale: float = 1.0, naming: str = "blend
         if b == top:
             columns.append(root_pos)
         columns.append(angles[:, b])
-    data = np.concatenate(columns, axis=1)
+    # rounded as written, without negative zeros: a channel at rest (about 0) reads "0.000000"
+    # whichever side of zero round-off left it, so one result gives one file
+    data = np.round(np.concatenate(columns, axis=1), 6) + 0.0
     lines.extend(" ".join(f"{v:.6f}" for v in row) for row in data)
     return "\n".join(lines) + "\n"
 
