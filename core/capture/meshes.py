@@ -201,15 +201,21 @@ def detect_up(frames_vertices, source: str = "capture") -> tuple:
     return axis, note
 
 
-def _raw_vertices(file: str) -> np.ndarray:
+def _load_mesh(file, need: str = "faces") -> trimesh.Trimesh:
+    """A file read by trimesh as one mesh, unprocessed; a one-line InputError naming the file
+    when it cannot be read or holds no ``need`` (``faces`` or ``vertices``)."""
     try:
         mesh = trimesh.load(file, force="mesh", process=False)
     except Exception as e:  # trimesh raises many types for corrupt files
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise InputError(f"{file}: cannot read the mesh ({msg})") from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.vertices) == 0:
+    if not isinstance(mesh, trimesh.Trimesh) or len(getattr(mesh, need)) == 0:
         raise InputError(f"{file}: the file holds no triangles")
-    return np.asarray(mesh.vertices)
+    return mesh
+
+
+def _raw_vertices(file: str) -> np.ndarray:
+    return np.asarray(_load_mesh(file, need="vertices").vertices)
 
 
 def resolve_up(files, up) -> tuple:
@@ -349,13 +355,7 @@ class MeshDirectoryCapture(_CaptureBase):
                 raise InputError(f"{f}: cannot read ({e.strerror or e})") from None
         if plain is not None:
             return self._finish(plain[0], plain[1], f)
-        try:
-            mesh = trimesh.load(f, force="mesh", process=False)
-        except Exception as e:  # trimesh raises many types for corrupt files
-            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise InputError(f"{f}: cannot read the mesh ({msg})") from None
-        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-            raise InputError(f"{f}: the file holds no triangles")
+        mesh = _load_mesh(f)
         return self._finish(mesh.vertices, mesh.faces, f)
 
 
