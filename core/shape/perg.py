@@ -167,8 +167,10 @@ class Occupancy:
         """Unit gradient of the signed distance (outward), by central differences."""
         p = np.asarray(points, dtype=float).reshape(-1, 3)
         h = self.pitch
-        g = np.stack([self.signed_distance(p + h * e) - self.signed_distance(p - h * e)
-                      for e in np.eye(3)], 1)
+        # The six probes in one call (the same values as six calls).
+        probes = np.concatenate([p + h * e for e in np.eye(3)] + [p - h * e for e in np.eye(3)])
+        sd = self.signed_distance(probes).reshape(6, len(p))
+        g = (sd[:3] - sd[3:]).T
         n = np.linalg.norm(g, axis=1, keepdims=True)
         return g / np.maximum(n, 1e-12)
 
@@ -294,6 +296,16 @@ class _Hierarchy:
         for e, (a, b, _) in enumerate(self.fine_edges):
             self.incident.setdefault(a, []).append(e)
             self.incident.setdefault(b, []).append(e)
+        # Finest regions under every node, as ascending lists (what np.flatnonzero(anc == i)
+        # gives), grouped once per level instead of one scan of the level per question.
+        self.fine_under = {}
+        for r in range(R + 1):
+            order = np.argsort(self.anc[r], kind="stable")
+            owners = self.anc[r][order]
+            cuts = np.flatnonzero(np.diff(owners)) + 1
+            for grp in np.split(order, cuts):
+                if len(grp):
+                    self.fine_under[(r, int(self.anc[r][grp[0]]))] = grp.tolist()
 
     def _positions(self, lvl):
         loops = self.mrg.region_loops(lvl)
@@ -328,20 +340,42 @@ def _quotient(h: _Hierarchy, cut: dict) -> nx.Graph:
     ``cut`` maps each finest region index to its cut node key (r, i)."""
     g = nx.Graph()
     g.add_nodes_from(sorted(set(cut.values())))
+    # Loops summed per node pair first (keyed as first met, so the graph's adjacency order is
+    # the one edge-by-edge insertion gives), then added at once.
+    loops, first = {}, {}
     for a, b, m in h.fine_edges:
         ka, kb = cut[a], cut[b]
         if ka == kb:
             continue
-        if g.has_edge(ka, kb):
-            g[ka][kb]["loops"] += m
+        key = (ka, kb) if ka < kb else (kb, ka)
+        if key in loops:
+            loops[key] += m
         else:
-            g.add_edge(ka, kb, loops=m)
+            loops[key] = m
+            first[key] = (ka, kb)
+    g.add_edges_from((*first[k], {"loops": m}) for k, m in loops.items())
     return g
 
 
 def _descendants_fine(h: _Hierarchy, key):
-    r, i = key
-    return np.flatnonzero(h.anc[r] == i)
+    """Finest regions under ``key`` (ascending)."""
+    return h.fine_under.get((key[0], int(key[1])), [])
+
+
+def _connected(nodes, pairs) -> bool:
+    """True when the graph of ``nodes`` and edge ``pairs`` is connected (one node or more)."""
+    nbrs = {n: [] for n in nodes}
+    for a, b in pairs:
+        nbrs[a].append(b)
+        nbrs[b].append(a)
+    start = next(iter(nbrs))
+    seen, stack = {start}, [start]
+    while stack:
+        for m in nbrs[stack.pop()]:
+            if m not in seen:
+                seen.add(m)
+                stack.append(m)
+    return len(seen) == len(nbrs)
 
 
 def _is_subdivision(g: nx.Graph, node, children, h: _Hierarchy, cut: dict) -> bool:
@@ -357,8 +391,10 @@ def _is_subdivision(g: nx.Graph, node, children, h: _Hierarchy, cut: dict) -> bo
     for c in children:
         for f in _descendants_fine(h, c):
             moved[int(f)] = c
-    sub = nx.Graph()
-    sub.add_nodes_from(children)
+    # The children's own graph, as plain sets (the path test below is networkx's
+    # is_connected + is_tree + degrees <= 2 on it).
+    pairs = set()
+    degree = dict.fromkeys(children, 0)
     attach = {m: [] for m in nbrs}
     cs = set(children)
     for e in sorted({e for f in moved for e in h.incident.get(f, ())}):
@@ -367,18 +403,22 @@ def _is_subdivision(g: nx.Graph, node, children, h: _Hierarchy, cut: dict) -> bo
         if ka == kb:
             continue
         if ka in cs and kb in cs:
-            if sub.has_edge(ka, kb):
+            pair = (ka, kb) if ka < kb else (kb, ka)
+            if pair in pairs:
                 return False
-            sub.add_edge(ka, kb)
+            pairs.add(pair)
+            degree[ka] += 1
+            degree[kb] += 1
         elif ka in cs or kb in cs:
             c, m = (ka, kb) if ka in cs else (kb, ka)
             if m in attach:
                 attach[m].append(c)
             else:
                 return False
-    if not nx.is_connected(sub) or any(d > 2 for _, d in sub.degree()) or not nx.is_tree(sub):
+    if (len(pairs) != len(degree) - 1 or any(d > 2 for d in degree.values())
+            or not _connected(degree, pairs)):
         return False
-    ends = [c for c, d in sub.degree() if d <= 1]
+    ends = [c for c, d in degree.items() if d <= 1]
     if any(len(v) != 1 for v in attach.values()):
         return False
     points = [v[0] for v in attach.values()]
