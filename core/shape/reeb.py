@@ -37,17 +37,19 @@ __all__ = ["Level", "MultiResolutionReeb", "MultiResolutionSummary", "build_mrg"
            "area_below"]
 
 
-def area_below(values: np.ndarray, t: float) -> np.ndarray:
+def area_below(values: np.ndarray, t: float, presorted: bool = False) -> np.ndarray:
     """Fraction of each triangle's area where the linear function is below ``t``.
 
     Parameters
     ----------
     values : (F, 3) array
         Function values at the triangle corners.
-    t : float
+    t : float or (F,) array
         Threshold.
+    presorted : bool
+        ``values`` are sorted along each row already.
     """
-    v = np.sort(values, axis=1)
+    v = values if presorted else np.sort(values, axis=1)
     a, b, c = v[:, 0], v[:, 1], v[:, 2]
     out = np.zeros(len(v))
     ca = c - a
@@ -226,6 +228,7 @@ class MultiResolutionReeb:
         self.fmu = mu[faces]
         self.fmin = self.fmu.min(axis=1)
         self.fmax = self.fmu.max(axis=1)
+        self.fmu_sorted = np.sort(self.fmu, axis=1)
         self.adj = np.asarray(mesh.face_adjacency)
         adj_edges = np.asarray(mesh.face_adjacency_edges)
         emu = mu[adj_edges]
@@ -318,10 +321,13 @@ class MultiResolutionReeb:
         g = coo_matrix((np.ones(len(pa)), (pa, pb)), shape=(m, m))
         n_regions, piece_region = connected_components(g, directed=False)
         # Exact piece areas: area of the triangle where mu lies in [k/n, (k+1)/n].
-        fm = self.fmu[piece_face]
-        frac = area_below(fm, (piece_k + 1) / n) - area_below(fm, piece_k / n)
-        single = count[piece_face] == 1
-        frac = np.where(single, 1.0, frac)
+        # A triangle in one interval is one whole piece; the others' pieces are cut exactly.
+        frac = np.ones(len(piece_face))
+        multi = np.flatnonzero(count[piece_face] > 1)
+        fm = self.fmu_sorted[piece_face[multi]]
+        km = piece_k[multi]
+        frac[multi] = (area_below(fm, (km + 1) / n, presorted=True)
+                       - area_below(fm, km / n, presorted=True))
         parea = frac * self.face_area[piece_face]
         area = np.bincount(piece_region, weights=parea, minlength=n_regions)
         cen = np.stack([np.bincount(piece_region, weights=parea * self.face_centroid[piece_face, d],
@@ -395,35 +401,45 @@ class MultiResolutionReeb:
             adj[b][a] = m
         mu_lo, mu_hi, region_area = lvl.mu[:, 0], lvl.mu[:, 1], lvl.area
         mapping = np.arange(lvl.n_regions)
+
+        def walk(leaf):
+            """The leaf's branch point and, when its branch may be pruned, ((span, area,
+            leaf), chain): the order of the merges (smallest span, then area, then leaf)."""
+            chain = [leaf]
+            prev, cur = leaf, next(iter(adj[leaf]))
+            while len(adj[cur]) == 2 and sum(adj[cur].values()) == 2:
+                chain.append(cur)
+                prev, cur = cur, next(n for n in adj[cur] if n != prev)
+            if len(adj[cur]) < 3 or adj[chain[-1]][cur] != 1:
+                return cur, None  # a path (nothing to prune) or part of a loop
+            span = float(mu_hi[chain].max() - mu_lo[chain].min())
+            area = float(region_area[chain].sum())
+            # A branch that descends from its branch point ends at a minimum of mu (the
+            # middle of the body), not at a tip: it is never an end of the structure.
+            descending = self.prune_minima and mu_lo[leaf] < mu_lo[cur]
+            if area >= self.prune_area and span >= self.prune_mu and not descending:
+                return cur, None
+            if descending:
+                span = -1.0
+            return cur, ((span, area, leaf), chain)
+
+        # A merge changes only its branch point's neighbours (which had three or more, so no
+        # other branch passed through it): only the branches ending there are walked again.
+        # No leaf appears (the branch point keeps two neighbours or more).
+        state = {leaf: walk(leaf) for leaf in sorted(n for n, nb in adj.items() if len(nb) == 1)}
         while True:
-            best = None
-            for leaf in sorted(n for n, nb in adj.items() if len(nb) == 1):
-                chain = [leaf]
-                prev, cur = leaf, next(iter(adj[leaf]))
-                while len(adj[cur]) == 2 and sum(adj[cur].values()) == 2:
-                    chain.append(cur)
-                    prev, cur = cur, next(n for n in adj[cur] if n != prev)
-                if len(adj[cur]) < 3 or adj[chain[-1]][cur] != 1:
-                    continue  # a path (nothing to prune) or part of a loop
-                span = float(mu_hi[chain].max() - mu_lo[chain].min())
-                area = float(region_area[chain].sum())
-                # A branch that descends from its branch point ends at a minimum of mu (the
-                # middle of the body), not at a tip: it is never an end of the structure.
-                descending = self.prune_minima and mu_lo[leaf] < mu_lo[cur]
-                if area >= self.prune_area and span >= self.prune_mu and not descending:
-                    continue
-                if descending:
-                    span = -1.0
-                if best is None or (span, area) < best[0]:
-                    best = ((span, area), chain, cur)
-            if best is None:
+            cands = [v[1] for v in state.values() if v[1] is not None]
+            if not cands:
                 break
-            _, chain, cur = best
+            (_, _, leaf), chain = min(cands, key=lambda c: c[0])
+            cur = state.pop(leaf)[0]
             for c in chain:
                 mapping[mapping == c] = cur
                 for nb in adj.pop(c):
                     if nb in adj:
                         del adj[nb][c]
+            for other in [o for o, v in state.items() if v[0] == cur]:
+                state[other] = walk(other)
         if np.all(mapping == np.arange(lvl.n_regions)):
             return
         self._relabel(lvl, mapping)
