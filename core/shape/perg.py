@@ -121,13 +121,23 @@ class Occupancy:
         if self._sdf is None:
             g = np.pad(self.grid, 1)
             layer = g & ~ndimage.binary_erosion(g)
-            d = ndimage.distance_transform_edt(~layer)[1:-1, 1:-1, 1:-1]
+            # The nearest layer voxel of every voxel (the transform's feature transform); the
+            # distances are square roots of whole squared voxel distances k, summed here in
+            # integers on the unpadded grid (the transform sums the same squares in float64,
+            # exactly, and takes the same square root).
+            ft = ndimage.distance_transform_edt(~layer, return_distances=False,
+                                                return_indices=True)[:, 1:-1, 1:-1, 1:-1]
+            k = np.zeros(self.shape, dtype=np.int32)
+            for axis in range(3):
+                at = np.arange(1, self.shape[axis] + 1, dtype=np.int32)
+                step = ft[axis] - at.reshape([-1 if a == axis else 1 for a in range(3)])
+                k += step * step
+            del ft
+            d = np.sqrt(k.astype(np.float64))
             self._sdf = self._signed(d)
-            # The transform's distances are square roots of whole squared voxel distances k:
             # k (differenced along z, where it changes slowly) compresses to about a quarter of
             # the float16 field, and gives the field back to the bit.
-            k = np.rint(d * d)
-            if k.max() < 2 ** 16 and np.array_equal(np.sqrt(k), d):
+            if k.max() < 2 ** 16:
                 dk = np.diff(k.astype(np.uint16), axis=2, prepend=np.uint16(0))
                 # Level 1: most of the size gain of higher levels for a fraction of their time.
                 self._edtz = zlib.compress(dk.tobytes(), 1)
