@@ -437,10 +437,22 @@ def _is_subdivision(g: nx.Graph, node, children, h: _Hierarchy, cut: dict) -> bo
     return len(set(points)) == len(points)
 
 
+#: The 13 forward neighbour offsets, ascending (so by ascending flat index and cell id).
+_FORWARD = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                     if (i, j, k) > (0, 0, 0)])
+
+
 def _voxel_graph(occ: Occupancy, inside: np.ndarray, sdf: np.ndarray):
     """Cells (C, 3), cell ids over the grid (-1 outside) and the 26-neighbour graph of the
-    ``inside`` voxels, steps weighted by length over depth (deep voxels are preferred)."""
-    from scipy.sparse import coo_matrix
+    ``inside`` voxels, steps weighted by length over depth (deep voxels are preferred).
+
+    The graph is a float64 CSR matrix holding both directions of every step, each row
+    ordered as scipy's undirected search scans a voxel's steps when each is stored once, from
+    the lower to the higher cell id: the forward steps by ascending neighbour, then the
+    transposed ones by ascending neighbour. Searched with ``directed=True`` it makes the same
+    steps in the same order (the same distances and predecessors, to the bit) without the
+    transposition every undirected search makes."""
+    from scipy.sparse import csr_matrix
 
     shape = np.array(occ.shape)
     ids = -np.ones(occ.shape, dtype=np.int64)
@@ -451,11 +463,11 @@ def _voxel_graph(occ: Occupancy, inside: np.ndarray, sdf: np.ndarray):
     flat = np.ravel_multi_index(tuple(cells.T), occ.shape)
     strides = np.array([shape[1] * shape[2], shape[2], 1])
     cell_sdf = flat_sdf[flat]
-    rows, cols, w = [], [], []
-    for off in np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
-                         if (i, j, k) > (0, 0, 0)]):
+    m = len(cells)
+    steps = []
+    for off in _FORWARD:
         # In-grid neighbours by axis (a flat offset alone would wrap around the grid's faces).
-        ok = np.ones(len(cells), dtype=bool)
+        ok = np.ones(m, dtype=bool)
         for axis in range(3):
             if off[axis] < 0:
                 ok &= cells[:, axis] > 0
@@ -466,15 +478,89 @@ def _voxel_graph(occ: Occupancy, inside: np.ndarray, sdf: np.ndarray):
         nid = flat_ids[nflat]
         hit = nid >= 0
         src, nid, nflat = src[hit], nid[hit], nflat[hit]
-        rows.append(src)
-        cols.append(nid)
         # Prefer deep voxels: weight by step length over depth.
         depth = -cell_sdf[src] - flat_sdf[nflat]
-        w.append(np.linalg.norm(off) / np.maximum(depth, 1e-3 * occ.pitch) * occ.pitch)
-    m = len(cells)
-    graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
-                       shape=(m, m)).tocsr()
+        steps.append((src, nid, np.linalg.norm(off) / np.maximum(depth, 1e-3 * occ.pitch)
+                      * occ.pitch))
+    # The steps back (offsets -o, ascending: the forward ones reversed), with their weights.
+    steps += [(nid, src, w) for src, nid, w in steps[::-1]]
+    # Rows in offset order: each offset gives a row at most one step, put in its next place.
+    count = np.zeros(m, dtype=np.int64)
+    for src, _, _ in steps:
+        count[src] += 1
+    indptr = np.concatenate([[0], np.cumsum(count)])
+    fill = indptr[:-1].copy()
+    indices = np.empty(indptr[-1], dtype=np.int32)
+    data = np.empty(indptr[-1], dtype=np.float64)
+    for src, nid, w in steps:
+        at = fill[src]
+        indices[at] = nid
+        data[at] = w
+        fill[src] += 1
+    graph = csr_matrix((data, indices, indptr.astype(np.int32)), shape=(m, m))
     return cells, ids, graph
+
+
+#: The bounded searches of :func:`_tree_path` start at this multiple of the lower bound of the
+#: path's cost (straight length over the deepest step) and grow by ``_LIMIT_GROWTH``: measured
+#: on samba's routed segments, the cost is 2.6-19 times the bound (median about 5), and the
+#: voxels within the cost are 3-30% of the body's deep voxels (all of them without a bound).
+_LIMIT_START, _LIMIT_GROWTH, _LIMIT_TRIES = 3.0, 1.6, 6
+
+
+def _tree_path(graph, sa: int, sb: int, lower: float):
+    """Vertices sb, ..., sa of the path in scipy's shortest-path tree from ``sa`` on the
+    undirected ``graph`` (``dijkstra(graph, directed=False, indices=sa)``'s predecessors), or
+    None when ``sb`` is unreachable; ``lower`` is a lower bound of the path's cost.
+
+    The search is bounded (``limit``) to about the path's cost instead of covering the whole
+    body. Distances within the bound are the full search's (the same sums, each vertex's the
+    smallest over its neighbours, whatever the order of the search). A vertex's predecessor
+    is the first vertex scanned that gives its distance: the one of smallest distance among
+    those (the scan goes by increasing distance), unless two of them have the same distance,
+    when the heap's order decides and a bounded search may choose otherwise. So the bounded
+    path is kept only when every vertex on it has one such predecessor; else (and when the
+    bounded searches do not reach ``sb``) the full search gives it."""
+    from scipy.sparse.csgraph import dijkstra
+
+    limit = max(lower, 1e-12) * _LIMIT_START
+    for _ in range(_LIMIT_TRIES):
+        dist, pred = dijkstra(graph, directed=True, indices=sa, return_predecessors=True,
+                              limit=limit)
+        if np.isfinite(dist[sb]):
+            path = _pred_path(pred, sa, sb)
+            if _unique_predecessors(graph, dist, pred, path):
+                return path
+            break
+        limit *= _LIMIT_GROWTH
+    _, pred = dijkstra(graph, directed=True, indices=sa, return_predecessors=True)
+    if pred[sb] < 0 and sa != sb:
+        return None
+    return _pred_path(pred, sa, sb)
+
+
+def _pred_path(pred, sa, sb) -> list:
+    path = [sb]
+    while path[-1] != sa:
+        path.append(pred[path[-1]])
+    return path
+
+
+def _unique_predecessors(graph, dist, pred, path) -> bool:
+    """True when every vertex of ``path`` but its source has exactly one neighbour of smallest
+    distance among those through which its distance is reached, and it is its predecessor."""
+    for x in path[:-1]:
+        lo, hi = graph.indptr[x], graph.indptr[x + 1]
+        nb, w = graph.indices[lo:hi], graph.data[lo:hi]
+        du = dist[nb]
+        via = (du + w == dist[x]) & (du < dist[x])
+        if not via.any():
+            return False
+        best = du[via].min()
+        first = nb[via][du[via] == best]
+        if len(first) != 1 or first[0] != pred[x]:
+            return False
+    return True
 
 
 def _inside_path(occ: Occupancy, a, b, margin: float, cache: dict | None = None):
@@ -483,8 +569,6 @@ def _inside_path(occ: Occupancy, a, b, margin: float, cache: dict | None = None)
     ``cache`` keeps the voxel graph of the deep voxels between calls on one occupancy: it serves
     every segment whose two end voxels are deep already (the graph is then exactly the one this
     segment would build); other segments build their own with their ends added."""
-    from scipy.sparse.csgraph import dijkstra
-
     if cache is not None and "sdf" in cache:
         sdf, deep = cache["sdf"]
     else:
@@ -505,12 +589,12 @@ def _inside_path(occ: Occupancy, a, b, margin: float, cache: dict | None = None)
         inside[tuple(ia)] = inside[tuple(ib)] = True
         cells, ids, graph = _voxel_graph(occ, inside, sdf)
     sa, sb = ids[tuple(ia)], ids[tuple(ib)]
-    _, pred = dijkstra(graph, directed=False, indices=sa, return_predecessors=True)
-    if pred[sb] < 0 and sa != sb:
+    # A step's cost is its length over its depth (two voxels' depths): at least the straight
+    # length over the deepest pair.
+    lower = float(np.linalg.norm(ia - ib)) * occ.pitch / max(-2.0 * float(sdf.min()), 1e-12)
+    path = _tree_path(graph, int(sa), int(sb), lower)
+    if path is None:
         return None
-    path = [sb]
-    while path[-1] != sa:
-        path.append(pred[path[-1]])
     pts = occ.origin + cells[path[::-1]] * occ.pitch
     pts[0], pts[-1] = a, b
     # Keep only the waypoints needed for straight inside segments: from each kept waypoint,
