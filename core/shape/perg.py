@@ -153,23 +153,28 @@ class Occupancy:
         """Approximate signed distance (negative inside), trilinear in the voxel distance field;
         points off the grid get their distance to the grid's box added."""
         idx = self._index(points)
-        sdf = self.distance_field()
+        flat_sdf = self.distance_field().reshape(-1)
         shape = np.array(self.shape) - 1
         clipped = np.clip(idx, 0, shape)
-        # Trilinear interpolation, gathering only the 8 corners of each point.
+        # Trilinear interpolation, gathering only the 8 corners of each point (by flat index;
+        # the weights multiplied and the corners summed in the order x, y, z as always).
         i0 = np.minimum(np.floor(clipped).astype(np.int64), np.maximum(shape - 1, 0))
         f = clipped - i0
+        ny, nz = self.shape[1], self.shape[2]
+        wx = (1 - f[:, 0], f[:, 0])
+        wy = (1 - f[:, 1], f[:, 1])
+        wz = (1 - f[:, 2], f[:, 2])
+        ix = (i0[:, 0], np.minimum(i0[:, 0] + 1, shape[0]))
+        iy = (i0[:, 1], np.minimum(i0[:, 1] + 1, shape[1]))
+        iz = (i0[:, 2], np.minimum(i0[:, 2] + 1, shape[2]))
         d = np.zeros(len(idx))
         for dx in (0, 1):
-            wx = f[:, 0] if dx else 1 - f[:, 0]
-            ix = np.minimum(i0[:, 0] + dx, shape[0])
+            row = ix[dx] * ny
             for dy in (0, 1):
-                wy = f[:, 1] if dy else 1 - f[:, 1]
-                iy = np.minimum(i0[:, 1] + dy, shape[1])
+                wxy = wx[dx] * wy[dy]
+                col = (row + iy[dy]) * nz
                 for dz in (0, 1):
-                    wz = f[:, 2] if dz else 1 - f[:, 2]
-                    iz = np.minimum(i0[:, 2] + dz, shape[2])
-                    d += wx * wy * wz * sdf[ix, iy, iz]
+                    d += wxy * wz[dz] * flat_sdf[col + iz[dz]]
         off = np.linalg.norm(idx - clipped, axis=1) * self.pitch
         return d + off
 
