@@ -181,9 +181,14 @@ def spring_pairs(n: int, edges, hops: int = 2, return_hops: bool = False):
 def _distances(points: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     """(P, A) Euclidean distances; the coordinates' squares summed in order x, y, z (as
     ``((p - a) ** 2).sum(-1)`` does), without a reduction over a length-3 axis."""
-    diff = points[:, None, :] - anchors[None, :, :]
-    sq = diff * diff
-    return np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2])
+    # One coordinate at a time (contiguous (P, A) arrays): the same differences, squares and
+    # sums as on the (P, A, 3) array.
+    total = None
+    for c in range(3):
+        diff = points[:, c, None] - anchors[None, :, c]
+        sq = diff * diff
+        total = sq if total is None else total + sq
+    return np.sqrt(total)
 
 
 def _spread(points: np.ndarray, anchors: np.ndarray, drifts: np.ndarray, sigma: float,
@@ -193,6 +198,17 @@ def _spread(points: np.ndarray, anchors: np.ndarray, drifts: np.ndarray, sigma: 
     if d is None:
         d = _distances(points, anchors)
     w = np.exp(-(d - d.min(axis=1, keepdims=True)) / sigma)  # shift: no underflow at small sigma
+    return (w @ drifts) / w.sum(axis=1, keepdims=True)
+
+
+def _spread_columns(d: np.ndarray, cols: np.ndarray, drifts: np.ndarray,
+                    sigma: float) -> np.ndarray:
+    """``_spread`` with distances ``d[:, cols]`` (anchors repeated by ``cols``): the weights of
+    each distinct column computed once and repeated (the same matrix, so the same sums)."""
+    uniq, inverse = np.unique(cols, return_inverse=True)
+    du = d[:, uniq]
+    wu = np.exp(-(du - du.min(axis=1, keepdims=True)) / sigma)
+    w = wu[:, inverse]
     return (w @ drifts) / w.sum(axis=1, keepdims=True)
 
 
@@ -223,8 +239,7 @@ def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
     f_b = target - model[nn_m]
     # Both terms' anchors are model nodes: one node-to-node distance matrix serves both.
     d = _distances(model, model)
-    return _spread(model, model, f_a, sigma, d) + _spread(model, model[nn_m], f_b, sigma,
-                                                           d[:, nn_m])
+    return _spread(model, model, f_a, sigma, d) + _spread_columns(d, nn_m, f_b, sigma)
 
 
 def _as_inside(inside):

@@ -117,7 +117,7 @@ class Occupancy:
             k = np.frombuffer(zlib.decompress(self._edtz), dtype=np.uint16).reshape(self.shape)
             # uint16 sums wrap like the differences did: exact for k < 2**16.
             k = np.cumsum(k, axis=2, dtype=np.uint16)
-            self._sdf = self._signed(np.sqrt(k.astype(np.float64)))
+            self._sdf = self._signed(k)
         if self._sdf is None:
             g = np.pad(self.grid, 1)
             layer = g & ~ndimage.binary_erosion(g)
@@ -133,8 +133,7 @@ class Occupancy:
                 step = ft[axis] - at.reshape([-1 if a == axis else 1 for a in range(3)])
                 k += step * step
             del ft
-            d = np.sqrt(k.astype(np.float64))
-            self._sdf = self._signed(d)
+            self._sdf = self._signed(k)
             # k (differenced along z, where it changes slowly) compresses to about a quarter of
             # the float16 field, and gives the field back to the bit.
             if k.max() < 2 ** 16:
@@ -143,11 +142,16 @@ class Occupancy:
                 self._edtz = zlib.compress(dk.tobytes(), 1)
         return self._sdf
 
-    def _signed(self, d: np.ndarray) -> np.ndarray:
-        """The float16 signed field from the distances ``d`` to the inside boundary layer."""
-        sdf = np.where(self.grid, -(d + 0.5), d - 0.5) * self.pitch
+    def _signed(self, k: np.ndarray) -> np.ndarray:
+        """The float16 signed field from the squared voxel distances ``k`` to the inside
+        boundary layer: (d - 1/2) pitch outside, -(d + 1/2) pitch inside, d = sqrt(k).
+
+        Each voxel's value depends only on its k and side, so it is read from a table of every
+        k up to the largest (the same float64 arithmetic and float16 rounding per entry)."""
+        r = np.sqrt(np.arange(int(k.max()) + 1, dtype=np.float64))
         # Kept as float16 (half the memory; ~1e-3 relative precision is plenty here).
-        return np.ascontiguousarray(sdf, dtype=np.float16)
+        table = np.stack([(r - 0.5) * self.pitch, -(r + 0.5) * self.pitch], 1).astype(np.float16)
+        return table.reshape(-1)[2 * k.astype(np.int64) + self.grid]
 
     def signed_distance(self, points) -> np.ndarray:
         """Approximate signed distance (negative inside), trilinear in the voxel distance field;
