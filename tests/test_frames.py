@@ -63,11 +63,11 @@ def test_structure_fields(walk):
     assert isinstance(s, FrameStructure)
     assert s.source.endswith(".ply") and s.area > 0 and s.bounds.shape == (2, 3)
     assert s.occupancy.contains(s.bounds.mean(0)[None]).shape == (1,)
-    assert s.mrg.resolution == ShapeParams().resolution
+    assert s.mrg is None  # the sequence's structures are summaries without the MRG
     for n, d in s.perg.nodes(data=True):
         assert s.occupancy.signed_distance(d["pos"][None])[0] < 0
         if d["parent"] is not None:
-            assert d["parent"] in s.mrg.graph(d["level"] - 1)
+            assert d["parent"][0] == d["level"] - 1
     assert set(s.timings) >= {"load", "geodesic", "reeb", "occupancy", "perg"}
 
 
@@ -142,6 +142,17 @@ def test_keep_regions_labels_every_vertex(walk):
     s2, labels2 = analyse_mesh(mesh, ShapeParams(vertex_budget=4000), keep_regions=True)
     assert s2.n_vertices <= 4000 and labels2.shape == (len(mesh.vertices),)
     assert len(s2.topology.ends) == 5
+
+
+def test_keep_mrg_gives_the_same_structure_with_its_reeb_graph(walk):
+    capture, structures = walk[0], walk[1]
+    s = analyse_mesh(capture.load(1), ShapeParams(), frame=capture.frames[1], keep_mrg=True)
+    assert s.mrg.resolution == ShapeParams().resolution
+    assert list(s.perg.nodes) == list(structures[1].perg.nodes)
+    for n, d in s.perg.nodes(data=True):
+        assert np.array_equal(d["pos"], structures[1].perg.nodes[n]["pos"])
+        if d["parent"] is not None:
+            assert d["parent"] in s.mrg.graph(d["level"] - 1)
 
 
 def test_structures_pickle_small(walk):

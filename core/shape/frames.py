@@ -39,7 +39,7 @@ __all__ = ["ShapeParams", "FrameStructure", "analyse_mesh", "analyse_sequence", 
            "SHAPE_VERSION"]
 
 #: Bumped whenever the per-frame results change; part of the cache key.
-SHAPE_VERSION = "shape-3"
+SHAPE_VERSION = "shape-4"
 
 
 @dataclass(frozen=True)
@@ -100,8 +100,6 @@ class FrameStructure:
     perg : nx.Graph
         Pseudo-endoskeleton Reeb graph; node attributes ``pos``, ``area``, ``mu``, ``level``,
         ``radius``, ``parent`` (and ``via`` on waypoints routed inside); edge attribute ``loops``.
-    mrg : MultiResolutionSummary
-        Every level's Reeb graph with node attributes.
     topology : Topology
     occupancy : Occupancy
     area : float
@@ -115,12 +113,15 @@ class FrameStructure:
     pieces : int
         Separate pieces of the frame's surface before the largest was kept (named when no
         structure is found).
+    mrg : MultiResolutionSummary or None
+        Every level's Reeb graph with node attributes, only with ``analyse_mesh(...,
+        keep_mrg=True)``: no later stage reads it, so the structures a sequence keeps go
+        without it.
     """
 
     frame: int
     source: str
     perg: nx.Graph
-    mrg: MultiResolutionSummary
     topology: Topology
     occupancy: Occupancy
     area: float
@@ -128,10 +129,11 @@ class FrameStructure:
     n_vertices: int = 0
     timings: dict = field(default_factory=dict)
     pieces: int = 1
+    mrg: MultiResolutionSummary | None = None
 
 
 def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame: int = 0,
-                 source: str = "mesh", keep_regions: bool = False):
+                 source: str = "mesh", keep_regions: bool = False, keep_mrg: bool = False):
     """Shape structure of one closed surface.
 
     Parameters
@@ -144,6 +146,8 @@ def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame
         Named in messages.
     keep_regions : bool
         Also return the pERG node of every vertex of ``mesh``.
+    keep_mrg : bool
+        Keep the multiresolution Reeb graph's summary in ``FrameStructure.mrg``.
 
     Returns
     -------
@@ -176,13 +180,13 @@ def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame
                                  refine_limbs=params.refine_limbs)
     genus = max(0, (2 - int(work.euler_number)) // 2)
     top = topology_of(perg, genus=genus)
-    summary = mrg.summary()
     t["perg"] = time.perf_counter() - t0
     occ.release()
-    fs = FrameStructure(frame=int(frame), source=str(source), perg=perg, mrg=summary,
+    fs = FrameStructure(frame=int(frame), source=str(source), perg=perg,
                         topology=top, occupancy=occ, area=float(work.area),
                         bounds=np.asarray(work.bounds, dtype=float), n_vertices=len(work.vertices),
-                        timings=t, pieces=int(mesh.metadata.get("pieces", 1)))
+                        timings=t, pieces=int(mesh.metadata.get("pieces", 1)),
+                        mrg=mrg.summary() if keep_mrg else None)
     if not keep_regions:
         return fs
     # ``nodes`` is list(perg.nodes): labels already index the graph's node order.
