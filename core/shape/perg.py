@@ -511,9 +511,12 @@ def _voxel_graph(occ: Occupancy, inside: np.ndarray, sdf: np.ndarray):
 
 
 #: The bounded searches of :func:`_tree_path` start at this multiple of the lower bound of the
-#: path's cost (straight length over the deepest step) and grow by ``_LIMIT_GROWTH``: measured
-#: on samba's routed segments, the cost is 2.6-19 times the bound (median about 5), and the
-#: voxels within the cost are 3-30% of the body's deep voxels (all of them without a bound).
+#: path's cost (straight length over the deepest step) and grow by ``_LIMIT_GROWTH``, at most
+#: ``_LIMIT_TRIES`` times before the full search. Measured on samba's 43 routed segments of
+#: every 10th frame: the cost is 2.6-19 times the bound (median about 5) and the voxels within
+#: it are mostly 3-30% of the deep voxels (0-70%), all of which a full search visits; over
+#: every 7th frame's 67 segments these values took 0.38 s of search against 0.95 s for full
+#: searches (3/1.3: 0.53 s, 3/2: 0.46 s, 5/1.5: 0.39 s).
 _LIMIT_START, _LIMIT_GROWTH, _LIMIT_TRIES = 3.0, 1.6, 6
 
 
