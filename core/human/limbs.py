@@ -270,3 +270,160 @@ def _parents_first(names, parents, targets, weights):
     new = {j: i for i, j in enumerate(order)}
     new_parents = np.array([-1 if parents[j] < 0 else new[int(parents[j])] for j in order])
     return ([names[j] for j in order], new_parents, targets[:, order], weights[:, order])
+
+
+#: The shoulder (glenohumeral) joint below the neck's base, in body heights (Winter: shoulder
+#: height 0.818 H, neck base 0.830 H; the CMU skeletons 0.01-0.03 H).
+SHOULDER_DROP = 0.015
+#: Upper-arm radius, in body heights: the middle of the adult range 0.026-0.036 H
+#: (:data:`core.synthetic.body.RANGES`). The joint lies this far inside the shoulder's outer
+#: surface; the range's half width (0.005 H) bounds the error this adds.
+UPPER_ARM_RANGE = (0.026, 0.036)
+UPPER_ARM_RADIUS = 0.5 * sum(UPPER_ARM_RANGE)
+#: Half the distance between the shoulder joints, in body heights: 0.105-0.13 H (adult
+#: shoulder width 0.21-0.26 H between the joints, :data:`core.synthetic.body.RANGES`).
+SHOULDER_HALF_WIDTH = (0.105, 0.13)
+#: Ray directions around the shoulders' line searched for the shoulder's outer surface
+#: (degrees): the slice's long axis wanders from the line between the shoulder joints by the
+#: arms' swing in it.
+SHOULDER_FAN = np.radians(np.arange(-15.0, 15.1, 5.0))
+
+
+def _slice(occupancy, centre, axis):
+    """The body's voxel centres within a voxel of the plane through ``centre`` across ``axis``."""
+    idx = np.argwhere(occupancy.grid)
+    pts = occupancy.origin + occupancy.pitch * idx
+    return pts[np.abs((pts - centre) @ axis) <= occupancy.pitch]
+
+
+def _long_axis(points, axis):
+    """The unit long axis of a body slice (its first principal direction across ``axis``)."""
+    rel = points - points.mean(axis=0)
+    rel = rel - np.outer(rel @ axis, axis)
+    _, vecs = np.linalg.eigh(rel.T @ rel)
+    v = vecs[:, -1]
+    return v - (v @ axis) * axis
+
+
+def _left_votes(targets, weights, names):
+    """Per frame, the body's left-minus-right displacement summed over the legs' paired joints
+    that are observed (F, 3). The legs, not the arms: an arm against the trunk may be drawn to
+    the other side of it, a leg's branch is its own down to the crotch."""
+    out = np.zeros(targets.shape[::2])
+    for stem in ("thigh", "shin", "foot"):
+        if f"{stem}.L" in names and f"{stem}.R" in names:
+            a, b = names.index(f"{stem}.L"), names.index(f"{stem}.R")
+            w = np.minimum(weights[:, a], weights[:, b])[:, None]
+            out += np.nan_to_num(w * (targets[:, a] - targets[:, b]))
+    return out
+
+
+def shoulder_outer_surface(occupancy, centre, axis, lateral, height):
+    """Where the shoulder's outer surface is on one side: over a fan of rays from ``centre``
+    (on the trunk at the shoulders' level) in the plane across ``axis``, around ``lateral``,
+    the farthest first exit from the body, and its direction. Returns (distance, direction),
+    distance NaN where every ray leaves the anatomical range (an arm raised along the ray, or
+    no body there)."""
+    other = np.cross(axis, lateral)
+    dirs = np.cos(SHOULDER_FAN)[:, None] * lateral + np.sin(SHOULDER_FAN)[:, None] * other
+    # the exit lies one upper-arm radius outside the joint: accept the whole adult range
+    lo = (SHOULDER_HALF_WIDTH[0] + UPPER_ARM_RANGE[0]) * height - occupancy.pitch
+    hi = (SHOULDER_HALF_WIDTH[1] + UPPER_ARM_RANGE[1]) * height + occupancy.pitch
+    step = 0.5 * occupancy.pitch
+    radii = np.arange(0.0, hi + 4 * step, step)
+    pts = centre + dirs[:, None, :] * radii[None, :, None]
+    inside = occupancy.contains(pts.reshape(-1, 3)).reshape(len(dirs), len(radii))
+    if not inside[:, 0].any():
+        return np.nan, lateral
+    outside = ~inside
+    exits = np.where(outside.any(axis=1), radii[np.argmax(outside, axis=1)], np.inf)
+    k = int(np.argmax(np.where(np.isfinite(exits), exits, -1.0)))
+    distance = exits[k]
+    if not np.isfinite(distance) or distance > hi or distance < lo:
+        return np.nan, dirs[k]
+    return float(distance), dirs[k]
+
+
+#: Percentile over frames of the head top's height above the body's lowest point taken as the
+#: stature: the frames where the body stands straightest (bent legs only lower it).
+STATURE_PERCENTILE = 90
+
+
+def stature(names, targets, weights, occupancies, up=(0.0, 0.0, 1.0)):
+    """The body's height H measured on the capture: per frame the head top's target above the
+    body's lowest voxel along ``up``, at ``STATURE_PERCENTILE`` over the frames (None where the
+    head top is never observed)."""
+    if "head_end" not in names or occupancies is None:
+        return None
+    up = np.asarray(up, dtype=float)
+    top = names.index("head_end")
+    values = []
+    for f, occupancy in enumerate(occupancies):
+        if occupancy is None or weights[f, top] <= 0:
+            continue
+        idx = np.argwhere(occupancy.grid)
+        if len(idx):
+            low = float(np.min((occupancy.origin + occupancy.pitch * idx) @ up))
+            values.append(float(targets[f, top] @ up) - low)
+        occupancy.release()
+    return float(np.percentile(values, STATURE_PERCENTILE)) if values else None
+
+
+def shoulders_from_surface(names, targets, weights, occupancies, height):
+    """Shoulder joint targets (``upper_arm.L/.R``) from each frame's surface, where the arm's
+    own branch cannot place them.
+
+    Where an arm lies against the trunk the pERG has no branch for its upper part, and its
+    shoulder is drawn into the chest. The shoulder's outer surface is still there: the body's
+    slice across the trunk (hips -> neck) ``SHOULDER_DROP`` below the neck's base is longest
+    from shoulder to shoulder; from its centre, rays along that long axis (a narrow fan, on the
+    side the paired joints' targets call left or right) leave the body farthest at the
+    shoulder, and the joint is ``UPPER_ARM_RADIUS`` inside that exit. Frames whose exit is
+    outside the anatomical shoulder width keep their target (an arm raised along the slice).
+
+    Returns a copy of ``targets`` with the measured shoulders, and the number of frames
+    changed per side.
+    """
+    needed = ("hips", "neck", "upper_arm.L", "upper_arm.R")
+    if not all(n in names for n in needed) or occupancies is None:
+        return targets, {}
+    targets = np.array(targets, dtype=float)
+    hips, neck = names.index("hips"), names.index("neck")
+    axis = targets[:, neck] - targets[:, hips]
+    axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
+    slices = {}
+    for f, occupancy in enumerate(occupancies):
+        if occupancy is None or weights[f, neck] <= 0 or weights[f, hips] <= 0:
+            continue
+        level = targets[f, neck] - SHOULDER_DROP * height * axis[f]
+        section = _slice(occupancy, level, axis[f])
+        if len(section) >= 10:
+            slices[f] = (section.mean(axis=0), _long_axis(section, axis[f]))
+        occupancy.release()
+    # The long axis has no sign: keep it continuous from frame to frame (the shoulders turn
+    # little between frames), then point the whole run to the side the paired joints call left.
+    votes = _left_votes(targets, weights, names)
+    previous, score = None, 0.0
+    for f in sorted(slices):
+        centre, lateral = slices[f]
+        if previous is not None and lateral @ previous < 0:
+            lateral = -lateral
+        slices[f] = (centre, lateral)
+        previous = lateral
+        score += float(votes[f] @ lateral)
+    flip = -1.0 if score < 0 else 1.0
+    changed = {".L": 0, ".R": 0}
+    for f, (centre, lateral) in slices.items():
+        occupancy = occupancies[f]
+        lateral = flip * lateral
+        for side, sign in ((".L", 1.0), (".R", -1.0)):
+            j = names.index(f"upper_arm{side}")
+            if weights[f, j] <= 0:
+                continue
+            distance, direction = shoulder_outer_surface(occupancy, centre, axis[f],
+                                                         sign * lateral, height)
+            if np.isfinite(distance):
+                targets[f, j] = centre + (distance - UPPER_ARM_RADIUS * height) * direction
+                changed[side] += 1
+        occupancy.release()
+    return targets, changed

@@ -600,12 +600,26 @@ def _classify_human(adj, X, P, up, ends):
     m = _median(adj, *rest)
     blen = {c: _arc(X, _path(adj, m, c))[-1] for c in rest}
     by_len = sorted(rest, key=lambda c: blen[c])
-    if blen[by_len[0]] < 0.75 * blen[by_len[1]]:
+    # ... but only if it rises from there: where the arms lie against a fuller trunk the
+    # graph splits them off near the pelvis, and a hanging hand is then the short branch.
+    # The neck flexes at most about 60 degrees from the trunk's axis in upright motion,
+    # so the head's branch points at least 30 degrees above the horizontal on average.
+    rise = _elevation(P[:, by_len[0]] - P[:, m], up)
+    if blen[by_len[0]] < 0.75 * blen[by_len[1]] and rise > 0.5:
         head = by_len[0]
     else:
         head = max(rest, key=lambda c: scores[c])
     hands = [c for c in rest if c != head]
     return head, feet, hands
+
+
+def _elevation(v, up) -> float:
+    """Mean over frames of the sine of the angle between ``v`` (F, 3) and the horizontal."""
+    norm = np.linalg.norm(v, axis=-1)
+    ok = norm > 0
+    if not ok.any():
+        return 0.0
+    return float(np.mean((v[ok] @ up) / norm[ok]))
 
 
 def _median(adj, a, b, c):

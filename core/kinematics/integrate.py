@@ -550,6 +550,13 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
                            f"fitting frame {frames[i]} outside the coherent intervals")
 
     if mode == "human":
+        if options.extra.get("shoulders", True):
+            # the shoulders from the surface, in the capture's own stature
+            occupancies = [s.occupancy for s in structures]
+            height = limbs.stature(names, targets, weights, occupancies) or \
+                reference.named.height
+            targets, _ = limbs.shoulders_from_surface(names, targets, weights, occupancies,
+                                                      height)
         names, parents, targets, weights = limbs.add_clavicles(names, parents, targets, weights)
     rest_index = _rest_index(options, frames, reference)
     fit = motion.fit_motion(parents, targets, weights,

@@ -1,0 +1,94 @@
+"""Tests of the shoulders measured on the surface (core.human.limbs.shoulders_from_surface), the
+stature measured on the capture, and the head chosen where the arms split off low."""
+
+import numpy as np
+import pytest
+
+from core.human import limbs, naming
+from core.shape import perg
+from core.synthetic import body
+
+NAMES = ["hips", "neck", "head_end", "thigh.L", "thigh.R", "upper_arm.L", "upper_arm.R"]
+
+
+def _capture(shape, height, pose):
+    b = body.Body(height=height, shape=body.body_shape(shape))
+    mesh = b.mesh(pose)
+    occ = perg.occupancy_from_mesh(mesh, height / 128.0)
+    joints = {n: pose[body.JOINTS.index(n)] for n in NAMES}
+    return occ, joints
+
+
+def _targets(joints, drawn_in=True):
+    t = np.array([[joints[n] for n in NAMES]], float)
+    if drawn_in:
+        # the arm's branch gone into the chest: both shoulders drawn to the neck
+        for side in (".L", ".R"):
+            t[0, NAMES.index(f"upper_arm{side}")] = joints["neck"] + [0.0, 0.02, -0.08]
+    return t, np.ones((1, len(NAMES)))
+
+
+@pytest.mark.parametrize("shape,height", [("heavy", 1.75), ("slim", 1.75), ("heavy", 1.5),
+                                          ("average", 1.95)])
+def test_shoulders_from_the_surface_of_arms_against_the_trunk(shape, height):
+    pose = body.rest_pose(height, abduction=3.0)      # arms hanging against the trunk
+    occ, joints = _capture(shape, height, pose)
+    t, w = _targets(joints)
+    new, changed = limbs.shoulders_from_surface(NAMES, t, w, [occ], height)
+    assert changed == {".L": 1, ".R": 1}
+    for side in (".L", ".R"):
+        j = NAMES.index(f"upper_arm{side}")
+        err = np.linalg.norm(new[0, j] - joints[f"upper_arm{side}"]) / height
+        # the upper-arm radius is known to +-0.005 H, the surface to a voxel (0.008 H)
+        assert err < 0.02, (side, err)
+    # the other joints keep their targets
+    others = [NAMES.index(n) for n in NAMES if not n.startswith("upper_arm")]
+    assert np.array_equal(new[0, others], t[0, others])
+
+
+def test_a_raised_arm_keeps_its_target():
+    height = 1.75
+    pose = body.t_pose(height)                      # arms along the shoulders' line
+    occ, joints = _capture("average", height, pose)
+    t, w = _targets(joints)
+    new, changed = limbs.shoulders_from_surface(NAMES, t, w, [occ], height)
+    assert changed == {".L": 0, ".R": 0}
+    assert np.array_equal(new, t)
+
+
+def test_left_and_right_follow_the_legs():
+    height = 1.75
+    pose = body.rest_pose(height, abduction=3.0)
+    occ, joints = _capture("heavy", height, pose)
+    t, w = _targets(joints)
+    new, _ = limbs.shoulders_from_surface(NAMES, t, w, [occ], height)
+    lateral = joints["thigh.L"] - joints["thigh.R"]
+    assert (new[0, NAMES.index("upper_arm.L")] - new[0, NAMES.index("upper_arm.R")]) @ lateral > 0
+
+
+def test_stature_is_the_head_top_above_the_lowest_point():
+    for height in (1.5, 1.8):
+        pose = body.rest_pose(height)
+        occ, joints = _capture("average", height, pose)
+        t, w = _targets(joints, drawn_in=False)
+        got = limbs.stature(NAMES, t, w, [occ])
+        assert abs(got - height) < 0.03 * height
+
+
+def test_the_head_is_not_a_hand_hanging_from_a_low_split():
+    # trunk from the crotch up to the head; both arms split off near the pelvis (the upper arms
+    # against the trunk) and hang down: the hands' branches are the short ones there
+    X = np.array([[0.0, 0.0, 0.95],     # 0 crotch (root)
+                  [0.0, 0.0, 1.05],     # 1 split of the arms
+                  [0.0, 0.0, 1.40],     # 2 chest
+                  [0.0, 0.0, 1.72],     # 3 head top
+                  [0.25, 0.0, 0.95],    # 4 hand L
+                  [-0.15, 0.0, 1.00],   # 5 hand R (its branch clearly the shortest)
+                  [0.1, 0.0, 0.05],     # 6 foot L
+                  [-0.1, 0.0, 0.05]])   # 7 foot R
+    parents = [-1, 0, 1, 2, 1, 1, 0, 0]
+    adj = naming._adjacency(np.array(parents))
+    head, feet, hands = naming._classify_human(adj, X, X[None], np.array([0.0, 0.0, 1.0]),
+                                               naming._leaves(adj))
+    assert head == 3
+    assert sorted(hands) == [4, 5] and sorted(feet) == [6, 7]
