@@ -92,3 +92,18 @@ def test_the_head_is_not_a_hand_hanging_from_a_low_split():
                                                naming._leaves(adj))
     assert head == 3
     assert sorted(hands) == [4, 5] and sorted(feet) == [6, 7]
+
+
+def test_a_frame_without_a_visible_shoulder_takes_its_place_in_the_chest():
+    height = 1.75
+    rest = body.rest_pose(height, abduction=3.0)
+    raised = body.t_pose(height)
+    frames = [_capture("heavy", height, p) for p in [rest] * limbs.ARM_MIN_FRAMES + [raised]]
+    t = np.concatenate([_targets(j)[0] for _, j in frames])
+    w = np.ones(t.shape[:2])
+    new, changed = limbs.shoulders_from_surface(NAMES, t, w, [o for o, _ in frames], height)
+    assert changed == {".L": len(frames), ".R": len(frames)}
+    for side in (".L", ".R"):
+        j = NAMES.index(f"upper_arm{side}")
+        err = np.linalg.norm(new[-1, j] - frames[-1][1][f"upper_arm{side}"]) / height
+        assert err < 0.02, (side, err)

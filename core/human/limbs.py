@@ -272,28 +272,28 @@ def _parents_first(names, parents, targets, weights):
     return ([names[j] for j in order], new_parents, targets[:, order], weights[:, order])
 
 
-#: The shoulder (glenohumeral) joint below the neck's base, in body heights (Winter: shoulder
-#: height 0.818 H, neck base 0.830 H; the CMU skeletons 0.01-0.03 H).
-SHOULDER_DROP = 0.015
 #: Upper-arm radius, in body heights: the middle of the adult range 0.026-0.036 H
 #: (:data:`core.synthetic.body.RANGES`). The joint lies this far inside the shoulder's outer
-#: surface; the range's half width (0.005 H) bounds the error this adds.
+#: surface and below its top; the range's half width (0.005 H) bounds the error this adds.
 UPPER_ARM_RANGE = (0.026, 0.036)
 UPPER_ARM_RADIUS = 0.5 * sum(UPPER_ARM_RANGE)
 #: Half the distance between the shoulder joints, in body heights: 0.105-0.13 H (adult
 #: shoulder width 0.21-0.26 H between the joints, :data:`core.synthetic.body.RANGES`).
 SHOULDER_HALF_WIDTH = (0.105, 0.13)
+#: Levels along the trunk, relative to the neck joint's target, searched for the shoulder's
+#: top (body heights): where an arm lies against the trunk the neck's target sits up to about
+#: 0.1 H off its place, and the shoulder joint lies 0.01-0.03 H below the neck's base (Winter:
+#: 0.818 H and 0.830 H) and the chin 0.06 H above it.
+SHOULDER_LEVELS = (0.12, -0.15)
+#: The neck's waist (the narrowest slice above the shoulders) is looked for above this level.
+NECK_WAIST_BELOW = -0.02
+#: Where the shoulders' line is measured: the upper chest, with the upper arms, is widest
+#: across (0.10 H below the neck's base, between the shoulders and the armpits).
+CHEST_LEVEL = -0.10
 #: Ray directions around the shoulders' line searched for the shoulder's outer surface
-#: (degrees): the slice's long axis wanders from the line between the shoulder joints by the
-#: arms' swing in it.
+#: (degrees): the chest slice's long axis wanders from the line between the shoulder joints by
+#: the arms' swing in it.
 SHOULDER_FAN = np.radians(np.arange(-15.0, 15.1, 5.0))
-
-
-def _slice(occupancy, centre, axis):
-    """The body's voxel centres within a voxel of the plane through ``centre`` across ``axis``."""
-    idx = np.argwhere(occupancy.grid)
-    pts = occupancy.origin + occupancy.pitch * idx
-    return pts[np.abs((pts - centre) @ axis) <= occupancy.pitch]
 
 
 def _long_axis(points, axis):
@@ -318,30 +318,45 @@ def _left_votes(targets, weights, names):
     return out
 
 
-def shoulder_outer_surface(occupancy, centre, axis, lateral, height):
-    """Where the shoulder's outer surface is on one side: over a fan of rays from ``centre``
-    (on the trunk at the shoulders' level) in the plane across ``axis``, around ``lateral``,
-    the farthest first exit from the body, and its direction. Returns (distance, direction),
-    distance NaN where every ray leaves the anatomical range (an arm raised along the ray, or
-    no body there)."""
+def _exits(occupancy, centres, axis, lateral, reach):
+    """Per level (``centres`` (L, 3) on the trunk), the farthest first exit from the body over
+    the fan of rays around ``lateral`` across ``axis``, and its direction (L, 3)."""
     other = np.cross(axis, lateral)
     dirs = np.cos(SHOULDER_FAN)[:, None] * lateral + np.sin(SHOULDER_FAN)[:, None] * other
-    # the exit lies one upper-arm radius outside the joint: accept the whole adult range
+    step = 0.5 * occupancy.pitch
+    radii = np.arange(0.0, reach + 2 * step, step)
+    pts = centres[:, None, None, :] + dirs[None, :, None, :] * radii[None, None, :, None]
+    inside = occupancy.contains(pts.reshape(-1, 3)).reshape(len(centres), len(dirs),
+                                                           len(radii))
+    outside = ~inside
+    first = np.where(outside.any(axis=2), radii[np.argmax(outside, axis=2)], np.inf)
+    first[~inside[:, :, 0]] = np.nan                 # a ray that starts outside the body
+    best = np.argmax(np.nan_to_num(first, nan=-1.0, posinf=np.inf), axis=1)
+    rows = np.arange(len(centres))
+    return first[rows, best], dirs[best]
+
+
+def shoulder_on_surface(occupancy, centre, axis, lateral, height):
+    """One shoulder joint from the body's surface, or None (module docstring of
+    :func:`shoulders_from_surface`). ``centre`` is the trunk's centre at the neck target's
+    level, ``lateral`` the unit direction towards this shoulder across ``axis``."""
     lo = (SHOULDER_HALF_WIDTH[0] + UPPER_ARM_RANGE[0]) * height - occupancy.pitch
     hi = (SHOULDER_HALF_WIDTH[1] + UPPER_ARM_RANGE[1]) * height + occupancy.pitch
-    step = 0.5 * occupancy.pitch
-    radii = np.arange(0.0, hi + 4 * step, step)
-    pts = centre + dirs[:, None, :] * radii[None, :, None]
-    inside = occupancy.contains(pts.reshape(-1, 3)).reshape(len(dirs), len(radii))
-    if not inside[:, 0].any():
-        return np.nan, lateral
-    outside = ~inside
-    exits = np.where(outside.any(axis=1), radii[np.argmax(outside, axis=1)], np.inf)
-    k = int(np.argmax(np.where(np.isfinite(exits), exits, -1.0)))
-    distance = exits[k]
-    if not np.isfinite(distance) or distance > hi or distance < lo:
-        return np.nan, dirs[k]
-    return float(distance), dirs[k]
+    levels = np.arange(SHOULDER_LEVELS[0] * height, SHOULDER_LEVELS[1] * height,
+                       -occupancy.pitch)
+    exit_, _ = _exits(occupancy, centre + np.outer(levels, axis), axis, lateral, hi)
+    # down from the neck's waist to the first slice as wide as a shoulder
+    upper = np.flatnonzero(levels >= NECK_WAIST_BELOW * height)
+    waist = int(upper[np.argmin(np.nan_to_num(exit_[upper], nan=np.inf))])
+    wide = waist + np.flatnonzero(exit_[waist:] >= lo)
+    if len(wide) == 0 or wide[0] == waist:
+        return None                              # no shoulder, or no waist above it
+    level = levels[wide[0]] - UPPER_ARM_RADIUS * height
+    at = centre + level * axis
+    distance, direction = _exits(occupancy, at[None], axis, lateral, hi)
+    if not lo <= distance[0] <= hi:
+        return None                              # an arm raised along the shoulders' line
+    return at + (distance[0] - UPPER_ARM_RADIUS * height) * direction[0]
 
 
 #: Percentile over frames of the head top's height above the body's lowest point taken as the
@@ -370,16 +385,19 @@ def stature(names, targets, weights, occupancies, up=(0.0, 0.0, 1.0)):
 
 
 def shoulders_from_surface(names, targets, weights, occupancies, height):
-    """Shoulder joint targets (``upper_arm.L/.R``) from each frame's surface, where the arm's
-    own branch cannot place them.
+    """Shoulder joint targets (``upper_arm.L/.R``) from each frame's surface.
 
     Where an arm lies against the trunk the pERG has no branch for its upper part, and its
-    shoulder is drawn into the chest. The shoulder's outer surface is still there: the body's
-    slice across the trunk (hips -> neck) ``SHOULDER_DROP`` below the neck's base is longest
-    from shoulder to shoulder; from its centre, rays along that long axis (a narrow fan, on the
-    side the paired joints' targets call left or right) leave the body farthest at the
-    shoulder, and the joint is ``UPPER_ARM_RADIUS`` inside that exit. Frames whose exit is
-    outside the anatomical shoulder width keep their target (an arm raised along the slice).
+    shoulder is drawn into the chest. The shoulder's surface is still there. Per frame, across
+    the trunk (hips -> neck targets): the body's slice through the upper chest
+    (``CHEST_LEVEL``) is longest from shoulder to shoulder, which gives the shoulders' line
+    and the trunk's centre. Going down the trunk from above the neck's target, rays from the
+    centre along that line (a narrow fan, on the side the legs call left or right) first
+    leave the body beyond the neck's width, within the anatomical shoulder range, at the top
+    of the shoulder; the joint is ``UPPER_ARM_RADIUS`` below that top and that far inside the
+    shoulder's outer surface at its own level. A side whose surface leaves the anatomical
+    range (an arm raised along the shoulders' line, a slice already that wide above the neck)
+    keeps its target.
 
     Returns a copy of ``targets`` with the measured shoulders, and the number of frames
     changed per side.
@@ -391,39 +409,58 @@ def shoulders_from_surface(names, targets, weights, occupancies, height):
     hips, neck = names.index("hips"), names.index("neck")
     axis = targets[:, neck] - targets[:, hips]
     axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
-    slices = {}
+    lines = {}
     for f, occupancy in enumerate(occupancies):
         if occupancy is None or weights[f, neck] <= 0 or weights[f, hips] <= 0:
             continue
-        level = targets[f, neck] - SHOULDER_DROP * height * axis[f]
-        section = _slice(occupancy, level, axis[f])
-        if len(section) >= 10:
-            slices[f] = (section.mean(axis=0), _long_axis(section, axis[f]))
-        occupancy.release()
+        pts = occupancy.origin + occupancy.pitch * np.argwhere(occupancy.grid)
+        level = (pts - targets[f, neck]) @ axis[f] - CHEST_LEVEL * height
+        chest = pts[np.abs(level) <= occupancy.pitch]
+        if len(chest) >= 10:
+            centre = chest.mean(axis=0)
+            centre = centre - ((centre - targets[f, neck]) @ axis[f]) * axis[f]
+            lines[f] = (centre, _long_axis(chest, axis[f]))
+        else:
+            occupancy.release()
     # The long axis has no sign: keep it continuous from frame to frame (the shoulders turn
-    # little between frames), then point the whole run to the side the paired joints call left.
+    # little between frames), then point the whole run to the side the legs call left.
     votes = _left_votes(targets, weights, names)
     previous, score = None, 0.0
-    for f in sorted(slices):
-        centre, lateral = slices[f]
+    for f in sorted(lines):
+        centre, lateral = lines[f]
         if previous is not None and lateral @ previous < 0:
             lateral = -lateral
-        slices[f] = (centre, lateral)
+        lines[f] = (centre, lateral)
         previous = lateral
         score += float(votes[f] @ lateral)
     flip = -1.0 if score < 0 else 1.0
-    changed = {".L": 0, ".R": 0}
-    for f, (centre, lateral) in slices.items():
-        occupancy = occupancies[f]
-        lateral = flip * lateral
+    measured = {".L": {}, ".R": {}}
+    for f, (centre, lateral) in lines.items():
+        basis = _chest_basis(axis[f], flip * lateral)
         for side, sign in ((".L", 1.0), (".R", -1.0)):
-            j = names.index(f"upper_arm{side}")
-            if weights[f, j] <= 0:
+            if weights[f, names.index(f"upper_arm{side}")] <= 0:
                 continue
-            distance, direction = shoulder_outer_surface(occupancy, centre, axis[f],
-                                                         sign * lateral, height)
-            if np.isfinite(distance):
-                targets[f, j] = centre + (distance - UPPER_ARM_RADIUS * height) * direction
-                changed[side] += 1
-        occupancy.release()
+            joint = shoulder_on_surface(occupancies[f], centre, axis[f], sign * basis[0],
+                                        height)
+            if joint is not None:
+                measured[side][f] = basis @ (joint - centre)
+        occupancies[f].release()
+    # Where a frame's surface does not show the shoulder, it sits where the others put it in
+    # the chest's own frame: the shoulder girdle moves with the chest but for a shrug.
+    changed = {".L": 0, ".R": 0}
+    for side, found in measured.items():
+        typical = np.median(np.array(list(found.values())), axis=0) \
+            if len(found) >= ARM_MIN_FRAMES else None
+        j = names.index(f"upper_arm{side}")
+        for f, (centre, lateral) in lines.items():
+            local = found.get(f, typical)
+            if weights[f, j] <= 0 or local is None:
+                continue
+            targets[f, j] = centre + _chest_basis(axis[f], flip * lateral).T @ local
+            changed[side] += 1
     return targets, changed
+
+
+def _chest_basis(axis, left):
+    """Rows: the body's left, forward-or-back and up (its trunk axis) directions."""
+    return np.array([left, np.cross(axis, left), axis])
