@@ -287,6 +287,20 @@ SHOULDER_HALF_WIDTH = (0.105, 0.13)
 SHOULDER_LEVELS = (0.12, -0.15)
 #: The neck's waist (the narrowest slice above the shoulders) is looked for above this level.
 NECK_WAIST_BELOW = -0.02
+#: Least radius of a neck, in body heights (adult neck girth about 0.2 H: radius 0.03 H; a
+#: slice narrower than this at the waist is not across the neck).
+NECK_RADIUS = 0.02
+#: Farthest the shoulder's top lies below the neck's waist, in body heights (the neck's whole
+#: length, Winter 0.05 H, with the shoulder's slope).
+NECK_TO_SHOULDER = 0.08
+#: Farthest a measured shoulder lies from its median place in the chest's frame, in body
+#: heights: a full shrug lifts it about 0.04 H (the clavicle's 0.12 H turned by 20 degrees).
+SHRUG = 0.05
+#: Steepest lean of the trunk (hips -> neck targets) from the vertical, in degrees, at which the
+#: shoulders are measured across it. Bent further over (picking something up), the targets'
+#: trunk axis was measured 20-40 degrees off the true one on the corpus, and a slice across a
+#: wrong axis cuts the shoulder obliquely; those frames keep their targets.
+UPRIGHT = 20.0
 #: Where the shoulders' line is measured: the upper chest, with the upper arms, is widest
 #: across (0.10 H below the neck's base, between the shoulders and the armpits).
 CHEST_LEVEL = -0.10
@@ -349,8 +363,10 @@ def shoulder_on_surface(occupancy, centre, axis, lateral, height):
     upper = np.flatnonzero(levels >= NECK_WAIST_BELOW * height)
     waist = int(upper[np.argmin(np.nan_to_num(exit_[upper], nan=np.inf))])
     wide = waist + np.flatnonzero(exit_[waist:] >= lo)
-    if len(wide) == 0 or wide[0] == waist:
-        return None                              # no shoulder, or no waist above it
+    if len(wide) == 0 or wide[0] == waist or not exit_[waist] >= NECK_RADIUS * height:
+        return None                              # no shoulder, or no neck above it
+    if levels[waist] - levels[wide[0]] > NECK_TO_SHOULDER * height:
+        return None                              # the slice widens gradually: not a shoulder
     level = levels[wide[0]] - UPPER_ARM_RADIUS * height
     at = centre + level * axis
     distance, direction = _exits(occupancy, at[None], axis, lateral, hi)
@@ -384,7 +400,7 @@ def stature(names, targets, weights, occupancies, up=(0.0, 0.0, 1.0)):
     return float(np.percentile(values, STATURE_PERCENTILE)) if values else None
 
 
-def shoulders_from_surface(names, targets, weights, occupancies, height):
+def shoulders_from_surface(names, targets, weights, occupancies, height, up=(0.0, 0.0, 1.0)):
     """Shoulder joint targets (``upper_arm.L/.R``) from each frame's surface.
 
     Where an arm lies against the trunk the pERG has no branch for its upper part, and its
@@ -397,7 +413,9 @@ def shoulders_from_surface(names, targets, weights, occupancies, height):
     of the shoulder; the joint is ``UPPER_ARM_RADIUS`` below that top and that far inside the
     shoulder's outer surface at its own level. A side whose surface leaves the anatomical
     range (an arm raised along the shoulders' line, a slice already that wide above the neck)
-    keeps its target.
+    takes the median of the measured places in the chest's frame (the shoulder girdle moves
+    with the chest but for a shrug), and so does a measure farther than ``SHRUG`` from it.
+    Frames whose trunk leans more than ``UPRIGHT`` from ``up`` keep their targets.
 
     Returns a copy of ``targets`` with the measured shoulders, and the number of frames
     changed per side.
@@ -409,9 +427,11 @@ def shoulders_from_surface(names, targets, weights, occupancies, height):
     hips, neck = names.index("hips"), names.index("neck")
     axis = targets[:, neck] - targets[:, hips]
     axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
+    upright = axis @ np.asarray(up, dtype=float) >= np.cos(np.radians(UPRIGHT))
     lines = {}
     for f, occupancy in enumerate(occupancies):
-        if occupancy is None or weights[f, neck] <= 0 or weights[f, hips] <= 0:
+        if occupancy is None or weights[f, neck] <= 0 or weights[f, hips] <= 0 \
+                or not upright[f]:
             continue
         pts = occupancy.origin + occupancy.pitch * np.argwhere(occupancy.grid)
         level = (pts - targets[f, neck]) @ axis[f] - CHEST_LEVEL * height
@@ -451,6 +471,9 @@ def shoulders_from_surface(names, targets, weights, occupancies, height):
     for side, found in measured.items():
         typical = np.median(np.array(list(found.values())), axis=0) \
             if len(found) >= ARM_MIN_FRAMES else None
+        if typical is not None:
+            found = {f: v for f, v in found.items()
+                     if np.linalg.norm(v - typical) <= SHRUG * height}
         j = names.index(f"upper_arm{side}")
         for f, (centre, lateral) in lines.items():
             local = found.get(f, typical)
@@ -464,3 +487,119 @@ def shoulders_from_surface(names, targets, weights, occupancies, height):
 def _chest_basis(axis, left):
     """Rows: the body's left, forward-or-back and up (its trunk axis) directions."""
     return np.array([left, np.cross(axis, left), axis])
+
+
+#: Deepest an elbow joint lies below the body's surface, in body heights: the elbow's own
+#: radius (forearm 0.020-0.030 H at the elbow, :data:`core.synthetic.body.RANGES`) with the
+#: upper arm's range on top (0.036 H at most): a target deeper than this is in the trunk.
+ELBOW_DEPTH = 0.045
+
+
+def elbows_from_arms(names, targets, weights, occupancies, height):
+    """Elbow targets (``forearm.L/.R``) where the graph drew them into the trunk.
+
+    With the shoulder (``upper_arm``) and the wrist (``hand``) in place, the elbow lies on the
+    circle where the upper arm's and the forearm's spheres meet; of that circle the point
+    farthest from the trunk's axis (hips -> neck) is the elbow's (it points away from the body
+    as the arm bends). The two lengths are the medians over the frames whose elbow target lies
+    no deeper than ``ELBOW_DEPTH`` (else Winter's 0.186 : 0.146 of the longest shoulder-wrist
+    span). Elbow targets deeper than that are replaced.
+
+    Returns a copy of ``targets`` and the number of frames changed per side.
+    """
+    needed = ("hips", "neck")
+    if not all(n in names for n in needed) or occupancies is None:
+        return targets, {}
+    targets = np.array(targets, dtype=float)
+    hips, neck = names.index("hips"), names.index("neck")
+    changed = {}
+    for side in (".L", ".R"):
+        keys = [f"upper_arm{side}", f"forearm{side}", f"hand{side}"]
+        if not all(k in names for k in keys):
+            continue
+        s, e, w = (names.index(k) for k in keys)
+        seen = np.flatnonzero((weights[:, s] > 0) & (weights[:, e] > 0) & (weights[:, w] > 0))
+        depth = np.full(len(targets), np.nan)
+        for f in seen:
+            if occupancies[f] is not None:
+                depth[f] = -float(occupancies[f].signed_distance(targets[f, e][None])[0])
+        for f in seen:
+            if occupancies[f] is not None:
+                occupancies[f].release()
+        good = seen[np.nan_to_num(depth[seen], nan=np.inf) <= ELBOW_DEPTH * height]
+        if len(good) >= ARM_MIN_FRAMES:
+            upper = float(np.median(np.linalg.norm(targets[good, e] - targets[good, s], axis=1)))
+            lower = float(np.median(np.linalg.norm(targets[good, w] - targets[good, e], axis=1)))
+        else:
+            span = np.linalg.norm(targets[seen, w] - targets[seen, s], axis=1)
+            if len(span) == 0:
+                continue
+            longest = float(np.percentile(span, ARM_PERCENTILE))
+            upper, lower = longest * 0.186 / 0.332, longest * 0.146 / 0.332
+        bad = seen[np.nan_to_num(depth[seen], nan=-np.inf) > ELBOW_DEPTH * height]
+        for f in bad:
+            targets[f, e] = _elbow_on_circle(targets[f, s], targets[f, w], upper, lower,
+                                             targets[f, hips], targets[f, neck])
+        changed[side] = int(len(bad))
+    return targets, changed
+
+
+def _elbow_on_circle(shoulder, wrist, upper, lower, hips, neck):
+    """The point at ``upper`` from the shoulder and ``lower`` from the wrist farthest from the
+    trunk's axis line (hips -> neck); on the line between them where the arm cannot reach."""
+    v = wrist - shoulder
+    d = float(np.linalg.norm(v))
+    if d < 1e-9:
+        return shoulder.copy()
+    u = v / d
+    if d >= upper + lower:
+        return shoulder + upper * u
+    x = (d * d + upper * upper - lower * lower) / (2.0 * d)
+    r = np.sqrt(max(upper * upper - x * x, 0.0))
+    centre = shoulder + x * u
+    axis = neck - hips
+    axis /= max(np.linalg.norm(axis), 1e-12)
+    # away from the trunk's axis, across the arm
+    out = centre - hips
+    out = out - (out @ axis) * axis
+    out = out - (out @ u) * u
+    n = np.linalg.norm(out)
+    if n < 1e-9:
+        return centre
+    return centre + r * out / n
+
+
+#: The arm joints below the shoulder, which follow it from side to side.
+_DISTAL_ARM = ("forearm", "hand", "hand_end")
+
+
+def untangle_arms(names, targets, weights):
+    """Per frame, give each shoulder the arm nearest it: swap the two arms' lower joints
+    (``forearm``, ``hand``, ``hand_end``) where the sum of the shoulder-to-elbow and
+    shoulder-to-wrist distances is shorter crossed. The shoulders' sides come from the legs
+    (:func:`shoulders_from_surface`); an arm's own branch can have been named from shoulders
+    drawn into the chest, on either side of it.
+
+    Returns a copy of ``targets`` and ``weights`` and the number of frames swapped.
+    """
+    def name(stem, side):
+        return f"{stem[:-4]}{side}_end" if stem.endswith("_end") else f"{stem}{side}"
+
+    keys = [name(stem, side) for stem in ("upper_arm",) + _DISTAL_ARM for side in (".L", ".R")]
+    if not all(k in names for k in keys):
+        return targets, weights, 0
+    targets, weights = np.array(targets, dtype=float), np.array(weights, dtype=float)
+    sl, sr = names.index("upper_arm.L"), names.index("upper_arm.R")
+    pairs = [(names.index(name(stem, ".L")), names.index(name(stem, ".R")))
+             for stem in _DISTAL_ARM]
+    near = [pairs[0], pairs[1]]                    # elbow and wrist decide
+
+    def cost(a, b):
+        return sum(np.linalg.norm(targets[:, l] - targets[:, a], axis=1)
+                   + np.linalg.norm(targets[:, r] - targets[:, b], axis=1) for l, r in near)
+
+    swap = np.nan_to_num(cost(sr, sl), nan=np.inf) < np.nan_to_num(cost(sl, sr), nan=np.inf)
+    for l, r in pairs:
+        targets[swap, l], targets[swap, r] = targets[swap, r].copy(), targets[swap, l].copy()
+        weights[swap, l], weights[swap, r] = weights[swap, r].copy(), weights[swap, l].copy()
+    return targets, weights, int(np.count_nonzero(swap))

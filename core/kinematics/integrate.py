@@ -557,6 +557,10 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
                 reference.named.height
             targets, _ = limbs.shoulders_from_surface(names, targets, weights, occupancies,
                                                       height)
+            targets, weights, _ = limbs.untangle_arms(names, targets, weights)
+            if options.extra.get("elbows", True):
+                targets, _ = limbs.elbows_from_arms(names, targets, weights, occupancies,
+                                                    height)
         names, parents, targets, weights = limbs.add_clavicles(names, parents, targets, weights)
     rest_index = _rest_index(options, frames, reference)
     fit = motion.fit_motion(parents, targets, weights,
