@@ -107,3 +107,52 @@ def test_a_frame_without_a_visible_shoulder_takes_its_place_in_the_chest():
         j = NAMES.index(f"upper_arm{side}")
         err = np.linalg.norm(new[-1, j] - frames[-1][1][f"upper_arm{side}"]) / height
         assert err < 0.02, (side, err)
+
+
+ARM = ["hips", "neck", "upper_arm.L", "forearm.L", "hand.L", "hand.L_end",
+       "upper_arm.R", "forearm.R", "hand.R", "hand.R_end"]
+
+
+def _arm_frame():
+    return np.array([[0, 0, 1.0], [0, 0, 1.5],
+                     [0.2, 0, 1.45], [0.25, 0, 1.15], [0.27, 0, 0.9], [0.28, 0, 0.8],
+                     [-0.2, 0, 1.45], [-0.25, 0, 1.15], [-0.27, 0, 0.9], [-0.28, 0, 0.8]])
+
+
+def test_untangle_gives_each_shoulder_its_nearest_arm():
+    good = _arm_frame()
+    crossed = good.copy()
+    lower_l, lower_r = [3, 4, 5], [7, 8, 9]
+    crossed[lower_l], crossed[lower_r] = good[lower_r], good[lower_l]
+    t = np.stack([good, crossed, good])
+    w = np.ones(t.shape[:2])
+    w[1, lower_l] = 0.5                          # weights travel with their joints
+    new, new_w, swapped = limbs.untangle_arms(ARM, t, w)
+    assert swapped == 1
+    assert np.allclose(new, np.stack([good] * 3))
+    assert np.allclose(new_w[1, lower_r], 0.5) and np.allclose(new_w[1, lower_l], 1.0)
+
+
+def test_an_elbow_in_the_trunk_goes_on_the_arm_circle_away_from_it():
+    height = 1.75
+    pose = body.rest_pose(height, abduction=3.0)
+    b = body.Body(height=height, shape=body.body_shape("heavy"))
+    occ = perg.occupancy_from_mesh(b.mesh(pose), height / 128.0)
+    names = ["hips", "neck", "upper_arm.L", "forearm.L", "hand.L"]
+    true = np.array([pose[body.JOINTS.index(n)] for n in names])
+    frames = limbs.ARM_MIN_FRAMES + 1
+    t = np.repeat(true[None], frames, axis=0)
+    w = np.ones(t.shape[:2])
+    # the last frame's elbow drawn into the middle of the trunk
+    t[-1, 3] = 0.5 * (true[0] + true[1])
+    new, changed = limbs.elbows_from_arms(names, t, w, [occ] * frames, height)
+    assert changed == {".L": 1}
+    assert np.allclose(new[:-1], t[:-1])
+    upper = np.linalg.norm(true[3] - true[2])
+    lower = np.linalg.norm(true[4] - true[3])
+    assert abs(np.linalg.norm(new[-1, 3] - new[-1, 2]) - upper) < 1e-6
+    assert abs(np.linalg.norm(new[-1, 4] - new[-1, 3]) - lower) < 1e-6
+    # on the side away from the trunk: farther from its axis than the shoulder-wrist line
+    mid = 0.5 * (true[2] + true[4])
+    assert np.hypot(*new[-1, 3, :2]) >= np.hypot(*mid[:2]) - 1e-6
+    assert np.linalg.norm(new[-1, 3] - true[3]) / height < 0.02
