@@ -3,10 +3,12 @@
 For each capture (a folder of ``REALDATA``) and its result JSON (``batch.py --json``, found as
 ``RESULTS/<name>.json``), the rest frame's captured mesh is bound to the result's bones and
 posed on every ``--every``-th frame by linear blend skinning (what the Armature modifier does),
-first with the rest-frame weights (:func:`core.output.skinning.skin_weights`, as Extract binds
-today) and then with the weights refined against the captured frames
-(:func:`core.output.refine.refine_weights`, then :func:`core.output.refine.relax_stretch`, as
-the pipeline binds). Printed per capture, in % of the body height H (the
+first with the rest-frame weights (:func:`core.output.skinning.skin_weights`) and the result's
+motions, then as the pipeline binds (:func:`core.output.bind.fit_bind`: weights fitted to the
+captured frames, the bones' roll fitted on every frame and carried into the result's
+``extras["twist"]``), scored with the motions the armature keyed from that result carries. A
+result written by a ``batch.py`` that already binds this way carries a fitted roll; the fit
+then starts from it. Printed per capture, in % of the body height H (the
 rest mesh's vertical extent): the mean and worst-frame symmetric chamfer to the captured surface
 (``--samples`` points a side) and the largest face stretch (posed / rest edge length) with the
 number of faces stretched beyond 3x.
@@ -29,7 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from core.capture.meshes import open_capture  # noqa: E402
 from core.formats.result import read_result  # noqa: E402
-from core.output import refine, skinning  # noqa: E402
+from core import pipeline  # noqa: E402
+from core.output import bind, refine, skinning  # noqa: E402
 
 CAPTURES = ("samba", "crane", "pdance", "horse-gallop")
 
@@ -50,7 +53,7 @@ def evaluate(capture, rest, weights, rot, trans, result, frames, samples):
     return np.array(chamfers), worst_ratio, stretched
 
 
-def bench(name, folder, result_path, every, fit_frames, samples):
+def bench(name, folder, result_path, every, fit_frames, samples, twist=True):
     t0 = time.time()
     result = read_result(result_path)
     capture = open_capture(folder)
@@ -62,24 +65,32 @@ def bench(name, folder, result_path, every, fit_frames, samples):
     weights = skinning.skin_weights(verts, rest.faces, pose.rest_head, pose.rest_tail)
     frames = [f for f in result.frames[::every] if f in capture.frames]
     before = evaluate(capture, rest, weights, rot, trans, result, frames, samples)
-    step = max(1, len(result.frames) // fit_frames)
-    fit = [f for f in result.frames[::step] if f in capture.frames]
-    surfaces = [capture.load(capture.frames.index(f)) for f in fit]
-    idx = [result.frames.index(f) for f in fit]
     t1 = time.time()
-    refined = refine.refine_weights(
-        verts, rest.faces, weights, rot[idx], trans[idx], surfaces, height,
-        bone_distance=skinning.segment_distances(verts, pose.rest_head, pose.rest_tail))
-    refined = refine.relax_stretch(verts, rest.faces, refined, rot[idx], trans[idx])
+    available = set(capture.frames)
+    steps = bind.fit_bind(result, rest,
+                          lambda f: capture.load(capture.frames.index(f)) if f in available
+                          else None,
+                          pipeline._refine_frames(result, capture, fit_frames), height,
+                          twist=twist)
+    while True:
+        try:
+            next(steps)
+        except StopIteration as stop:
+            refined, new_twist, _, _ = stop.value
+            break
     t_fit = time.time() - t1
+    if new_twist is not None:
+        result.extras["twist"] = new_twist
+    # Scored with the motions the exported armature carries (the result with the fitted roll).
+    _, rot, trans = refine.bone_motions(result)
     after = evaluate(capture, rest, refined, rot, trans, result, frames, samples)
-    for label, (ch, ratio, count) in (("rest-frame weights", before), ("refined", after)):
+    for label, (ch, ratio, count) in (("rest-frame weights", before), ("bind", after)):
         print(f"{name:14s} {label:18s} chamfer mean {100 * ch.mean():5.2f}% H  worst "
               f"{100 * ch.max():5.2f}% H (frame {frames[int(ch.argmax())]})  max stretch "
               f"{ratio:5.2f}x  faces > 3x: {count}")
     print(f"{name:14s} H {height:.3f}, {len(verts)} vertices, {len(frames)} frames scored, "
-          f"{len(fit)} fitted; refinement {t_fit:.0f} s, total {time.time() - t0:.0f} s",
-          flush=True)
+          f"{min(fit_frames, len(result.frames))} fitted, roll on {len(result.frames)} frames: "
+          f"bind {t_fit:.0f} s, total {time.time() - t0:.0f} s", flush=True)
     return before, after
 
 
@@ -91,13 +102,16 @@ def main(argv=None) -> int:
     parser.add_argument("--every", type=int, default=8, help="score every N-th frame")
     parser.add_argument("--fit-frames", type=int, default=24, help="frames the refinement fits")
     parser.add_argument("--samples", type=int, default=20000, help="chamfer samples a side")
+    parser.add_argument("--no-twist", action="store_true",
+                        help="keep the result's bone roll (fit the weights only)")
     args = parser.parse_args(argv)
     for name in args.names:
         path = Path(args.results) / f"{name}.json"
         if not path.exists():
             print(f"{name:14s} skipped: no {path}")
             continue
-        bench(name, Path(args.realdata) / name, path, args.every, args.fit_frames, args.samples)
+        bench(name, Path(args.realdata) / name, path, args.every, args.fit_frames, args.samples,
+              twist=not args.no_twist)
     return 0
 
 

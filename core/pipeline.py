@@ -128,7 +128,8 @@ def open_source(options: PipelineOptions):
 def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, PipelineOutput]:
     """Run every stage, yielding progress; the generator's return value is the output."""
     from .kinematics import integrate
-    from .output import refine, skinning
+    from .output import bind
+    from .output.bvh_export import solve_pose
     from .shape import frames as frames_stage
     from .shape import topology
 
@@ -167,23 +168,20 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
         fraction.close)
 
     rest_mesh = capture.load(rest_index)
-    pose, rotation, translation = refine.bone_motions(result)
-    vertices = np.asarray(rest_mesh.vertices)
-    weights = skinning.skin_weights(vertices, rest_mesh.faces, pose.rest_head, pose.rest_tail)
     fit = _refine_frames(result, capture, int(options.extra.get("refine_frames", REFINE_FRAMES)))
-    surfaces = []
-    for k, frame in enumerate(fit):
-        surfaces.append(capture.load(capture.frames.index(frame)))
-        yield Progress("skinning", k + 1, len(fit) + 1, f"captured surface of frame {frame}",
-                       fraction("skinning", k + 1, len(fit) + 1))
-    if surfaces:
-        rows = [result.frames.index(f) for f in fit]
-        weights = refine.refine_weights(
-            vertices, rest_mesh.faces, weights, rotation[rows], translation[rows], surfaces,
-            refine_height(rest_mesh),
-            bone_distance=skinning.segment_distances(vertices, pose.rest_head, pose.rest_tail))
-        weights = refine.relax_stretch(vertices, rest_mesh.faces, weights, rotation[rows],
-                                       translation[rows])
+    available = set(capture.frames)
+    weights, twist, _, _ = yield from _steps(
+        bind.fit_bind(result, rest_mesh,
+                      lambda frame: (capture.load(capture.frames.index(frame))
+                                     if frame in available else None),
+                      fit, refine_height(rest_mesh),
+                      twist=bool(options.extra.get("refine_twist", True))),
+        lambda done, total, message: Progress("skinning", done, total, message,
+                                              fraction("skinning", done, total)))
+    if twist is not None:
+        # The bones' fitted roll: the armature, BVH and FBX carry the motion the bind fits.
+        result.extras["twist"] = twist
+    pose = solve_pose(result)
     yield Progress("skinning", 1, 1, f"skinning weights fitted to {len(fit)} captured frames",
                    fraction("skinning", 1, 1))
     fraction.close("skinning")
@@ -196,6 +194,16 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
 #: Captured frames the bind is refined against (evenly spread; the rest frame's weights are the
 #: start). 24 frames keep the refinement to about a minute on a 20k-vertex mesh.
 REFINE_FRAMES = 24
+
+
+def _steps(generator, wrap):
+    """Re-yield a stage generator's ``(done, total, message)`` as ``wrap(...)``; its return."""
+    while True:
+        try:
+            done, total, message = next(generator)
+        except StopIteration as stop:
+            return stop.value
+        yield wrap(done, total, message)
 
 
 def _refine_frames(result, capture, count: int) -> list:

@@ -66,8 +66,8 @@ def skin(vertices: np.ndarray, weights: np.ndarray, rotation: np.ndarray,
     ``rotation`` (B, 3, 3) and ``translation`` (B, 3) are that frame's bone motions; this is
     what Blender's Armature modifier computes (without preserve volume).
     """
-    moved = np.einsum("bij,vj->vbi", rotation, vertices) + translation[None]
-    return np.einsum("vb,vbi->vi", weights, moved)
+    moved = np.tensordot(vertices, rotation, axes=([1], [2])) + translation[None]   # (V, B, 3)
+    return np.einsum("vb,vbi->vi", weights, moved, optimize=True)
 
 
 def stretched_faces(faces: np.ndarray, rest: np.ndarray, posed: np.ndarray,
@@ -129,6 +129,137 @@ def _vertex_normals(vertices, faces):
     return np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals)
 
 
+def surface_targets(posed, faces, cloud, tree, limit: float, neighbours: int = 8):
+    """Each posed vertex's nearest captured surface point whose normal agrees with its own.
+
+    Parameters
+    ----------
+    posed : (V, 3) float array
+        The mesh as the current weights and bone motions pose it.
+    faces : (T, 3) int array
+    cloud : tuple of (N, 3) float arrays
+        Points and normals of the captured surface (:func:`_surface_samples`).
+    tree : scipy.spatial.cKDTree
+        Of the cloud's points.
+    limit : float
+        Farthest accepted point (same units as the points).
+    neighbours : int
+        Nearest points examined for an agreeing normal.
+
+    Returns
+    -------
+    (V, 3) float array
+        NaN rows where no point within ``limit`` agrees.
+    """
+    n_v = len(posed)
+    normals = _vertex_normals(posed, faces)
+    points, snormals = cloud
+    targets = np.full((n_v, 3), np.nan)
+    # The nearest point first; only where its normal disagrees, the next ``neighbours``.
+    dist, idx = tree.query(posed, distance_upper_bound=limit)
+    ok = np.isfinite(dist)
+    ok[ok] = np.einsum("vc,vc->v", snormals[idx[ok]], normals[ok]) > 0.0
+    targets[ok] = points[idx[ok]]
+    rest = np.flatnonzero(~ok & np.isfinite(dist))
+    if rest.size and neighbours > 1:
+        dist, idx = tree.query(posed[rest], k=neighbours, distance_upper_bound=limit)
+        good = np.isfinite(dist)
+        idx_c = np.where(good, idx, 0)
+        good &= np.einsum("vkc,vc->vk", snormals[idx_c], normals[rest]) > 0.0
+        first = np.argmax(good, axis=1)
+        has = good[np.arange(rest.size), first]
+        targets[rest[has]] = points[idx_c[np.arange(rest.size), first][has]]
+    return targets
+
+
+def _procrustes(source, target, weight, centre=None, axis=None):
+    """Weighted rigid fit ``R @ source + t ~ target``: free (Kabsch), about a fixed ``centre``
+    (rotation only), or about ``axis`` through ``centre`` (one angle). Returns (R, t)."""
+    w = weight / weight.sum()
+    if centre is None:
+        cs, ct = w @ source, w @ target
+    else:
+        cs = ct = np.asarray(centre, dtype=float)
+    a, b = source - cs, target - ct
+    if axis is not None:
+        a = a - np.outer(a @ axis, axis)
+        b = b - np.outer(b @ axis, axis)
+        sin = float(np.sum(w * (np.cross(a, b) @ axis)))
+        cos = float(np.sum(w * np.sum(a * b, axis=1)))
+        theta = np.arctan2(sin, cos)
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        rot = np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * (k @ k)
+    else:
+        h = (a * w[:, None]).T @ b
+        u, _, vt = np.linalg.svd(h)
+        d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+        rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return rot, ct - rot @ cs
+
+
+def fit_bone_motions(vertices, weights, rotation, translation, targets, mode: str = "rigid",
+                     heads=None, axes=None, bones=None, min_weight: float = 0.05,
+                     sweeps: int = 1):
+    """One frame's bone motions refitted to surface targets (skinning decomposition's bone
+    update, Le & Deng 2012 sec. 3.2): bone by bone, the others held, the weighted Procrustes
+    fit of ``w_vb (R x_v + t)`` to what the other bones leave of each vertex's target.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float array
+        The rest mesh.
+    weights : (V, B) float array
+    rotation, translation : (B, 3, 3), (B, 3) float arrays
+        The frame's starting bone motions.
+    targets : (V, 3) float array
+        :func:`surface_targets` (NaN rows are ignored).
+    mode : {"rigid", "pivot", "twist"}
+        "rigid": free rotation and translation; "pivot": rotation about the bone's head
+        (``heads``); "twist": rotation about the bone's axis ``axes`` through its head only,
+        which keeps every joint where it is.
+    heads, axes : (B, 3) float arrays
+        The frame's bone heads and unit bone directions (for "pivot" and "twist").
+    bones : iterable of int, optional
+        The bones refitted (default all).
+    min_weight : float
+        Vertices a bone moves less than this share are left out of its fit.
+    sweeps : int
+        Passes over the bones.
+
+    Returns
+    -------
+    rotation, translation : refitted copies
+    """
+    rotation = np.array(rotation, dtype=float, copy=True)
+    translation = np.array(translation, dtype=float, copy=True)
+    valid = np.isfinite(targets[:, 0])
+    bones = range(weights.shape[1]) if bones is None else list(bones)
+    carried = np.tensordot(vertices, rotation, axes=([1], [2])) + translation[None]  # (V, B, 3)
+    blended = np.einsum("vb,vbi->vi", weights, carried, optimize=True)
+    for _ in range(int(sweeps)):
+        for b in bones:
+            rows = np.flatnonzero(valid & (weights[:, b] >= min_weight))
+            if rows.size < 3:
+                continue
+            wb = weights[rows, b]
+            own = carried[rows, b]
+            # What the other bones leave of each target, per unit of this bone's weight.
+            goal = (targets[rows] - blended[rows] + wb[:, None] * own) / wb[:, None]
+            if mode == "rigid":
+                rot, t = _procrustes(vertices[rows], goal, wb ** 2)
+            else:
+                # About the head: fit the carried points themselves, then compose.
+                rot_d, t_d = _procrustes(own, goal, wb ** 2, centre=heads[b],
+                                         axis=axes[b] if mode == "twist" else None)
+                rot, t = rot_d @ rotation[b], rot_d @ translation[b] + t_d
+            rotation[b], translation[b] = rot, t
+            moves = np.flatnonzero(weights[:, b] > 0)
+            moved = vertices[moves] @ rot.T + t
+            blended[moves] += weights[moves, b, None] * (moved - carried[moves, b])
+            carried[moves, b] = moved
+    return rotation, translation
+
+
 def smooth_weights(weights: np.ndarray, faces: np.ndarray, steps: int = 3,
                    rate: float = 0.5) -> np.ndarray:
     """Mesh-Laplacian diffusion of weights (rows renormalised)."""
@@ -159,14 +290,28 @@ def relax_stretch(vertices, faces, weights, rotation, translation, limit: float 
     adj = vertex_adjacency(len(weights), faces)
     degree = np.asarray(adj.sum(axis=1)).ravel()
     mean_op = sparse.diags(np.where(degree > 0, 1.0 / np.maximum(degree, 1), 0.0)) @ adj
+    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]],
+                                              faces[:, [2, 0]]]), axis=1), axis=0)
+    rest_len = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    # As stretched_faces: sliver edges count as half the median edge long.
+    rest_len = np.maximum(rest_len, max(0.5 * float(np.median(rest_len)), 1e-12))
+    # Every frame's skinning as one product: posed[f] = [w x, w] (V, 4B) @ motion[f] (4B, 3).
+    n_f, n_b = len(rotation), weights.shape[1]
+    motion = np.concatenate([np.swapaxes(rotation, 2, 3), translation[:, :, None, :]], axis=2)
+    motion = motion.transpose(1, 2, 0, 3).reshape(4 * n_b, n_f * 3)
+    homo = np.concatenate([vertices, np.ones((len(vertices), 1))], axis=1)
     for _ in range(int(rounds)):
-        flagged = np.zeros(len(weights), dtype=bool)
-        for f in range(len(rotation)):
-            posed = skin(vertices, weights, rotation[f], translation[f])
-            mask, _ = stretched_faces(faces, vertices, posed, limit=limit)
-            flagged[faces[mask].ravel()] = True
-        if not flagged.any():
+        lift = (weights[:, :, None] * homo[:, None, :]).reshape(len(weights), 4 * n_b)
+        long = np.zeros(len(edges), dtype=bool)
+        for start in range(0, n_f, 32):                 # 32 frames at a time bound the memory
+            cols = slice(3 * start, 3 * min(start + 32, n_f))
+            posed = (lift @ motion[:, cols]).reshape(len(weights), -1, 3)
+            length = np.linalg.norm(posed[edges[:, 0]] - posed[edges[:, 1]], axis=2)  # (E, F')
+            long |= (length > limit * rest_len[:, None]).any(axis=1)
+        if not long.any():
             break
+        flagged = np.zeros(len(weights), dtype=bool)
+        flagged[edges[long].ravel()] = True
         region = flagged | (adj @ flagged.astype(float) > 0)
         for _ in range(int(steps)):
             averaged = mean_op @ weights
@@ -175,10 +320,97 @@ def relax_stretch(vertices, faces, weights, rotation, translation, limit: float 
     return weights / np.where(total > 0, total, 1.0)
 
 
+def backward_targets(posed, faces, cloud, limit: float, forward=None):
+    """Targets that also cover the captured surface: every captured point pulls its nearest
+    posed vertex (normals agreeing, within ``limit``); a vertex's pull is the mean of its points,
+    averaged with its own nearest point ``forward`` where it has both.
+
+    The forward targets alone (:func:`surface_targets`) leave captured surface that no vertex
+    is nearest to -- a skirt swung away from the legs that carry it -- without any pull; the
+    symmetric chamfer counts both directions, so the fit does too.
+
+    Returns
+    -------
+    (V, 3) float array (NaN rows where neither direction gives a target)
+    """
+    points, snormals = cloud
+    n_v = len(posed)
+    normals = _vertex_normals(posed, faces)
+    dist, idx = cKDTree(posed).query(points, distance_upper_bound=limit)
+    ok = np.isfinite(dist)
+    ok[ok] = np.einsum("nc,nc->n", snormals[ok], normals[idx[ok]]) > 0.0
+    count = np.bincount(idx[ok], minlength=n_v).astype(float)
+    total = np.stack([np.bincount(idx[ok], points[ok, c], minlength=n_v) for c in range(3)], 1)
+    back = np.full((n_v, 3), np.nan)
+    has = count > 0
+    back[has] = total[has] / count[has, None]
+    if forward is None:
+        return back
+    both = has & np.isfinite(forward[:, 0])
+    out = np.where(np.isfinite(forward[:, :1]), forward, back)
+    out[both] = 0.5 * (forward[both] + back[both])
+    return out
+
+
+def carried_distances(vertices, normals, rotation, translation, bones, clouds, trees,
+                      limit: float, neighbours: int = 8):
+    """How far each vertex, carried rigidly by each of its candidate bones, lands from each
+    captured frame's surface (the nearest point with an agreeing normal).
+
+    Parameters
+    ----------
+    vertices, normals : (V, 3) float arrays
+        The rest mesh and its vertex normals.
+    rotation, translation : (F, B, 3, 3), (F, B, 3) float arrays
+    bones : (V, K) int array
+        Each vertex's candidate bones.
+    clouds, trees : sequences of length F
+        :func:`_surface_samples` of each frame and a ``cKDTree`` of its points.
+    limit : float
+        Distances are capped here (no agreeing point within it counts as ``limit``).
+
+    Returns
+    -------
+    (F, V, K) float array
+    """
+    n_v, k = bones.shape
+    out = np.full((len(clouds), n_v, k), float(limit))
+    flat = bones.ravel()
+    rep = np.repeat(np.arange(n_v), k)
+    for f, (cloud, tree) in enumerate(zip(clouds, trees)):
+        pos = np.einsum("nij,nj->ni", rotation[f][flat], vertices[rep]) + translation[f][flat]
+        nrm = np.einsum("nij,nj->ni", rotation[f][flat], normals[rep])
+        dist, idx = tree.query(pos, k=neighbours, distance_upper_bound=limit)
+        ok = np.isfinite(dist)
+        idx_c = np.where(ok, idx, 0)
+        ok &= np.einsum("nkc,nc->nk", cloud[1][idx_c], nrm) > 0.0
+        best = np.where(ok, dist, np.inf).min(axis=1)
+        out[f] = np.minimum(best, limit).reshape(n_v, k)
+    return out
+
+
+def twist_bones(parents, pose) -> np.ndarray:
+    """Bones whose roll about their own axis the result can carry per frame (``extras['twist']``
+    of their head joint): bones whose head joint has one child. A branching bone's rotation
+    (pelvis, chest) follows its children and a leaf's short bone its parent's
+    (:func:`core.output.bvh_export.solve_pose`).
+
+    Parameters
+    ----------
+    parents : sequence of int
+        The result's joint parents.
+    pose : core.output.bvh_export.SkeletonPose
+    """
+    parents = np.asarray(parents, dtype=int)
+    return np.array([b for b in range(pose.n_bones) if pose.tail_joint[b] >= 0
+                     and np.count_nonzero(parents == pose.head_joint[b]) == 1], dtype=int)
+
+
 def refine_weights(vertices, faces, weights, rotation, translation, surfaces, height: float,
                    iterations: int = 3, candidates: int = 6, max_distance: float = 0.05,
                    prior: float = 0.05, sum_weight: float = 3.0, smooth_steps: int = 3,
-                   samples: int = 30000, bone_distance=None, progress=None) -> np.ndarray:
+                   samples: int = 30000, bone_distance=None, progress=None,
+                   bidirectional: bool = False, twist=None, return_motions: bool = False):
     """Weights (V, B) fitted to captured surfaces without vertex correspondence.
 
     Parameters
@@ -216,13 +448,23 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
         are its nearest ones.
     progress : callable, optional
         Called as ``progress(done, total)`` after each frame of each round.
+    bidirectional : bool
+        Targets from both directions (:func:`backward_targets`).
+    twist : tuple (bones, heads, axes), optional
+        Refit, before each round's weights, the roll of these bones about their axes through
+        their heads on every frame (:func:`fit_bone_motions` "twist": no joint moves); ``heads``
+        and ``axes`` are (F, B, 3). The frames' rotations are then returned too.
+    return_motions : bool
+        Return ``(weights, rotation, translation)``.
 
     Returns
     -------
-    (V, B) float array
+    (V, B) float array, or the tuple with the refitted (F, B, 3, 3) and (F, B, 3) motions
     """
     vertices = np.asarray(vertices, dtype=float)
     weights = np.asarray(weights, dtype=float)
+    rotation = np.array(rotation, dtype=float, copy=True)
+    translation = np.array(translation, dtype=float, copy=True)
     n_v, n_b = weights.shape
     n_f = len(surfaces)
     if rotation.shape[:2] != (n_f, n_b) or len(vertices) != n_v:
@@ -238,17 +480,15 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
         targets = np.full((n_f, n_v, 3), np.nan)
         for f in range(n_f):
             posed = skin(vertices, weights, rotation[f], translation[f])
-            normals = _vertex_normals(posed, faces)
-            dist, idx = trees[f].query(posed, k=8, distance_upper_bound=limit)
-            points, snormals = clouds[f]
-            ok = np.isfinite(dist)
-            idx_c = np.where(ok, idx, 0)
-            agree = np.einsum("vkc,vc->vk", snormals[idx_c], normals) > 0.0
-            good = ok & agree
-            first = np.argmax(good, axis=1)
-            has = good[np.arange(n_v), first]
-            chosen = idx_c[np.arange(n_v), first]
-            targets[f, has] = points[chosen[has]]
+            found = surface_targets(posed, faces, clouds[f], trees[f], limit)
+            if bidirectional:
+                found = backward_targets(posed, faces, clouds[f], limit, found)
+            if twist is not None:
+                bones, heads, axes = twist
+                rotation[f], translation[f] = fit_bone_motions(
+                    vertices, weights, rotation[f], translation[f], found, mode="twist",
+                    heads=heads[f], axes=axes[f], bones=bones)
+            targets[f] = found
             if progress is not None:
                 progress(it * n_f + f + 1, int(iterations) * n_f)
         new = np.zeros_like(weights)
@@ -273,4 +513,6 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
             total = sol.sum()
             new[v, c] = sol / total if total > 1e-9 else w0
         weights = smooth_weights(new, faces, steps=smooth_steps)
+    if return_motions:
+        return weights, rotation, translation
     return weights
