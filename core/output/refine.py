@@ -274,7 +274,7 @@ def smooth_weights(weights: np.ndarray, faces: np.ndarray, steps: int = 3,
 
 
 def relax_stretch(vertices, faces, weights, rotation, translation, limit: float = 2.0,
-                  rounds: int = 30, steps: int = 4) -> np.ndarray:
+                  rounds: int = 30, steps: int = 4, rings: int = 1) -> np.ndarray:
     """Even out the weights where faces stretch: vertices of edges longer than ``limit`` times
     their rest length on any of the given frames take their neighbours' mean weights (a few
     Laplacian steps restricted to them and their one-ring), round after round.
@@ -312,7 +312,9 @@ def relax_stretch(vertices, faces, weights, rotation, translation, limit: float 
             break
         flagged = np.zeros(len(weights), dtype=bool)
         flagged[edges[long].ravel()] = True
-        region = flagged | (adj @ flagged.astype(float) > 0)
+        region = flagged
+        for _ in range(int(rings)):
+            region = region | (adj @ region.astype(float) > 0)
         for _ in range(int(steps)):
             averaged = mean_op @ weights
             weights[region] = averaged[region]

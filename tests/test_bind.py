@@ -1,0 +1,173 @@
+"""The bind fitted to captured frames (core/output/bind.py and its pieces in refine.py)."""
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from core.output import bind, refine, skinning
+from core.output.bvh_export import bvh_text, check_bvh_text, solve_pose
+from tests.test_refine import HEIGHT, _walk_result
+
+JOINT_WIDTH = 0.08          # the tube's true blend zone (logistic scale, in tube lengths)
+
+
+def _tube(n_len, n_round, radius=0.12, length=2.0):
+    """Closed tube along x from -length/2 to length/2 (an open grid plus two cap fans)."""
+    xs = np.linspace(-length / 2, length / 2, n_len)
+    angles = np.linspace(0, 2 * np.pi, n_round, endpoint=False)
+    ring = np.stack([np.zeros_like(angles), radius * np.cos(angles), radius * np.sin(angles)], 1)
+    verts = np.concatenate([ring + [x, 0, 0] for x in xs]
+                           + [[[xs[0], 0, 0], [xs[-1], 0, 0]]])
+    faces = []
+    for i in range(n_len - 1):
+        for j in range(n_round):
+            a, b = i * n_round + j, i * n_round + (j + 1) % n_round
+            faces += [[a, b, a + n_round], [b, b + n_round, a + n_round]]
+    cap0, cap1 = n_len * n_round, n_len * n_round + 1
+    last = (n_len - 1) * n_round
+    for j in range(n_round):
+        faces += [[cap0, (j + 1) % n_round, j], [cap1, last + j, last + (j + 1) % n_round]]
+    mesh = trimesh.Trimesh(verts, np.array(faces), process=False)
+    mesh.fix_normals()
+    return np.asarray(mesh.vertices), np.asarray(mesh.faces)
+
+
+def _true_weights(verts):
+    w1 = 1.0 / (1.0 + np.exp(-verts[:, 0] / JOINT_WIDTH))
+    return np.stack([1.0 - w1, w1], axis=1)
+
+
+def _bends(angles):
+    """Motions (F, 2, ...) of two bones meeting at the origin: bone 1 turned by each angle
+    (degrees) about z, bone 0 still."""
+    rot = np.tile(np.eye(3), (len(angles), 2, 1, 1))
+    rot[:, 1] = Rotation.from_euler("z", np.asarray(angles, float)[:, None], degrees=True).as_matrix()
+    return rot, np.zeros((len(angles), 2, 3))
+
+
+def test_bone_fit_recovers_rigid_motions_and_roll():
+    """Skinning decomposition's bone update: free rigid motions of blended vertices come back
+    exactly; the roll-only fit turns bones about their axes and moves no head."""
+    rng = np.random.default_rng(0)
+    verts = rng.normal(size=(300, 3))
+    weights = np.zeros((300, 2))
+    weights[:150, 0] = weights[150:, 1] = 1.0
+    weights[130:170] = 0.5
+    rot = Rotation.random(2, random_state=1).as_matrix()
+    trans = rng.normal(size=(2, 3))
+    targets = refine.skin(verts, weights, rot, trans)
+    r, t = np.tile(np.eye(3), (2, 1, 1)), np.zeros((2, 3))
+    for _ in range(30):
+        r, t = refine.fit_bone_motions(verts, weights, r, t, targets)
+    assert np.allclose(r, rot, atol=1e-6) and np.allclose(t, trans, atol=1e-6)
+
+    heads = np.array([[0.0, 0, 0], [1.0, 0.5, 0]])
+    axes = np.array([[0.0, 0, 1], [1.0, 0, 0]])
+    turn = Rotation.from_rotvec(axes * np.array([[0.4], [-0.7]])).as_matrix()
+    targets = refine.skin(verts, weights, turn, heads - np.einsum("bij,bj->bi", turn, heads))
+    targets[::7] = np.nan                                   # vertices without a target
+    r, t = refine.fit_bone_motions(verts, weights, np.tile(np.eye(3), (2, 1, 1)),
+                                   np.zeros((2, 3)), targets, mode="twist", heads=heads,
+                                   axes=axes, sweeps=30)
+    assert np.allclose(r, turn, atol=1e-6)
+    assert np.allclose(np.einsum("bij,bj->bi", r, heads) + t, heads, atol=1e-9)
+    angles = bind.twist_angles(r[None], np.tile(np.eye(3), (1, 2, 1, 1)), axes[None], [0, 1])
+    assert angles[0] == pytest.approx([0.4, -0.7], abs=1e-6)
+
+
+def test_refinement_recovers_known_weights_without_correspondence():
+    """A tube skinned with known weights across a joint, bent on a few frames; the captured
+    surfaces are a differently tessellated tube posed with those weights (no vertex of the
+    rest mesh has a counterpart). From a hard split in the wrong place, the refined weights
+    come back close to the true ones."""
+    verts, faces = _tube(61, 20)
+    truth = _true_weights(verts)
+    angles = [-70, -40, 40, 70, 90]
+    rot, trans = _bends(angles)
+    c_verts, c_faces = _tube(83, 27)
+    c_truth = _true_weights(c_verts)
+    surfaces = [trimesh.Trimesh(refine.skin(c_verts, c_truth, rot[f], trans[f]), c_faces,
+                                process=False) for f in range(len(angles))]
+    start = np.stack([verts[:, 0] < 0.25, verts[:, 0] >= 0.25], axis=1).astype(float)
+    refined = refine.refine_weights(verts, faces, start, rot, trans, surfaces, height=2.0,
+                                    iterations=8, samples=20000)
+    near = np.abs(verts[:, 0]) < 0.4                       # the joint and the wrong split
+    before = np.abs(start - truth)[near, 1].mean()
+    after = np.abs(refined - truth)[near, 1].mean()
+    assert after < 0.35 * before, (before, after)          # measured 0.32 -> 0.08
+    assert after < 0.1
+    assert np.all(refined >= 0) and np.allclose(refined.sum(axis=1), 1.0)
+
+
+def test_segmentation_reads_the_rigid_parts_off_the_surfaces():
+    """Each vertex goes to the bone that carries it onto the captured surfaces: on the bent
+    tube, the vertices away from the joint land on their true bone whatever the distance rule
+    would say (here the rest distances are swapped: the nearest bone is the wrong one)."""
+    verts, faces = _tube(61, 20)
+    rot, trans = _bends([-60, 45, 80])
+    truth = _true_weights(verts)
+    surfaces = [trimesh.Trimesh(refine.skin(verts, truth, rot[f], trans[f]), faces,
+                                process=False) for f in range(3)]
+    clouds = [refine._surface_samples(s, 20000, seed=f) for f, s in enumerate(surfaces)]
+    trees = [refine.cKDTree(c[0]) for c in clouds]
+    dist = skinning.segment_distances(verts, np.array([[-1.0, 0, 0], [0, 0, 0]]),
+                                      np.array([[0.0, 0, 0], [1, 0, 0]]))[:, ::-1]
+    weights = bind.segment_by_motion(verts, faces, rot, trans, clouds, trees, 2.0, dist,
+                                     steps=0)
+    away = np.abs(verts[:, 0]) > 0.15
+    assert np.mean(weights[away].argmax(axis=1) == truth[away].argmax(axis=1)) > 0.98
+
+
+def test_fitted_roll_is_what_the_exported_armature_carries():
+    """The roll the bind fits goes into ``extras['twist']``: solve_pose (the armature's, the
+    BVH's and the FBX's rotations) then returns the fitted rotations, the joints stay where
+    they were, and the BVH's own check still reproduces them."""
+    result, _ = _walk_result(12)
+    pose, rot, trans = refine.bone_motions(result)
+    bones = refine.twist_bones(result.parents, pose)
+    assert len(bones) > 0
+    axes = bind.bone_axes(pose, rot)
+    angles = np.radians(25.0) * np.sin(np.arange(12)[:, None] * 0.7 + np.arange(len(bones)))
+    angles[pose.rest_index] = 0.0
+    rot2, trans2 = bind.with_twist(rot, trans, pose.head, axes, angles, bones)
+    positions = np.array(result.positions, copy=True)
+    result.extras["twist"] = bind.twist_extras(result, pose, rot2, bones)
+    again = solve_pose(result)
+    assert np.allclose(again.rotation, rot2, atol=1e-9)
+    assert np.allclose(again.rest_matrix, pose.rest_matrix, atol=1e-9)
+    assert np.array_equal(result.positions, positions)
+    check_bvh_text(bvh_text(result), result)                # raises if a joint moves
+
+
+def test_bind_of_a_synthetic_capture_holds():
+    """The whole bind on the synthetic walk (marching cubes per frame: no correspondence):
+    the bound mesh stays close to frames it was not fitted to, no face tears, the joints do
+    not move and the returned motions are the ones the result with the new twist gives."""
+    from core.synthetic import body
+    result, canonical = _walk_result(16)
+    shape = body.Body(HEIGHT, voxel=HEIGHT / 40)
+    rest = shape.mesh(canonical[0])
+    positions = np.array(result.positions, copy=True)
+    steps = bind.fit_bind(result, rest, lambda f: shape.mesh(canonical[f - 1]),
+                          fit_frames=[1, 5, 9, 13], height=HEIGHT)
+    messages = []
+    while True:
+        try:
+            done, total, message = next(steps)
+            messages.append(message)
+            assert 0 < done <= total
+        except StopIteration as stop:
+            weights, twist, rot, trans = stop.value
+            break
+    assert len(messages) >= 16
+    assert np.all(weights >= 0) and np.allclose(weights.sum(axis=1), 1.0)
+    result.extras["twist"] = twist
+    assert np.allclose(refine.bone_motions(result)[1], rot, atol=1e-9)
+    assert np.array_equal(result.positions, positions)
+    verts = np.asarray(rest.vertices)
+    for f in (3, 7, 11, 15):                                 # frames not among the fitted
+        posed = refine.skin(verts, weights, rot[f], trans[f])
+        mesh = trimesh.Trimesh(posed, rest.faces, process=False)
+        assert refine.chamfer(mesh, shape.mesh(canonical[f]), samples=4000) / HEIGHT < 0.015
+        assert refine.stretched_faces(rest.faces, verts, posed)[1].max() < 3.0
