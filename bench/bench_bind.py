@@ -53,7 +53,7 @@ def evaluate(capture, rest, weights, rot, trans, result, frames, samples):
     return np.array(chamfers), worst_ratio, stretched
 
 
-def bench(name, folder, result_path, every, fit_frames, samples, twist=True):
+def bench(name, folder, result_path, every, fit_frames, samples, twist=True, roll_every=1):
     t0 = time.time()
     result = read_result(result_path)
     capture = open_capture(folder)
@@ -71,7 +71,7 @@ def bench(name, folder, result_path, every, fit_frames, samples, twist=True):
                           lambda f: capture.load(capture.frames.index(f)) if f in available
                           else None,
                           pipeline._refine_frames(result, capture, fit_frames), height,
-                          twist=twist)
+                          twist=twist, roll_every=roll_every)
     while True:
         try:
             next(steps)
@@ -102,6 +102,8 @@ def main(argv=None) -> int:
     parser.add_argument("--every", type=int, default=8, help="score every N-th frame")
     parser.add_argument("--fit-frames", type=int, default=24, help="frames the refinement fits")
     parser.add_argument("--samples", type=int, default=20000, help="chamfer samples a side")
+    parser.add_argument("--roll-every", type=int, default=1,
+                        help="fit the roll on every N-th frame (interpolated between)")
     parser.add_argument("--no-twist", action="store_true",
                         help="keep the result's bone roll (fit the weights only)")
     args = parser.parse_args(argv)
@@ -111,7 +113,7 @@ def main(argv=None) -> int:
             print(f"{name:14s} skipped: no {path}")
             continue
         bench(name, Path(args.realdata) / name, path, args.every, args.fit_frames, args.samples,
-              twist=not args.no_twist)
+              twist=not args.no_twist, roll_every=args.roll_every)
     return 0
 
 

@@ -12,8 +12,9 @@ so the interface redraws and Esc cancels, the batch command and ``execute()`` dr
 5-7. per interval the initial model, graph deformation and correlation clustering, their
      integration, and the integrated structure fitted to every frame and named for
      retargeting (:mod:`core.kinematics.integrate`, with :mod:`core.human`),
-     then skinning weights of the rest frame (:mod:`core.output.skinning`) refined against the
-     captured frames (:mod:`core.output.refine`).
+     then the bind (:mod:`core.output.bind`): skinning weights of the rest frame fitted to
+     the captured frames, and the bones' roll fitted on every frame into the result's
+     ``extras["twist"]`` (the joints' positions are not changed).
 """
 
 from __future__ import annotations
@@ -191,8 +192,8 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
                           capture=capture)
 
 
-#: Captured frames the bind is refined against (evenly spread; the rest frame's weights are the
-#: start). 24 frames keep the refinement to about a minute on a 20k-vertex mesh.
+#: Captured frames the bind's weights are fitted to (evenly spread; the roll is then fitted on
+#: every frame). Samba: 24 -> 48 frames changes the mean chamfer by 0.01% H (1.13 -> 1.14).
 REFINE_FRAMES = 24
 
 

@@ -143,14 +143,15 @@ def test_fitted_roll_is_what_the_exported_armature_carries():
 def test_bind_of_a_synthetic_capture_holds():
     """The whole bind on the synthetic walk (marching cubes per frame: no correspondence):
     the bound mesh stays close to frames it was not fitted to, no face tears, the joints do
-    not move and the returned motions are the ones the result with the new twist gives."""
+    not move and the returned motions are the ones the result with the new twist gives. The
+    roll is fitted on every second frame, so the scored frames carry interpolated roll."""
     from core.synthetic import body
     result, canonical = _walk_result(16)
     shape = body.Body(HEIGHT, voxel=HEIGHT / 40)
     rest = shape.mesh(canonical[0])
     positions = np.array(result.positions, copy=True)
     steps = bind.fit_bind(result, rest, lambda f: shape.mesh(canonical[f - 1]),
-                          fit_frames=[1, 5, 9, 13], height=HEIGHT)
+                          fit_frames=[1, 5, 9, 13], height=HEIGHT, roll_every=2)
     messages = []
     while True:
         try:

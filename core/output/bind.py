@@ -169,7 +169,7 @@ def twist_angles(rotation, reference, axes, bones) -> np.ndarray:
 
 
 def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int = 6,
-             candidates: int = 10, twist: bool = True):
+             candidates: int = 10, twist: bool = True, roll_every: int = 1):
     """The bind of a result's rest mesh, as a generator of progress.
 
     Yields ``(done, total, message)`` and returns ``(weights, twist, rotation, translation)``:
@@ -193,6 +193,8 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         6 -> 10 candidates 1.13 -> 1.11% H).
     twist : bool
         Fit the bones' roll (and return it for the result).
+    roll_every : int
+        Fit the roll on every this many frames, the angles interpolated between.
     """
     pose, rotation, translation = refine.bone_motions(result)
     vertices = np.asarray(rest_mesh.vertices, dtype=float)
@@ -204,12 +206,14 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
     axes = bone_axes(pose, rotation)
     bones = refine.twist_bones(result.parents, pose) if twist else np.zeros(0, dtype=int)
     total = len(fit_frames) + n_frames + 2
-    surfaces = []
+    surfaces, rows = [], []
     for k, frame in enumerate(fit_frames):
-        surfaces.append(load(frame))
+        surface = load(frame)
+        if surface is not None:
+            surfaces.append(surface)
+            rows.append(result.frames.index(frame))
         yield k + 1, total, f"captured surface of frame {frame}"
     if surfaces:
-        rows = [result.frames.index(f) for f in fit_frames]
         clouds = [refine._surface_samples(s, 30000, seed=f) for f, s in enumerate(surfaces)]
         trees = [cKDTree(c[0]) for c in clouds]
         weights = segment_by_motion(vertices, faces, rotation[rows], translation[rows], clouds,
@@ -225,7 +229,9 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         seen = np.zeros(n_frames, dtype=bool)
         seen[pose.rest_index] = True              # the rest frame's rotations are the identity
         for f, frame in enumerate(result.frames):
-            surface = None if f == pose.rest_index else load(frame)
+            step = max(int(roll_every), 1)
+            skip = f == pose.rest_index or (f % step != step // 2 and f != n_frames - 1)
+            surface = None if skip else load(frame)
             if surface is not None:
                 rot_out[f], trans_out[f] = fit_frame_twist(
                     vertices, faces, weights, rotation[f], translation[f], heads[f], axes[f],
@@ -233,9 +239,10 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
                 seen[f] = True
             yield len(fit_frames) + 3 + f, total, f"roll of the bones on frame {frame}"
         # Frames without a captured surface take their neighbours' roll (angles interpolated).
-        angles = np.unwrap(twist_angles(rot_out, rotation, axes, bones), axis=0)
         known = np.flatnonzero(seen)
-        angles = np.stack([np.interp(np.arange(n_frames), known, angles[known, k])
+        angles = np.unwrap(twist_angles(rot_out[known], rotation[known], axes[known], bones),
+                           axis=0)
+        angles = np.stack([np.interp(np.arange(n_frames), known, angles[:, k])
                            for k in range(len(bones))], axis=1)
         rot_out, trans_out = with_twist(rotation, translation, heads, axes, angles, bones)
     weights = refine.relax_stretch(vertices, faces, weights, rot_out, trans_out)

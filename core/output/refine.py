@@ -20,6 +20,13 @@ the nearest point of that frame's captured surface to the vertex as the current 
 5. :func:`relax_stretch`: where faces still stretch on the fitted frames, the weights are
    evened out until they bend instead (loose garments follow the nearby limbs without tearing).
 
+The same closest points refit bone motions (:func:`fit_bone_motions`: skinning decomposition's
+bone update, free, about the head, or the roll about the bone's axis only, which moves no
+joint); :func:`carried_distances` measures how far each bone carries each vertex from the
+captured surfaces (the segmentation of :mod:`core.output.bind`), and :func:`backward_targets`
+adds the captured surface's pull on its nearest vertices (tried; samba 1.35 -> 1.34% H, not
+used by the bind).
+
 :func:`stretched_faces` finds faces whose edges grow beyond a factor of their rest length and
 :func:`chamfer` measures a posed mesh against a captured surface; ``bench/bench_bind.py`` prints
 both per capture.
@@ -277,13 +284,15 @@ def relax_stretch(vertices, faces, weights, rotation, translation, limit: float 
                   rounds: int = 30, steps: int = 4, rings: int = 1) -> np.ndarray:
     """Even out the weights where faces stretch: vertices of edges longer than ``limit`` times
     their rest length on any of the given frames take their neighbours' mean weights (a few
-    Laplacian steps restricted to them and their one-ring), round after round.
+    Laplacian steps restricted to them and their ``rings``-ring), round after round; every
+    frame's skinning is one matrix product per round, so all of a result's frames can be given.
 
     Neighbouring vertices that follow different bones pull a face long (a skirt between the
     legs); following a blend of them it bends instead. ``limit`` is below the tear criterion
     (3x) so the rounds stop with a margin (samba: 2.5 and 12 rounds leave 778 faces beyond 3x,
     2.0 and 30 rounds 128; the rest join parts that touch in the rest frame, a hand fused to
-    the hip).
+    the hip). With the bind's weights on all 175 samba frames: ``rings`` 1 leaves 20 faces
+    beyond 3x at mean chamfer 1.25% H, 6 leaves 4 at 1.33% H.
     """
     weights = np.array(weights, dtype=float, copy=True)
     faces = np.asarray(faces, dtype=np.int64)
