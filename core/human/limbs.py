@@ -272,28 +272,42 @@ def _parents_first(names, parents, targets, weights):
     return ([names[j] for j in order], new_parents, targets[:, order], weights[:, order])
 
 
-#: The shoulder (glenohumeral) joint below the neck's base, in body heights (Winter: shoulder
-#: height 0.818 H, neck base 0.830 H; the CMU skeletons 0.01-0.03 H).
-SHOULDER_DROP = 0.015
 #: Upper-arm radius, in body heights: the middle of the adult range 0.026-0.036 H
 #: (:data:`core.synthetic.body.RANGES`). The joint lies this far inside the shoulder's outer
-#: surface; the range's half width (0.005 H) bounds the error this adds.
+#: surface and below its top; the range's half width (0.005 H) bounds the error this adds.
 UPPER_ARM_RANGE = (0.026, 0.036)
 UPPER_ARM_RADIUS = 0.5 * sum(UPPER_ARM_RANGE)
 #: Half the distance between the shoulder joints, in body heights: 0.105-0.13 H (adult
 #: shoulder width 0.21-0.26 H between the joints, :data:`core.synthetic.body.RANGES`).
 SHOULDER_HALF_WIDTH = (0.105, 0.13)
+#: Levels along the trunk, relative to the neck joint's target, searched for the shoulder's
+#: top (body heights): where an arm lies against the trunk the neck's target sits up to about
+#: 0.1 H off its place, and the shoulder joint lies 0.01-0.03 H below the neck's base (Winter:
+#: 0.818 H and 0.830 H) and the chin 0.06 H above it.
+SHOULDER_LEVELS = (0.12, -0.15)
+#: The neck's waist (the narrowest slice above the shoulders) is looked for above this level.
+NECK_WAIST_BELOW = -0.02
+#: Least radius of a neck, in body heights (adult neck girth about 0.2 H: radius 0.03 H; a
+#: slice narrower than this at the waist is not across the neck).
+NECK_RADIUS = 0.02
+#: Farthest the shoulder's top lies below the neck's waist, in body heights (the neck's whole
+#: length, Winter 0.05 H, with the shoulder's slope).
+NECK_TO_SHOULDER = 0.08
+#: Farthest a measured shoulder lies from its median place in the chest's frame, in body
+#: heights: a full shrug lifts it about 0.04 H (the clavicle's 0.12 H turned by 20 degrees).
+SHRUG = 0.05
+#: Steepest lean of the trunk (hips -> neck targets) from the vertical, in degrees, at which the
+#: shoulders are measured across it. Bent further over (picking something up), the targets'
+#: trunk axis was measured 20-40 degrees off the true one on the corpus, and a slice across a
+#: wrong axis cuts the shoulder obliquely; those frames keep their targets.
+UPRIGHT = 20.0
+#: Where the shoulders' line is measured: the upper chest, with the upper arms, is widest
+#: across (0.10 H below the neck's base, between the shoulders and the armpits).
+CHEST_LEVEL = -0.10
 #: Ray directions around the shoulders' line searched for the shoulder's outer surface
-#: (degrees): the slice's long axis wanders from the line between the shoulder joints by the
-#: arms' swing in it.
+#: (degrees): the chest slice's long axis wanders from the line between the shoulder joints by
+#: the arms' swing in it.
 SHOULDER_FAN = np.radians(np.arange(-15.0, 15.1, 5.0))
-
-
-def _slice(occupancy, centre, axis):
-    """The body's voxel centres within a voxel of the plane through ``centre`` across ``axis``."""
-    idx = np.argwhere(occupancy.grid)
-    pts = occupancy.origin + occupancy.pitch * idx
-    return pts[np.abs((pts - centre) @ axis) <= occupancy.pitch]
 
 
 def _long_axis(points, axis):
@@ -318,30 +332,47 @@ def _left_votes(targets, weights, names):
     return out
 
 
-def shoulder_outer_surface(occupancy, centre, axis, lateral, height):
-    """Where the shoulder's outer surface is on one side: over a fan of rays from ``centre``
-    (on the trunk at the shoulders' level) in the plane across ``axis``, around ``lateral``,
-    the farthest first exit from the body, and its direction. Returns (distance, direction),
-    distance NaN where every ray leaves the anatomical range (an arm raised along the ray, or
-    no body there)."""
+def _exits(occupancy, centres, axis, lateral, reach):
+    """Per level (``centres`` (L, 3) on the trunk), the farthest first exit from the body over
+    the fan of rays around ``lateral`` across ``axis``, and its direction (L, 3)."""
     other = np.cross(axis, lateral)
     dirs = np.cos(SHOULDER_FAN)[:, None] * lateral + np.sin(SHOULDER_FAN)[:, None] * other
-    # the exit lies one upper-arm radius outside the joint: accept the whole adult range
+    step = 0.5 * occupancy.pitch
+    radii = np.arange(0.0, reach + 2 * step, step)
+    pts = centres[:, None, None, :] + dirs[None, :, None, :] * radii[None, None, :, None]
+    inside = occupancy.contains(pts.reshape(-1, 3)).reshape(len(centres), len(dirs),
+                                                           len(radii))
+    outside = ~inside
+    first = np.where(outside.any(axis=2), radii[np.argmax(outside, axis=2)], np.inf)
+    first[~inside[:, :, 0]] = np.nan                 # a ray that starts outside the body
+    best = np.argmax(np.nan_to_num(first, nan=-1.0, posinf=np.inf), axis=1)
+    rows = np.arange(len(centres))
+    return first[rows, best], dirs[best]
+
+
+def shoulder_on_surface(occupancy, centre, axis, lateral, height):
+    """One shoulder joint from the body's surface, or None (module docstring of
+    :func:`shoulders_from_surface`). ``centre`` is the trunk's centre at the neck target's
+    level, ``lateral`` the unit direction towards this shoulder across ``axis``."""
     lo = (SHOULDER_HALF_WIDTH[0] + UPPER_ARM_RANGE[0]) * height - occupancy.pitch
     hi = (SHOULDER_HALF_WIDTH[1] + UPPER_ARM_RANGE[1]) * height + occupancy.pitch
-    step = 0.5 * occupancy.pitch
-    radii = np.arange(0.0, hi + 4 * step, step)
-    pts = centre + dirs[:, None, :] * radii[None, :, None]
-    inside = occupancy.contains(pts.reshape(-1, 3)).reshape(len(dirs), len(radii))
-    if not inside[:, 0].any():
-        return np.nan, lateral
-    outside = ~inside
-    exits = np.where(outside.any(axis=1), radii[np.argmax(outside, axis=1)], np.inf)
-    k = int(np.argmax(np.where(np.isfinite(exits), exits, -1.0)))
-    distance = exits[k]
-    if not np.isfinite(distance) or distance > hi or distance < lo:
-        return np.nan, dirs[k]
-    return float(distance), dirs[k]
+    levels = np.arange(SHOULDER_LEVELS[0] * height, SHOULDER_LEVELS[1] * height,
+                       -occupancy.pitch)
+    exit_, _ = _exits(occupancy, centre + np.outer(levels, axis), axis, lateral, hi)
+    # down from the neck's waist to the first slice as wide as a shoulder
+    upper = np.flatnonzero(levels >= NECK_WAIST_BELOW * height)
+    waist = int(upper[np.argmin(np.nan_to_num(exit_[upper], nan=np.inf))])
+    wide = waist + np.flatnonzero(exit_[waist:] >= lo)
+    if len(wide) == 0 or wide[0] == waist or not exit_[waist] >= NECK_RADIUS * height:
+        return None                              # no shoulder, or no neck above it
+    if levels[waist] - levels[wide[0]] > NECK_TO_SHOULDER * height:
+        return None                              # the slice widens gradually: not a shoulder
+    level = levels[wide[0]] - UPPER_ARM_RADIUS * height
+    at = centre + level * axis
+    distance, direction = _exits(occupancy, at[None], axis, lateral, hi)
+    if not lo <= distance[0] <= hi:
+        return None                              # an arm raised along the shoulders' line
+    return at + (distance[0] - UPPER_ARM_RADIUS * height) * direction[0]
 
 
 #: Percentile over frames of the head top's height above the body's lowest point taken as the
@@ -369,17 +400,22 @@ def stature(names, targets, weights, occupancies, up=(0.0, 0.0, 1.0)):
     return float(np.percentile(values, STATURE_PERCENTILE)) if values else None
 
 
-def shoulders_from_surface(names, targets, weights, occupancies, height):
-    """Shoulder joint targets (``upper_arm.L/.R``) from each frame's surface, where the arm's
-    own branch cannot place them.
+def shoulders_from_surface(names, targets, weights, occupancies, height, up=(0.0, 0.0, 1.0)):
+    """Shoulder joint targets (``upper_arm.L/.R``) from each frame's surface.
 
     Where an arm lies against the trunk the pERG has no branch for its upper part, and its
-    shoulder is drawn into the chest. The shoulder's outer surface is still there: the body's
-    slice across the trunk (hips -> neck) ``SHOULDER_DROP`` below the neck's base is longest
-    from shoulder to shoulder; from its centre, rays along that long axis (a narrow fan, on the
-    side the paired joints' targets call left or right) leave the body farthest at the
-    shoulder, and the joint is ``UPPER_ARM_RADIUS`` inside that exit. Frames whose exit is
-    outside the anatomical shoulder width keep their target (an arm raised along the slice).
+    shoulder is drawn into the chest. The shoulder's surface is still there. Per frame, across
+    the trunk (hips -> neck targets): the body's slice through the upper chest
+    (``CHEST_LEVEL``) is longest from shoulder to shoulder, which gives the shoulders' line
+    and the trunk's centre. Going down the trunk from above the neck's target, rays from the
+    centre along that line (a narrow fan, on the side the legs call left or right) first
+    leave the body beyond the neck's width, within the anatomical shoulder range, at the top
+    of the shoulder; the joint is ``UPPER_ARM_RADIUS`` below that top and that far inside the
+    shoulder's outer surface at its own level. A side whose surface leaves the anatomical
+    range (an arm raised along the shoulders' line, a slice already that wide above the neck)
+    takes the median of the measured places in the chest's frame (the shoulder girdle moves
+    with the chest but for a shrug), and so does a measure farther than ``SHRUG`` from it.
+    Frames whose trunk leans more than ``UPRIGHT`` from ``up`` keep their targets.
 
     Returns a copy of ``targets`` with the measured shoulders, and the number of frames
     changed per side.
@@ -391,39 +427,179 @@ def shoulders_from_surface(names, targets, weights, occupancies, height):
     hips, neck = names.index("hips"), names.index("neck")
     axis = targets[:, neck] - targets[:, hips]
     axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
-    slices = {}
+    upright = axis @ np.asarray(up, dtype=float) >= np.cos(np.radians(UPRIGHT))
+    lines = {}
     for f, occupancy in enumerate(occupancies):
-        if occupancy is None or weights[f, neck] <= 0 or weights[f, hips] <= 0:
+        if occupancy is None or weights[f, neck] <= 0 or weights[f, hips] <= 0 \
+                or not upright[f]:
             continue
-        level = targets[f, neck] - SHOULDER_DROP * height * axis[f]
-        section = _slice(occupancy, level, axis[f])
-        if len(section) >= 10:
-            slices[f] = (section.mean(axis=0), _long_axis(section, axis[f]))
-        occupancy.release()
+        pts = occupancy.origin + occupancy.pitch * np.argwhere(occupancy.grid)
+        level = (pts - targets[f, neck]) @ axis[f] - CHEST_LEVEL * height
+        chest = pts[np.abs(level) <= occupancy.pitch]
+        if len(chest) >= 10:
+            centre = chest.mean(axis=0)
+            centre = centre - ((centre - targets[f, neck]) @ axis[f]) * axis[f]
+            lines[f] = (centre, _long_axis(chest, axis[f]))
+        else:
+            occupancy.release()
     # The long axis has no sign: keep it continuous from frame to frame (the shoulders turn
-    # little between frames), then point the whole run to the side the paired joints call left.
+    # little between frames), then point the whole run to the side the legs call left.
     votes = _left_votes(targets, weights, names)
     previous, score = None, 0.0
-    for f in sorted(slices):
-        centre, lateral = slices[f]
+    for f in sorted(lines):
+        centre, lateral = lines[f]
         if previous is not None and lateral @ previous < 0:
             lateral = -lateral
-        slices[f] = (centre, lateral)
+        lines[f] = (centre, lateral)
         previous = lateral
         score += float(votes[f] @ lateral)
     flip = -1.0 if score < 0 else 1.0
-    changed = {".L": 0, ".R": 0}
-    for f, (centre, lateral) in slices.items():
-        occupancy = occupancies[f]
-        lateral = flip * lateral
+    measured = {".L": {}, ".R": {}}
+    for f, (centre, lateral) in lines.items():
+        basis = _chest_basis(axis[f], flip * lateral)
         for side, sign in ((".L", 1.0), (".R", -1.0)):
-            j = names.index(f"upper_arm{side}")
-            if weights[f, j] <= 0:
+            if weights[f, names.index(f"upper_arm{side}")] <= 0:
                 continue
-            distance, direction = shoulder_outer_surface(occupancy, centre, axis[f],
-                                                         sign * lateral, height)
-            if np.isfinite(distance):
-                targets[f, j] = centre + (distance - UPPER_ARM_RADIUS * height) * direction
-                changed[side] += 1
-        occupancy.release()
+            joint = shoulder_on_surface(occupancies[f], centre, axis[f], sign * basis[0],
+                                        height)
+            if joint is not None:
+                measured[side][f] = basis @ (joint - centre)
+        occupancies[f].release()
+    # Where a frame's surface does not show the shoulder, it sits where the others put it in
+    # the chest's own frame: the shoulder girdle moves with the chest but for a shrug.
+    changed = {".L": 0, ".R": 0}
+    for side, found in measured.items():
+        typical = np.median(np.array(list(found.values())), axis=0) \
+            if len(found) >= ARM_MIN_FRAMES else None
+        if typical is not None:
+            found = {f: v for f, v in found.items()
+                     if np.linalg.norm(v - typical) <= SHRUG * height}
+        j = names.index(f"upper_arm{side}")
+        for f, (centre, lateral) in lines.items():
+            local = found.get(f, typical)
+            if weights[f, j] <= 0 or local is None:
+                continue
+            targets[f, j] = centre + _chest_basis(axis[f], flip * lateral).T @ local
+            changed[side] += 1
     return targets, changed
+
+
+def _chest_basis(axis, left):
+    """Rows: the body's left, forward-or-back and up (its trunk axis) directions."""
+    return np.array([left, np.cross(axis, left), axis])
+
+
+#: Deepest an elbow joint lies below the body's surface, in body heights: the elbow's own
+#: radius (forearm 0.020-0.030 H at the elbow, :data:`core.synthetic.body.RANGES`) with the
+#: upper arm's range on top (0.036 H at most): a target deeper than this is in the trunk.
+ELBOW_DEPTH = 0.045
+
+
+def elbows_from_arms(names, targets, weights, occupancies, height):
+    """Elbow targets (``forearm.L/.R``) where the graph drew them into the trunk.
+
+    With the shoulder (``upper_arm``) and the wrist (``hand``) in place, the elbow lies on the
+    circle where the upper arm's and the forearm's spheres meet; of that circle the point
+    farthest from the trunk's axis (hips -> neck) is the elbow's (it points away from the body
+    as the arm bends). The two lengths are the medians over the frames whose elbow target lies
+    no deeper than ``ELBOW_DEPTH`` (else Winter's 0.186 : 0.146 of the longest shoulder-wrist
+    span). Elbow targets deeper than that are replaced.
+
+    Returns a copy of ``targets`` and the number of frames changed per side.
+    """
+    needed = ("hips", "neck")
+    if not all(n in names for n in needed) or occupancies is None:
+        return targets, {}
+    targets = np.array(targets, dtype=float)
+    hips, neck = names.index("hips"), names.index("neck")
+    changed = {}
+    for side in (".L", ".R"):
+        keys = [f"upper_arm{side}", f"forearm{side}", f"hand{side}"]
+        if not all(k in names for k in keys):
+            continue
+        s, e, w = (names.index(k) for k in keys)
+        seen = np.flatnonzero((weights[:, s] > 0) & (weights[:, e] > 0) & (weights[:, w] > 0))
+        depth = np.full(len(targets), np.nan)
+        for f in seen:
+            if occupancies[f] is not None:
+                depth[f] = -float(occupancies[f].signed_distance(targets[f, e][None])[0])
+        for f in seen:
+            if occupancies[f] is not None:
+                occupancies[f].release()
+        good = seen[np.nan_to_num(depth[seen], nan=np.inf) <= ELBOW_DEPTH * height]
+        if len(good) >= ARM_MIN_FRAMES:
+            upper = float(np.median(np.linalg.norm(targets[good, e] - targets[good, s], axis=1)))
+            lower = float(np.median(np.linalg.norm(targets[good, w] - targets[good, e], axis=1)))
+        else:
+            span = np.linalg.norm(targets[seen, w] - targets[seen, s], axis=1)
+            if len(span) == 0:
+                continue
+            longest = float(np.percentile(span, ARM_PERCENTILE))
+            upper, lower = longest * 0.186 / 0.332, longest * 0.146 / 0.332
+        bad = seen[np.nan_to_num(depth[seen], nan=-np.inf) > ELBOW_DEPTH * height]
+        for f in bad:
+            targets[f, e] = _elbow_on_circle(targets[f, s], targets[f, w], upper, lower,
+                                             targets[f, hips], targets[f, neck])
+        changed[side] = int(len(bad))
+    return targets, changed
+
+
+def _elbow_on_circle(shoulder, wrist, upper, lower, hips, neck):
+    """The point at ``upper`` from the shoulder and ``lower`` from the wrist farthest from the
+    trunk's axis line (hips -> neck); on the line between them where the arm cannot reach."""
+    v = wrist - shoulder
+    d = float(np.linalg.norm(v))
+    if d < 1e-9:
+        return shoulder.copy()
+    u = v / d
+    if d >= upper + lower:
+        return shoulder + upper * u
+    x = (d * d + upper * upper - lower * lower) / (2.0 * d)
+    r = np.sqrt(max(upper * upper - x * x, 0.0))
+    centre = shoulder + x * u
+    axis = neck - hips
+    axis /= max(np.linalg.norm(axis), 1e-12)
+    # away from the trunk's axis, across the arm
+    out = centre - hips
+    out = out - (out @ axis) * axis
+    out = out - (out @ u) * u
+    n = np.linalg.norm(out)
+    if n < 1e-9:
+        return centre
+    return centre + r * out / n
+
+
+#: The arm joints below the shoulder, which follow it from side to side.
+_DISTAL_ARM = ("forearm", "hand", "hand_end")
+
+
+def untangle_arms(names, targets, weights):
+    """Per frame, give each shoulder the arm nearest it: swap the two arms' lower joints
+    (``forearm``, ``hand``, ``hand_end``) where the sum of the shoulder-to-elbow and
+    shoulder-to-wrist distances is shorter crossed. The shoulders' sides come from the legs
+    (:func:`shoulders_from_surface`); an arm's own branch can have been named from shoulders
+    drawn into the chest, on either side of it.
+
+    Returns a copy of ``targets`` and ``weights`` and the number of frames swapped.
+    """
+    def name(stem, side):
+        return f"{stem[:-4]}{side}_end" if stem.endswith("_end") else f"{stem}{side}"
+
+    keys = [name(stem, side) for stem in ("upper_arm",) + _DISTAL_ARM for side in (".L", ".R")]
+    if not all(k in names for k in keys):
+        return targets, weights, 0
+    targets, weights = np.array(targets, dtype=float), np.array(weights, dtype=float)
+    sl, sr = names.index("upper_arm.L"), names.index("upper_arm.R")
+    pairs = [(names.index(name(stem, ".L")), names.index(name(stem, ".R")))
+             for stem in _DISTAL_ARM]
+    near = [pairs[0], pairs[1]]                    # elbow and wrist decide
+
+    def cost(a, b):
+        return sum(np.linalg.norm(targets[:, l] - targets[:, a], axis=1)
+                   + np.linalg.norm(targets[:, r] - targets[:, b], axis=1) for l, r in near)
+
+    swap = np.nan_to_num(cost(sr, sl), nan=np.inf) < np.nan_to_num(cost(sl, sr), nan=np.inf)
+    for l, r in pairs:
+        targets[swap, l], targets[swap, r] = targets[swap, r].copy(), targets[swap, l].copy()
+        weights[swap, l], weights[swap, r] = weights[swap, r].copy(), weights[swap, l].copy()
+    return targets, weights, int(np.count_nonzero(swap))
