@@ -34,13 +34,24 @@ from .axial import arc_lengths
 
 __all__ = ["LIMB_ROOTS", "LIMB_WAY_UP", "CLAVICLE", "sphere_entry", "ray_sphere",
            "shoulder_entries", "place_limb_roots", "place_pelvis", "arm_length",
-           "add_clavicles"]
+           "add_clavicles", "sided", "stature", "shoulders_from_surface", "untangle_arms",
+           "elbows_from_arms"]
+
+#: Winter's arm segments, in body heights.
+WINTER_ARM = {"upper_arm": 0.186, "forearm": 0.146, "hand": 0.108}
 
 #: Limb roots placed on their limb's axis: (root, middle, distal chain) -> length of the root
 #: segment over the distal chain's length (Winter: thigh 0.245 H / shin 0.246 H; upper arm
 #: 0.186 H / (forearm 0.146 H + hand 0.108 H)).
 LIMB_ROOTS = {("thigh", "shin", ("foot",)): 0.245 / 0.246,
-              ("upper_arm", "forearm", ("hand", "hand_end")): 0.186 / 0.254}
+              ("upper_arm", "forearm", ("hand", "hand_end")):
+                  WINTER_ARM["upper_arm"] / (WINTER_ARM["forearm"] + WINTER_ARM["hand"])}
+
+
+def sided(stem: str, side: str) -> str:
+    """A joint's name on one side: ``forearm`` -> ``forearm.L``, a tip ``hand_end`` ->
+    ``hand.L_end``."""
+    return f"{stem[:-4]}{side}_end" if stem.endswith("_end") else f"{stem}{side}"
 
 #: Where each limb root's guide path leads from the joint below it: the legs up to the hips,
 #: the arms up to the head top (past the shoulder and the neck).
@@ -124,8 +135,7 @@ def place_limb_roots(named, joints: np.ndarray, nodes: np.ndarray, guides: dict,
     entries = None
     for (root, middle, distal, side), guide in guides.items():
         top, mid = names.index(root + side), names.index(middle + side)
-        chain = [mid] + [names.index(n + side if not n.endswith("_end")
-                                     else n[:-4] + side + "_end") for n in distal]
+        chain = [mid] + [names.index(sided(n, side)) for n in distal]
         direction = nodes[:, guide] - joints[:, mid]
         direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
         below = sum(np.linalg.norm(joints[:, b] - joints[:, a], axis=1)
@@ -392,10 +402,9 @@ def stature(names, targets, weights, occupancies, up=(0.0, 0.0, 1.0)):
     for f, occupancy in enumerate(occupancies):
         if occupancy is None or weights[f, top] <= 0:
             continue
-        idx = np.argwhere(occupancy.grid)
-        if len(idx):
-            low = float(np.min((occupancy.origin + occupancy.pitch * idx) @ up))
-            values.append(float(targets[f, top] @ up) - low)
+        inside = occupancy.inside_points()
+        if len(inside):
+            values.append(float(targets[f, top] @ up) - float(np.min(inside @ up)))
         occupancy.release()
     return float(np.percentile(values, STATURE_PERCENTILE)) if values else None
 
@@ -433,7 +442,7 @@ def shoulders_from_surface(names, targets, weights, occupancies, height, up=(0.0
         if occupancy is None or weights[f, neck] <= 0 or weights[f, hips] <= 0 \
                 or not upright[f]:
             continue
-        pts = occupancy.origin + occupancy.pitch * np.argwhere(occupancy.grid)
+        pts = occupancy.inside_points()
         level = (pts - targets[f, neck]) @ axis[f] - CHEST_LEVEL * height
         chest = pts[np.abs(level) <= occupancy.pitch]
         if len(chest) >= 10:
@@ -523,8 +532,6 @@ def elbows_from_arms(names, targets, weights, occupancies, height):
         for f in seen:
             if occupancies[f] is not None:
                 depth[f] = -float(occupancies[f].signed_distance(targets[f, e][None])[0])
-        for f in seen:
-            if occupancies[f] is not None:
                 occupancies[f].release()
         good = seen[np.nan_to_num(depth[seen], nan=np.inf) <= ELBOW_DEPTH * height]
         if len(good) >= ARM_MIN_FRAMES:
@@ -535,7 +542,9 @@ def elbows_from_arms(names, targets, weights, occupancies, height):
             if len(span) == 0:
                 continue
             longest = float(np.percentile(span, ARM_PERCENTILE))
-            upper, lower = longest * 0.186 / 0.332, longest * 0.146 / 0.332
+            reach = WINTER_ARM["upper_arm"] + WINTER_ARM["forearm"]
+            upper = longest * WINTER_ARM["upper_arm"] / reach
+            lower = longest * WINTER_ARM["forearm"] / reach
         bad = seen[np.nan_to_num(depth[seen], nan=-np.inf) > ELBOW_DEPTH * height]
         for f in bad:
             targets[f, e] = _elbow_on_circle(targets[f, s], targets[f, w], upper, lower,
@@ -582,15 +591,12 @@ def untangle_arms(names, targets, weights):
 
     Returns a copy of ``targets`` and ``weights`` and the number of frames swapped.
     """
-    def name(stem, side):
-        return f"{stem[:-4]}{side}_end" if stem.endswith("_end") else f"{stem}{side}"
-
-    keys = [name(stem, side) for stem in ("upper_arm",) + _DISTAL_ARM for side in (".L", ".R")]
+    keys = [sided(stem, side) for stem in ("upper_arm",) + _DISTAL_ARM for side in (".L", ".R")]
     if not all(k in names for k in keys):
         return targets, weights, 0
     targets, weights = np.array(targets, dtype=float), np.array(weights, dtype=float)
     sl, sr = names.index("upper_arm.L"), names.index("upper_arm.R")
-    pairs = [(names.index(name(stem, ".L")), names.index(name(stem, ".R")))
+    pairs = [(names.index(sided(stem, ".L")), names.index(sided(stem, ".R")))
              for stem in _DISTAL_ARM]
     near = [pairs[0], pairs[1]]                    # elbow and wrist decide
 

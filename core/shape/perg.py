@@ -97,6 +97,10 @@ class Occupancy:
     def _index(self, points):
         return (np.asarray(points, dtype=float).reshape(-1, 3) - self.origin) / self.pitch
 
+    def inside_points(self) -> np.ndarray:
+        """Centres (N, 3) of the inside voxels."""
+        return self.origin + self.pitch * np.argwhere(self.grid)
+
     def contains(self, points) -> np.ndarray:
         """True for points whose nearest voxel centre is inside (False outside the grid)."""
         idx = np.round(self._index(points)).astype(np.int64)
