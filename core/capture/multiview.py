@@ -30,6 +30,7 @@ from .limits import Limits, check_voxels
 from .meshes import frame_number, parse_frames, select_frames
 from ..errors import InputError
 from .silhouette import load_image, silhouette_from_array
+from .hull_topology import cut_handles
 from .visual_hull import carve, cone_volume, decimate_hull, grid_for_volume, hull_mesh
 
 #: A silhouette covering this share of its image is the whole frame, not a body: a visual hull
@@ -110,7 +111,17 @@ class MultiViewCapture:
         level, and the arbitrary choices there make small spurious handles (genus 3-20 on a
         walking body), which the topology stage counts as loops; the default 0.4 removes them
         (genus 0) and keeps the volume (within 0.1 %). Larger values also smooth the voxel
-        staircase but thin the limbs (0.7: volume -3 % at 128^3). 0: the raw surface.
+        staircase but thin the limbs (0.7: volume -3 % at 128^3). 0: the raw surface. Used
+        only with ``handles="keep"``.
+    handles : {"cut", "keep"}
+        ``"cut"`` (default): every handle of the carved hull is cut where it is thinnest
+        (``core.capture.hull_topology.cut_handles``) and the surface is the 6-connected one
+        of the repaired grid (``hull_mesh(connectivity=6)``), so it is a sphere
+        topologically. A visual hull's handles are mostly phantom volume, webs the cameras
+        cannot carve between limbs that pass close (on the 15-view walk most frames have one
+        to three, with no contact of the body). A real contact (a hand on the hip) is cut too,
+        at the thinnest part of its loop. ``"keep"``: the carved grid as it is, blurred by
+        ``smooth``.
     """
 
     def __init__(self, path, threshold: float = 127, backgrounds=None,
@@ -118,7 +129,8 @@ class MultiViewCapture:
                  volume=None, frames=None, up: str = "Z", scale: float = 1.0,
                  tight: bool = False, cameras=None, folders=None,
                  vertex_budget: int | None = 20000, smooth: float = 0.4,
-                 pitch: float | None = None, opening: int | None = None, limits=None):
+                 pitch: float | None = None, opening: int | None = None, limits=None,
+                 handles: str = "cut"):
         self.limits = limits if limits is not None else Limits()
         path = Path(path)
         if path.name == "cameras.json" and path.is_file():
@@ -143,6 +155,9 @@ class MultiViewCapture:
         self.tight = bool(tight)
         self.vertex_budget = None if vertex_budget is None else int(vertex_budget)
         self.smooth = float(smooth)
+        if handles not in ("cut", "keep"):
+            raise InputError(f"handles: \"cut\" or \"keep\", got {handles!r}")
+        self.handles = handles
         self.pitch = None if pitch is None else float(pitch)
         self.opening = None if opening is None else int(opening)
         if self.pitch is not None and not self.pitch > 0:
@@ -252,7 +267,7 @@ class MultiViewCapture:
         h.update(repr((self.threshold, self.background_threshold, self.resolution,
                        self.coarse, self.volume.round(9).tolist(), self.up, self.scale,
                        self.vertex_budget, self.smooth, self.pitch, self.opening,
-                       "hull-v1")).encode())
+                       self.handles, "hull-v2")).encode())
         paths = self.image_paths(i)
         if self.backgrounds:
             paths = paths + [self.backgrounds[c.name] for c in self.cameras]
@@ -331,12 +346,21 @@ class MultiViewCapture:
 
     def load(self, i: int):
         """The visual-hull surface of frame index ``i``: a watertight ``trimesh.Trimesh``,
-        Z-up, scaled by ``scale``, within the vertex budget."""
-        mesh = hull_mesh(self.carve(i), source=self.name(i), smooth=self.smooth)
+        Z-up, scaled by ``scale``, within the vertex budget. With ``handles="cut"`` its
+        ``metadata["handles"]`` is the ``core.capture.hull_topology.HandleCut`` of the frame."""
+        hull = self.carve(i)
+        cut = None
+        if self.handles == "cut":
+            hull.grid, cut = cut_handles(hull.grid)
+            mesh = hull_mesh(hull, source=self.name(i), connectivity=6)
+        else:
+            mesh = hull_mesh(hull, source=self.name(i), smooth=self.smooth)
         pieces = mesh.metadata.get("pieces", 1)
         if self.vertex_budget is not None:
             mesh = decimate_hull(mesh, self.vertex_budget)
         mesh.metadata["pieces"] = pieces
+        if cut is not None:
+            mesh.metadata["handles"] = cut
         if self.up == "Y":
             v = mesh.vertices
             mesh.vertices = np.column_stack([v[:, 0], -v[:, 2], v[:, 1]])

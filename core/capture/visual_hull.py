@@ -339,7 +339,16 @@ def _assemble(interior, origin, pitch, volume, start_idx, stop_idx) -> VoxelHull
                      grid=np.ascontiguousarray(grid), volume=volume)
 
 
-def hull_mesh(hull: VoxelHull, source: str = "visual hull", smooth: float = 0.0):
+#: Marching-cubes level of a 6-connected hull surface (``hull_mesh(connectivity=6)``): any
+#: level in (0.5, 1) of a 0/1 grid separates the voxels that share only an edge or a corner
+#: (the bilinear saddle of such a face and the trilinear centre of such a cube lie at or below
+#: 0.5), so the surface has the topology of the grid's 6-connected voxels; 1e-3 above 0.5
+#: moves the surface by a thousandth of a voxel from the 0.5 level.
+SIX_CONNECTED_LEVEL = 0.5 + 1e-3
+
+
+def hull_mesh(hull: VoxelHull, source: str = "visual hull", smooth: float = 0.0,
+              connectivity: int | None = None):
     """The hull's surface (paper step 2): marching cubes at level 0.5 of the occupancy grid,
     largest connected component kept.
 
@@ -353,12 +362,23 @@ def hull_mesh(hull: VoxelHull, source: str = "visual hull", smooth: float = 0.0)
     exactly at the 0.5 level, so diagonal contacts are joined or split arbitrarily and the
     surface gets small spurious handles; 0.4 voxel removes them without changing the volume,
     larger values also smooth the staircase but thin the limbs.
+
+    ``connectivity=6`` instead meshes the raw grid at :data:`SIX_CONNECTED_LEVEL`: the surface
+    then bounds the 6-connected voxels and has exactly their topology (the blur decides the
+    ties case by case, so its surface may join voxels that share only an edge); use it for a
+    grid whose handles :func:`core.capture.hull_topology.cut_handles` has cut. ``smooth`` is
+    then ignored.
     """
     import trimesh
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from skimage import measure
 
+    if connectivity not in (None, 6):
+        raise ValueError(f"hull_mesh: connectivity must be None or 6, got {connectivity!r}")
+    if connectivity == 6:
+        smooth = 0.0
+    level = SIX_CONNECTED_LEVEL if connectivity == 6 else 0.5
     pad = 1 + int(math.ceil(3 * smooth)) if smooth > 0 else 1
     grid = np.pad(np.asarray(hull.grid, dtype=np.float32), pad)
     if smooth > 0:
@@ -367,7 +387,7 @@ def hull_mesh(hull: VoxelHull, source: str = "visual hull", smooth: float = 0.0)
     if not (grid > 0.5).any():
         raise InputError(f"{source}: the visual hull is empty (the silhouettes share no "
                          "volume; check the cameras)")
-    verts, faces, _, _ = measure.marching_cubes(grid, level=0.5, spacing=(hull.pitch,) * 3,
+    verts, faces, _, _ = measure.marching_cubes(grid, level=level, spacing=(hull.pitch,) * 3,
                                                 allow_degenerate=False)
     verts = verts + (np.asarray(hull.origin, dtype=float) - pad * hull.pitch)
     faces = faces[:, ::-1].astype(np.int64)  # scikit-image faces point inward for "inside high"
@@ -393,7 +413,8 @@ def hull_mesh(hull: VoxelHull, source: str = "visual hull", smooth: float = 0.0)
 
 def decimate_hull(mesh, vertex_budget: int):
     """Quadric decimation of a closed hull surface to at most ``vertex_budget`` vertices
-    (fast-simplification), kept only when it stays one closed, consistently wound surface.
+    (fast-simplification), kept only when it stays one closed, consistently wound surface of
+    the same genus (an edge collapse across a thin neck may pinch it into a handle).
 
     Less aggressive collapse schedules are tried when one opens the surface; when none keeps
     it closed the surface is returned undecimated (accuracy before the budget).
@@ -411,6 +432,7 @@ def decimate_hull(mesh, vertex_budget: int):
         out = trimesh.Trimesh(vertices=dv.astype(float), faces=df, process=False)
         if (len(out.vertices) <= vertex_budget and out.is_watertight
                 and out.is_winding_consistent and out.volume > 0
+                and out.euler_number == mesh.euler_number
                 and len(trimesh.graph.connected_components(
                     out.face_adjacency, nodes=np.arange(len(out.faces)))) == 1):
             return out

@@ -1,0 +1,207 @@
+"""Handles of a carved visual hull cut at their thinnest cross-section.
+
+A visual hull is the largest shape its silhouettes allow, so it holds *phantom volume* the
+cameras cannot carve away: where two limbs (or a limb and the trunk) pass close, some views
+see no gap between them and the cones leave a web across it. A web that joins two parts at
+both ends makes a handle (a tunnel through the solid), and a handle is a loop of the Reeb
+graph: a frame whose body has no contact is then not topologically coherent (paper section
+2.2), and with the webs of 15 views most frames of a walk have one.
+
+:func:`cut_handles` makes each 6-connected piece of the occupancy a topological ball by
+region growing with simple points (Kriegeskorte & Goebel, "An efficient algorithm for
+topologically correct segmentation of the cortical sheet in anatomical MR volumes",
+NeuroImage 14, 2001): starting from the piece's deepest voxel, voxels are added in order of
+decreasing depth (Euclidean distance to the outside), each only when it is *simple* -- adding
+it changes neither the number of components nor of tunnels nor of cavities (the local test of
+Bertrand & Malandain, "A new characterization of three-dimensional simple points", Pattern
+Recognition Letters 15, 1994, for 6-connected object and 26-connected background). The thick
+parts are grown first, so a handle is closed last where it is thinnest, and the voxels left
+out are a one-voxel membrane across the handle there. A piece that is already a ball loses no
+voxel, so a hull without handles comes back unchanged.
+
+Connectivity: the object is 6-connected (voxels that share a face), the background
+26-connected. :func:`hull_surface_field` meshes the repaired grid at a level just above 0.5,
+where marching cubes joins only face neighbours, so the surface has the grid's topology.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["HandleCut", "cut_handles", "genus6", "is_simple"]
+
+# The 26 neighbours of a voxel as (dx, dy, dz), and their index in a 26-bit configuration.
+_OFFSETS = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+            if (dx, dy, dz) != (0, 0, 0)]
+_NORM1 = [abs(a) + abs(b) + abs(c) for a, b, c in _OFFSETS]
+_FACE = [k for k, n in enumerate(_NORM1) if n == 1]          # the 6 face neighbours
+_N18 = [k for k, n in enumerate(_NORM1) if n <= 2]           # face and edge neighbours
+
+
+def _adjacency(members, max_norm1):
+    """Neighbour lists among ``members`` (indices into _OFFSETS): 6-adjacency for
+    ``max_norm1`` 1, 26-adjacency for 3."""
+    out = {}
+    for a in members:
+        pa = _OFFSETS[a]
+        out[a] = [b for b in members if b != a and
+                  max(abs(pa[i] - _OFFSETS[b][i]) for i in range(3)) == 1 and
+                  sum(abs(pa[i] - _OFFSETS[b][i]) for i in range(3)) <= max_norm1]
+    return out
+
+
+_ADJ6_IN_N18 = _adjacency(_N18, 1)
+_ADJ26 = _adjacency(list(range(26)), 3)
+
+
+def _components(present, adjacency, seeds=None) -> int:
+    """Connected components of the set ``present`` (neighbour indices) under ``adjacency``;
+    with ``seeds``, only those that contain a seed are counted."""
+    left = set(present)
+    count = 0
+    for start in (seeds if seeds is not None else list(present)):
+        if start not in left:
+            continue
+        count += 1
+        stack = [start]
+        left.discard(start)
+        while stack:
+            a = stack.pop()
+            for b in adjacency[a]:
+                if b in left:
+                    left.discard(b)
+                    stack.append(b)
+    return count
+
+
+def is_simple(config: int, connectivity: int = 6) -> bool:
+    """Whether the centre of a 3x3x3 neighbourhood is a simple point for a 6-connected object
+    with 26-connected background.
+
+    ``config`` has bit k set when neighbour ``_OFFSETS[k]`` is in the object. Simple: the
+    object voxels of the 18-neighbourhood that are 6-connected (within it) to a face neighbour
+    of the centre form exactly one component, and the background voxels of the
+    26-neighbourhood form exactly one 26-component (T6 = T26 = 1).
+    """
+    if connectivity == 26:
+        config = ~config & ((1 << 26) - 1)   # the same test with object and background swapped
+    obj = [k for k in _N18 if config >> k & 1]
+    if _components(obj, _ADJ6_IN_N18, seeds=[k for k in _FACE if config >> k & 1]) != 1:
+        return False
+    bg = [k for k in range(26) if not config >> k & 1]
+    return _components(bg, _ADJ26) == 1
+
+
+_SIMPLE: dict = {6: {}, 26: {}}
+
+
+def _simple_cached(config: int, connectivity: int) -> bool:
+    cache = _SIMPLE[connectivity]
+    s = cache.get(config)
+    if s is None:
+        s = cache[config] = is_simple(config, connectivity)
+    return s
+
+
+def genus6(grid: np.ndarray, connectivity: int = 6) -> int:
+    """Tunnels (first Betti number) of a 6-connected occupancy with 26-connected background:
+    components + cavities - Euler characteristic."""
+    from scipy import ndimage
+    from skimage.measure import euler_number
+
+    g = np.pad(np.asarray(grid, dtype=bool), 1)
+    if not g.any():
+        return 0
+    full = np.ones((3, 3, 3))
+    if connectivity == 6:
+        b0 = ndimage.label(g)[1]
+        b2 = ndimage.label(~g, structure=full)[1] - 1          # enclosed background
+        return int(b0 + b2 - euler_number(g, connectivity=1))
+    b0 = ndimage.label(g, structure=full)[1]
+    b2 = ndimage.label(~g)[1] - 1
+    return int(b0 + b2 - euler_number(g, connectivity=3))
+
+
+@dataclass
+class HandleCut:
+    """What :func:`cut_handles` did: ``removed`` voxels left out in ``cuts`` membranes (their
+    6-connected groups), the deepest of them ``depth`` voxels from the outside (the thickness
+    at the cut, as a distance-transform radius), and the tunnels before (``genus``)."""
+
+    genus: int = 0
+    removed: int = 0
+    cuts: int = 0
+    depth: float = 0.0
+
+
+def cut_handles(grid: np.ndarray, connectivity: int = 6):
+    """Each 6-connected piece of ``grid`` made a topological ball, cutting its handles where
+    they are thinnest (module docstring).
+
+    Parameters
+    ----------
+    grid : (nx, ny, nz) bool array
+
+    Returns
+    -------
+    grid : (nx, ny, nz) bool array
+        ``grid`` itself when it has no tunnel and no cavity, else a copy with the membranes
+        removed.
+    HandleCut
+    """
+    from scipy import ndimage
+
+    grid = np.asarray(grid, dtype=bool)
+    full = np.ones((3, 3, 3))
+    obj_s, bg_s = (None, full) if connectivity == 6 else (full, None)
+    genus = genus6(grid, connectivity) if grid.any() else 0
+    cavities = ndimage.label(~np.pad(grid, 1), structure=bg_s)[1] - 1 if grid.any() else 0
+    if genus == 0 and cavities == 0:
+        return grid, HandleCut()
+    g = np.pad(grid, 1)
+    depth = ndimage.distance_transform_edt(g)
+    shape = g.shape
+    flat_g = g.ravel()
+    flat_d = depth.ravel()
+    strides = (shape[1] * shape[2], shape[2], 1)
+    offs = [dx * strides[0] + dy * strides[1] + dz * strides[2] for dx, dy, dz in _OFFSETS]
+    added = np.zeros(flat_g.size, dtype=bool)
+    queued = np.zeros(flat_g.size, dtype=bool)
+    labels, n = ndimage.label(g, structure=obj_s)
+    heap = []
+    counter = 0
+    if n:
+        seeds = ndimage.maximum_position(depth, labels, index=np.arange(1, n + 1))
+        for s in seeds:
+            i = int(np.ravel_multi_index(s, shape))
+            heap.append((-flat_d[i], counter, i))
+            counter += 1
+            queued[i] = True
+    heapq.heapify(heap)
+    seeded = set(h[2] for h in heap)
+    while heap:
+        _, _, i = heapq.heappop(heap)
+        queued[i] = False
+        if i not in seeded:
+            config = 0
+            for k, o in enumerate(offs):
+                if added[i + o]:
+                    config |= 1 << k
+            if not _simple_cached(config, connectivity):
+                continue
+        added[i] = True
+        for o in offs:
+            j = i + o
+            if flat_g[j] and not added[j] and not queued[j]:
+                queued[j] = True
+                counter += 1
+                heapq.heappush(heap, (-flat_d[j], counter, j))
+    out = added.reshape(shape)[1:-1, 1:-1, 1:-1]
+    left = grid & ~out
+    cuts = ndimage.label(left, structure=obj_s)[1]
+    info = HandleCut(genus=int(genus), removed=int(left.sum()), cuts=int(cuts),
+                     depth=float(depth[1:-1, 1:-1, 1:-1][left].max()) if left.any() else 0.0)
+    return np.ascontiguousarray(out), info
