@@ -128,7 +128,7 @@ def genus6(grid: np.ndarray, connectivity: int = 6) -> int:
 @dataclass
 class HandleCut:
     """What :func:`cut_handles` did: ``removed`` voxels left out in ``cuts`` membranes (their
-    6-connected groups), the deepest of them ``depth`` voxels from the outside (the thickness
+    26-connected groups), the deepest of them ``depth`` voxels from the outside (the thickness
     at the cut, as a distance-transform radius), and the tunnels before (``genus``)."""
 
     genus: int = 0
@@ -201,7 +201,7 @@ def cut_handles(grid: np.ndarray, connectivity: int = 6):
                 heapq.heappush(heap, (-flat_d[j], counter, j))
     out = added.reshape(shape)[1:-1, 1:-1, 1:-1]
     left = grid & ~out
-    cuts = ndimage.label(left, structure=obj_s)[1]
+    cuts = ndimage.label(left, structure=full)[1]     # a membrane is a 26-connected sheet
     info = HandleCut(genus=int(genus), removed=int(left.sum()), cuts=int(cuts),
                      depth=float(depth[1:-1, 1:-1, 1:-1][left].max()) if left.any() else 0.0)
     return np.ascontiguousarray(out), info
