@@ -98,14 +98,6 @@ def is_simple(config: int, connectivity: int = 6) -> bool:
 _SIMPLE: dict = {6: {}, 26: {}}
 
 
-def _simple_cached(config: int, connectivity: int) -> bool:
-    cache = _SIMPLE[connectivity]
-    s = cache.get(config)
-    if s is None:
-        s = cache[config] = is_simple(config, connectivity)
-    return s
-
-
 def genus6(grid: np.ndarray, connectivity: int = 6) -> int:
     """Tunnels (first Betti number) of a 6-connected occupancy with 26-connected background:
     components + cavities - Euler characteristic."""
@@ -164,41 +156,46 @@ def cut_handles(grid: np.ndarray, connectivity: int = 6):
     g = np.pad(grid, 1)
     depth = ndimage.distance_transform_edt(g)
     shape = g.shape
-    flat_g = g.ravel()
-    flat_d = depth.ravel()
     strides = (shape[1] * shape[2], shape[2], 1)
     offs = [dx * strides[0] + dy * strides[1] + dz * strides[2] for dx, dy, dz in _OFFSETS]
-    added = np.zeros(flat_g.size, dtype=bool)
-    queued = np.zeros(flat_g.size, dtype=bool)
-    labels, n = ndimage.label(g, structure=obj_s)
-    heap = []
-    counter = 0
-    if n:
-        seeds = ndimage.maximum_position(depth, labels, index=np.arange(1, n + 1))
-        for s in seeds:
-            i = int(np.ravel_multi_index(s, shape))
-            heap.append((-flat_d[i], counter, i))
-            counter += 1
-            queued[i] = True
+    bits = [(o, 1 << k) for k, o in enumerate(offs)]
+    # One byte per voxel (bytearray indexing is several times faster than numpy's from
+    # Python): 0 outside, 1 inside and waiting, 2 queued, 3 grown.
+    state = bytearray(g.ravel().view(np.uint8).tobytes())
+    inside = np.flatnonzero(g.ravel())
+    depth_of = dict(zip(inside.tolist(), (-depth.ravel()[inside]).tolist()))
+    # Seeds: the deepest voxel of each piece (first in raster order among equals).
+    labels = ndimage.label(g, structure=obj_s)[0].ravel()[inside]
+    order = np.lexsort((depth.ravel()[inside] * -1.0, labels))
+    first = order[np.r_[True, np.diff(labels[order]) != 0]]
+    heap = [(depth_of[int(i)], c, int(i)) for c, i in enumerate(inside[first])]
+    counter = len(heap)
     heapq.heapify(heap)
-    seeded = set(h[2] for h in heap)
+    seeded = {h[2] for h in heap}
+    for h in heap:
+        state[h[2]] = 2
+    simple = _SIMPLE[connectivity]
     while heap:
         _, _, i = heapq.heappop(heap)
-        queued[i] = False
+        state[i] = 1
         if i not in seeded:
             config = 0
-            for k, o in enumerate(offs):
-                if added[i + o]:
-                    config |= 1 << k
-            if not _simple_cached(config, connectivity):
+            for o, bit in bits:
+                if state[i + o] == 3:
+                    config |= bit
+            ok = simple.get(config)
+            if ok is None:
+                ok = simple[config] = is_simple(config, connectivity)
+            if not ok:
                 continue
-        added[i] = True
+        state[i] = 3
         for o in offs:
             j = i + o
-            if flat_g[j] and not added[j] and not queued[j]:
-                queued[j] = True
+            if state[j] == 1:
+                state[j] = 2
                 counter += 1
-                heapq.heappush(heap, (-flat_d[j], counter, j))
+                heapq.heappush(heap, (depth_of[j], counter, j))
+    added = np.frombuffer(bytes(state), dtype=np.uint8) == 3
     out = added.reshape(shape)[1:-1, 1:-1, 1:-1]
     left = grid & ~out
     cuts = ndimage.label(left, structure=full)[1]     # a membrane is a 26-connected sheet
