@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from core.capture.cameras import ring_rig, ring_volume, write_cameras_json
-from core.capture.hull_topology import _OFFSETS, cut_handles, genus6, is_simple
+from core.capture.hull_topology import _OFFSETS, cut_handles, tunnels, is_simple
 from core.capture.multiview import MultiViewCapture
 from core.capture.silhouette import render_silhouette, write_silhouette_png
 from core.capture.visual_hull import VoxelHull, hull_mesh
@@ -53,9 +53,9 @@ def _ring_with_thin_side(thin=1):
 @pytest.mark.parametrize("thin", [1, 2])
 def test_a_ring_is_cut_at_its_thin_side(thin):
     g = _ring_with_thin_side(thin)
-    assert genus6(g) == 1
+    assert tunnels(g) == 1
     out, info = cut_handles(g)
-    assert genus6(out) == 0 and info.genus == 1
+    assert tunnels(out) == 0 and info.genus == 1
     left = g & ~out
     # One membrane across the thin bar (its cross-section), nothing of the thick sides.
     assert info.cuts == 1 and 1 <= info.removed <= thin * thin
@@ -72,9 +72,9 @@ def test_several_handles_and_a_genus_zero_grid():
     # Two rings side by side, joined: genus 2.
     a = _ring_with_thin_side(1)
     g = np.concatenate([a, a[::-1]], axis=0)
-    assert genus6(g) == 2
+    assert tunnels(g) == 2
     out, info = cut_handles(g)
-    assert genus6(out) == 0 and info.genus == 2 and info.cuts == 2
+    assert tunnels(out) == 0 and info.genus == 2 and info.cuts == 2
     # A grid that is already a ball comes back as it is (the same array, nothing removed).
     ball = np.linalg.norm(np.indices((21, 21, 21)) - 10, axis=0) <= 8
     same, info = cut_handles(ball)
@@ -94,7 +94,7 @@ def test_cavity_is_opened_not_kept():
     out, info = cut_handles(g)
     # The enclosed void is joined to the outside through one removed voxel path, so the
     # solid is a ball again; the shell keeps all but a few voxels.
-    assert genus6(out) == 0 and 0 < info.removed <= 8
+    assert tunnels(out) == 0 and 0 < info.removed <= 8
 
 
 def test_six_connected_surface_separates_edge_contacts():
@@ -140,13 +140,13 @@ def test_multiview_phantom_web_is_cut(tmp_path):
     cut = MultiViewCapture(tmp_path, resolution=96)
     assert keep.fingerprint(0) != cut.fingerprint(0)
     raw_grid = keep.carve(0).grid
-    assert genus6(raw_grid) >= 1
+    assert tunnels(raw_grid) >= 1
     before = keep.load(0)
     assert _genus(before) >= 1
     after = cut.load(0)
     assert after.is_watertight and _genus(after) == 0
     info = after.metadata["handles"]
-    assert info.genus == genus6(raw_grid) and info.removed > 0
+    assert info.genus == tunnels(raw_grid) and info.removed > 0
     # Only a membrane goes: the volume stays within 2 % of the uncut hull's.
     assert abs(after.volume - before.volume) < 0.02 * before.volume
     with pytest.raises(InputError, match="handles"):

@@ -3,9 +3,10 @@
 A visual hull is the largest shape its silhouettes allow, so it holds *phantom volume* the
 cameras cannot carve away: where two limbs (or a limb and the trunk) pass close, some views
 see no gap between them and the cones leave a web across it. A web that joins two parts at
-both ends makes a handle (a tunnel through the solid), and a handle is a loop of the Reeb
-graph: a frame whose body has no contact is then not topologically coherent (paper section
-2.2), and with the webs of 15 views most frames of a walk have one.
+both ends makes a handle (a tunnel through the solid), and so do parts closer than a voxel
+on a coarse grid. A handle is a loop of the Reeb graph: a frame whose body has no contact is
+then not topologically coherent (paper section 2.2); the corpus's 15-view walk had one to
+three handles in most frames and no coherent interval.
 
 :func:`cut_handles` makes each 6-connected piece of the occupancy a topological ball by
 region growing with simple points (Kriegeskorte & Goebel, "An efficient algorithm for
@@ -20,8 +21,10 @@ out are a one-voxel membrane across the handle there. A piece that is already a 
 voxel, so a hull without handles comes back unchanged.
 
 Connectivity: the object is 6-connected (voxels that share a face), the background
-26-connected. :func:`hull_surface_field` meshes the repaired grid at a level just above 0.5,
-where marching cubes joins only face neighbours, so the surface has the grid's topology.
+26-connected. ``core.capture.visual_hull.hull_mesh(connectivity=6)`` meshes the repaired grid at a level
+just above 0.5, where marching cubes joins only face neighbours, so the surface has the grid's
+topology. A cavity (which a visual hull cannot have: every cone reaches the outside) would be
+opened to the outside the same way.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["HandleCut", "cut_handles", "genus6", "is_simple"]
+__all__ = ["HandleCut", "cut_handles", "tunnels", "is_simple"]
 
 # The 26 neighbours of a voxel as (dx, dy, dz), and their index in a 26-bit configuration.
 _OFFSETS = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
@@ -98,9 +101,10 @@ def is_simple(config: int, connectivity: int = 6) -> bool:
 _SIMPLE: dict = {6: {}, 26: {}}
 
 
-def genus6(grid: np.ndarray, connectivity: int = 6) -> int:
-    """Tunnels (first Betti number) of a 6-connected occupancy with 26-connected background:
-    components + cavities - Euler characteristic."""
+def tunnels(grid: np.ndarray, connectivity: int = 6) -> int:
+    """Tunnels (first Betti number) of an occupancy, 6-connected with 26-connected background
+    (or ``connectivity=26`` with 6-connected background): components + cavities - Euler
+    characteristic."""
     from scipy import ndimage
     from skimage.measure import euler_number
 
@@ -149,7 +153,7 @@ def cut_handles(grid: np.ndarray, connectivity: int = 6):
     grid = np.asarray(grid, dtype=bool)
     full = np.ones((3, 3, 3))
     obj_s, bg_s = (None, full) if connectivity == 6 else (full, None)
-    genus = genus6(grid, connectivity) if grid.any() else 0
+    genus = tunnels(grid, connectivity) if grid.any() else 0
     cavities = ndimage.label(~np.pad(grid, 1), structure=bg_s)[1] - 1 if grid.any() else 0
     if genus == 0 and cavities == 0:
         return grid, HandleCut()
