@@ -117,13 +117,13 @@ class MultiViewCapture:
         ``"cut"`` (default): every handle of the carved hull is cut where it is thinnest
         (``core.capture.hull_topology.cut_handles``) and the surface is the 6-connected one
         of the repaired grid (``hull_mesh(connectivity=6)``), so it is a sphere
-        topologically. On the corpus's 15-view walk most frames had one to three handles
-        with no contact of the body: at H / 128 voxels phantom volume (webs the cones leave
-        between limbs that pass close; the hull less its voxels outside the body had none),
-        at the default 128 voxels along the 3.6 m walk also parts closer than a voxel (the
-        body itself voxelised at that pitch had one or two). A real contact (a hand on the
-        hip) is cut too, at the thinnest part of its loop. ``"keep"``: the carved grid as it
-        is, blurred by ``smooth``.
+        topologically. On the corpus's 15-view walk (walk-average, no contact of the body)
+        most frames had one to three handles: at H / 128 voxels phantom volume (webs the
+        cones leave between limbs that pass close; the hull less its voxels outside the body
+        had none), at the default 128 voxels along the 3.6 m walk also parts closer than a
+        voxel (the body itself voxelised at that pitch had one or two). A real contact (a
+        hand on the hip) is cut too, at the thinnest part of its loop. ``"keep"``: the carved
+        grid as it is, blurred by ``smooth``.
     """
 
     def __init__(self, path, threshold: float = 127, backgrounds=None,
