@@ -16,7 +16,7 @@ axes, which the joints alone do not observe. So:
    per-vertex non-negative least squares over the candidate bones, alternated with the roll of
    every one-child bone about its own axis (:func:`core.output.refine.fit_bone_motions`
    "twist", the Dem Bones bone update restricted to the one rotation that moves no joint).
-3. **Roll on every frame** (:func:`fit_frame_twist`): with the final weights, each frame's
+3. **Roll on every frame** (:func:`fit_frames_twist`): with the final weights, each frame's
    roll fitted to that frame's captured surface (a few closest-point rounds).
 4. :func:`core.output.refine.relax_stretch` on every frame with those motions: no face of the
    bound mesh is pulled into a long triangle.
@@ -44,6 +44,17 @@ SEGMENT_STEPS = 4
 #: Closest-point rounds of the roll on each frame (each round: targets, then the roll of every
 #: one-child bone); 3 rounds measured on samba settle the angle to well under a degree.
 TWIST_ROUNDS = 3
+
+#: Frames whose roll is fitted together (one set of array operations; 16 frames of samba's
+#: 10k vertices hold about 100 MB of intermediate arrays).
+ROLL_CHUNK = 16
+
+#: Vertices the per-frame roll is fitted on (an even subset of those the rolling bones move;
+#: the roll is a handful of angles a frame, each a weighted mean over a bone's vertices).
+ROLL_VERTICES = 4000
+
+#: Area-uniform samples per captured surface, added to its vertices, for the closest points.
+SURFACE_SAMPLES = 30000
 
 
 def segment_by_motion(vertices, faces, rotation, translation, clouds, trees, height: float,
@@ -93,37 +104,54 @@ def bone_axes(pose, rotation) -> np.ndarray:
     return np.einsum("fbij,bj->fbi", rotation, rest_dir)
 
 
-def fit_frame_twist(vertices, faces, weights, rotation, translation, heads, axes, surface,
-                    bones, height: float, rounds: int = TWIST_ROUNDS,
-                    max_distance: float = 0.05, samples: int = 30000, seed: int = 0):
-    """One frame's bone motions with the roll of ``bones`` fitted to its captured surface.
+def fit_frames_twist(vertices, faces, weights, rotation, translation, heads, axes, clouds,
+                     trees, bones, height: float, rounds: int = TWIST_ROUNDS,
+                     max_distance: float = 0.05, max_vertices: int | None = ROLL_VERTICES):
+    """Frames' bone motions with the roll of ``bones`` fitted to their captured surfaces, all
+    the given frames at once (each round: every frame's closest points, then
+    :func:`core.output.refine.fit_twists`).
 
     Parameters
     ----------
     vertices, faces, weights : the rest mesh and its (V, B) weights
-    rotation, translation : (B, 3, 3), (B, 3) float arrays
-        The frame's motions from the result.
-    heads, axes : (B, 3) float arrays
-        The frame's bone heads and unit directions.
-    surface : trimesh.Trimesh
-        The frame's captured surface.
+    rotation, translation : (F, B, 3, 3), (F, B, 3) float arrays
+        The frames' motions from the result.
+    heads, axes : (F, B, 3) float arrays
+        The frames' bone heads and unit directions.
+    clouds, trees : sequences of length F
+        Each frame's surface samples (:func:`core.output.refine._surface_samples`) and their
+        ``cKDTree``.
     bones : (K,) int array
         The bones that may roll (:func:`core.output.refine.twist_bones`).
-    height, rounds, max_distance, samples, seed
-        Body height H; closest-point rounds; farthest accepted point in H; surface samples.
+    height, rounds, max_distance
+        Body height H; closest-point rounds; farthest accepted point in H.
+    max_vertices : int, optional
+        Fit on an even subset of at most this many of the vertices the rolling bones move
+        (None: all).
 
     Returns
     -------
-    rotation, translation : the refitted (B, 3, 3), (B, 3) arrays
+    rotation, translation : the refitted (F, B, 3, 3), (F, B, 3) arrays
     """
-    cloud = refine._surface_samples(surface, samples, seed=seed)
-    tree = cKDTree(cloud[0])
+    limit = max_distance * height
+    # Only vertices a rolling bone moves by at least fit_twists' min_weight enter its fit; of
+    # those, an even subset of at most ``max_vertices`` (the angles are means over them).
+    sub = np.flatnonzero(weights[:, bones].max(axis=1) >= 0.05) if len(bones) else \
+        np.zeros(0, dtype=int)
+    if max_vertices and len(sub) > max_vertices:
+        sub = sub[np.linspace(0, len(sub) - 1, int(max_vertices)).round().astype(int)]
+    if sub.size == 0:
+        return rotation, translation
     for _ in range(int(rounds)):
-        posed = refine.skin(vertices, weights, rotation, translation)
-        targets = refine.surface_targets(posed, faces, cloud, tree, max_distance * height)
-        rotation, translation = refine.fit_bone_motions(
-            vertices, weights, rotation, translation, targets, mode="twist", heads=heads,
-            axes=axes, bones=bones)
+        posed = refine.pose_frames(vertices, weights, rotation, translation)
+        normals = refine._vertex_normals(posed, faces)[:, sub]
+        posed = posed[:, sub]
+        targets = np.stack([refine.surface_targets(posed[f], None, clouds[f], trees[f], limit,
+                                                   normals=normals[f])
+                            for f in range(len(clouds))])
+        rotation, translation = refine.fit_twists(vertices[sub], weights[sub], rotation,
+                                                  translation, targets, heads, axes, bones,
+                                                  posed=posed)
     return rotation, translation
 
 
@@ -169,7 +197,8 @@ def twist_angles(rotation, reference, axes, bones) -> np.ndarray:
 
 
 def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int = 6,
-             candidates: int = 10, twist: bool = True, roll_every: int = 1):
+             candidates: int = 10, twist: bool = True, roll_every: int = 1,
+             samples: int = SURFACE_SAMPLES):
     """The bind of a result's rest mesh, as a generator of progress.
 
     Yields ``(done, total, message)`` and returns ``(weights, twist, rotation, translation)``:
@@ -195,6 +224,8 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         Fit the bones' roll (and return it for the result).
     roll_every : int
         Fit the roll on every this many frames, the angles interpolated between.
+    samples : int
+        Area-uniform samples per captured surface added to its vertices for the closest points.
     """
     pose, rotation, translation = refine.bone_motions(result)
     vertices = np.asarray(rest_mesh.vertices, dtype=float)
@@ -205,39 +236,71 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
     heads = pose.head
     axes = bone_axes(pose, rotation)
     bones = refine.twist_bones(result.parents, pose) if twist else np.zeros(0, dtype=int)
-    total = len(fit_frames) + n_frames + 2
-    surfaces, rows = [], []
-    for k, frame in enumerate(fit_frames):
+    step = max(int(roll_every), 1)
+    roll_rows = [f for f in range(n_frames) if f != pose.rest_index
+                 and (f % step == step // 2 or f == n_frames - 1)] if len(bones) else []
+    # Progress: each surface loaded (fitted frames, then the roll's), the segmentation, each
+    # weight round, the stretch relaxation.
+    total = len(fit_frames) + len(roll_rows) + 2 + int(iterations)
+    done = 0
+    surfaces, rows, clouds = [], [], []
+    for frame in fit_frames:
         surface = load(frame)
         if surface is not None:
             surfaces.append(surface)
             rows.append(result.frames.index(frame))
-        yield k + 1, total, f"captured surface of frame {frame}"
+            clouds.append(refine._surface_samples(surface, samples, seed=len(clouds)))
+        done += 1
+        yield done, total, f"captured surface of frame {frame}"
+    trees = [cKDTree(c[0]) for c in clouds]
     if surfaces:
-        clouds = [refine._surface_samples(s, 30000, seed=f) for f, s in enumerate(surfaces)]
-        trees = [cKDTree(c[0]) for c in clouds]
         weights = segment_by_motion(vertices, faces, rotation[rows], translation[rows], clouds,
                                     trees, height, bone_distance)
-        yield len(fit_frames) + 1, total, "segmented the rest mesh by the bones' motion"
-        weights = refine.refine_weights(
+        done += 1
+        yield done, total, "segmented the rest mesh by the bones' motion"
+        fitting = refine.iter_refine_weights(
             vertices, faces, weights, rotation[rows], translation[rows], surfaces, height,
             iterations=iterations, candidates=candidates, bone_distance=bone_distance,
-            twist=(bones, heads[rows], axes[rows]) if len(bones) else None)
-    yield len(fit_frames) + 2, total, f"weights fitted to {len(surfaces)} captured frames"
+            twist=(bones, heads[rows], axes[rows]) if len(bones) else None,
+            clouds=clouds, trees=trees)
+        while True:
+            try:
+                round_, rounds = next(fitting)
+            except StopIteration as stop:
+                weights = stop.value
+                break
+            done += 1
+            yield done, total, (f"weights fitted to {len(surfaces)} captured frames, round "
+                                f"{round_} of {rounds}")
+    done = len(fit_frames) + 1 + int(iterations)
     rot_out, trans_out = rotation.copy(), translation.copy()
     if len(bones) and surfaces:
         seen = np.zeros(n_frames, dtype=bool)
         seen[pose.rest_index] = True              # the rest frame's rotations are the identity
-        for f, frame in enumerate(result.frames):
-            step = max(int(roll_every), 1)
-            skip = f == pose.rest_index or (f % step != step // 2 and f != n_frames - 1)
-            surface = None if skip else load(frame)
-            if surface is not None:
-                rot_out[f], trans_out[f] = fit_frame_twist(
-                    vertices, faces, weights, rotation[f], translation[f], heads[f], axes[f],
-                    surface, bones, height, seed=f)
-                seen[f] = True
-            yield len(fit_frames) + 3 + f, total, f"roll of the bones on frame {frame}"
+        cached = {r: (c, t) for r, c, t in zip(rows, clouds, trees)}
+        # The roll, a chunk of frames at a time (one set of array operations per chunk).
+        for start in range(0, len(roll_rows), ROLL_CHUNK):
+            chunk, c_clouds, c_trees = [], [], []
+            for f in roll_rows[start:start + ROLL_CHUNK]:
+                frame = result.frames[f]
+                if f in cached:
+                    cloud, tree = cached[f]
+                else:
+                    surface = load(frame)
+                    cloud = None if surface is None else refine._surface_samples(
+                        surface, samples, seed=f)
+                    tree = None if cloud is None else cKDTree(cloud[0])
+                if cloud is not None:
+                    chunk.append(f)
+                    c_clouds.append(cloud)
+                    c_trees.append(tree)
+                done += 1
+                yield done, total, f"roll of the bones on frame {frame}"
+            if chunk:
+                rot_out[chunk], trans_out[chunk] = fit_frames_twist(
+                    vertices, faces, weights, rotation[chunk], translation[chunk], heads[chunk],
+                    axes[chunk], c_clouds, c_trees, bones, height)
+                seen[chunk] = True
         # Frames without a captured surface take their neighbours' roll (angles interpolated).
         known = np.flatnonzero(seen)
         angles = np.unwrap(twist_angles(rot_out[known], rotation[known], axes[known], bones),
@@ -246,5 +309,6 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
                            for k in range(len(bones))], axis=1)
         rot_out, trans_out = with_twist(rotation, translation, heads, axes, angles, bones)
     weights = refine.relax_stretch(vertices, faces, weights, rot_out, trans_out)
+    yield total, total, "stretched faces relaxed on every frame"
     new_twist = twist_extras(result, pose, rot_out, bones) if len(bones) and surfaces else None
     return weights, new_twist, rot_out, trans_out

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import sparse
-from scipy.optimize import nnls
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
@@ -126,17 +125,56 @@ def _surface_samples(mesh, count: int, seed: int):
     """Points and normals of a captured surface: its vertices plus area-uniform samples."""
     import trimesh
     pts, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
-    points = np.vstack([np.asarray(mesh.vertices), pts])
-    normals = np.vstack([np.asarray(mesh.vertex_normals), np.asarray(mesh.face_normals)[face]])
+    vertices = np.asarray(mesh.vertices, dtype=float)
+    points = np.vstack([vertices, pts])
+    normals = np.vstack([_vertex_normals(vertices, mesh.faces),
+                         np.asarray(mesh.face_normals)[face]])
     return points, normals
 
 
 def _vertex_normals(vertices, faces):
-    import trimesh
-    return np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals)
+    """Unit vertex normals (area-weighted face normals summed) of one mesh (V, 3) or of the
+    same mesh posed on several frames (F, V, 3).
+
+    Only their signs against other normals are used (which side of a surface a point is on),
+    so the area weighting (trimesh weights by angle) does not matter; done with one sparse
+    product over all frames instead of a trimesh per frame (samba: 9 s of the bind's 128 s).
+    """
+    vertices = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    v0, v1, v2 = (vertices[..., faces[:, i], :] for i in range(3))
+    face_n = np.cross(v1 - v0, v2 - v0)                          # (..., T, 3), length 2 area
+    n_v, n_t = vertices.shape[-2], len(faces)
+    incidence = sparse.csr_matrix((np.ones(3 * n_t), (faces.T.ravel(), np.tile(np.arange(n_t), 3))),
+                                  shape=(n_v, n_t))
+    if vertices.ndim == 2:
+        normals = incidence @ face_n
+    else:
+        n_f = vertices.shape[0]
+        normals = (incidence @ face_n.transpose(1, 0, 2).reshape(n_t, 3 * n_f))
+        normals = normals.reshape(n_v, n_f, 3).transpose(1, 0, 2)
+    length = np.linalg.norm(normals, axis=-1, keepdims=True)
+    return normals / np.where(length > 0, length, 1.0)
 
 
-def surface_targets(posed, faces, cloud, tree, limit: float, neighbours: int = 8):
+def pose_frames(vertices, weights, rotation, translation) -> np.ndarray:
+    """Linear blend skinning of rest ``vertices`` (V, 3) on every given frame: (F, V, 3).
+
+    ``rotation`` (F, B, 3, 3) and ``translation`` (F, B, 3); one matrix product
+    ``[w x, w] (V, 4B) @ motion (4B, 3F)`` for all frames.
+    """
+    vertices = np.asarray(vertices, dtype=float)
+    n_f, n_b = rotation.shape[:2]
+    n_v = len(vertices)
+    motion = np.concatenate([np.swapaxes(rotation, 2, 3), translation[:, :, None, :]], axis=2)
+    motion = motion.transpose(1, 2, 0, 3).reshape(4 * n_b, n_f * 3)
+    homo = np.concatenate([vertices, np.ones((n_v, 1))], axis=1)
+    lift = (np.asarray(weights, dtype=float)[:, :, None] * homo[:, None, :]).reshape(n_v, 4 * n_b)
+    return (lift @ motion).reshape(n_v, n_f, 3).transpose(1, 0, 2)
+
+
+def surface_targets(posed, faces, cloud, tree, limit: float, neighbours: int = 8,
+                    normals=None):
     """Each posed vertex's nearest captured surface point whose normal agrees with its own.
 
     Parameters
@@ -152,6 +190,8 @@ def surface_targets(posed, faces, cloud, tree, limit: float, neighbours: int = 8
         Farthest accepted point (same units as the points).
     neighbours : int
         Nearest points examined for an agreeing normal.
+    normals : (V, 3) float array, optional
+        The posed mesh's vertex normals (computed when not given).
 
     Returns
     -------
@@ -159,7 +199,8 @@ def surface_targets(posed, faces, cloud, tree, limit: float, neighbours: int = 8
         NaN rows where no point within ``limit`` agrees.
     """
     n_v = len(posed)
-    normals = _vertex_normals(posed, faces)
+    if normals is None:
+        normals = _vertex_normals(posed, faces)
     points, snormals = cloud
     targets = np.full((n_v, 3), np.nan)
     # The nearest point first; only where its normal disagrees, the next ``neighbours``.
@@ -267,6 +308,72 @@ def fit_bone_motions(vertices, weights, rotation, translation, targets, mode: st
     return rotation, translation
 
 
+def fit_twists(vertices, weights, rotation, translation, targets, heads, axes, bones,
+               min_weight: float = 0.05, posed=None):
+    """The roll of ``bones`` about their own axes refitted to surface targets on many frames
+    at once: :func:`fit_bone_motions` ``mode="twist"`` (one sweep) with each bone's update
+    done for all frames in one set of array operations (the frames are independent).
+
+    Parameters
+    ----------
+    vertices : (V, 3) float array
+    weights : (V, B) float array
+    rotation, translation : (F, B, 3, 3), (F, B, 3) float arrays
+    targets : (F, V, 3) float array
+        :func:`surface_targets` of each frame (NaN rows ignored).
+    heads, axes : (F, B, 3) float arrays
+        Bone heads and unit directions on each frame.
+    bones : sequence of int
+    min_weight : float
+        As :func:`fit_bone_motions`; a bone with fewer than 3 such vertices with a target on a
+        frame keeps its motion there.
+    posed : (F, V, 3) float array, optional
+        The frames' skinning with these motions (:func:`pose_frames`; computed when not given).
+
+    Returns
+    -------
+    rotation, translation : refitted copies
+    """
+    from scipy.spatial.transform import Rotation
+    rotation = np.array(rotation, dtype=float, copy=True)
+    translation = np.array(translation, dtype=float, copy=True)
+    valid = np.isfinite(targets[..., 0])                                   # (F, V)
+    goal_all = np.where(valid[..., None], targets, 0.0)
+    blended = (pose_frames(vertices, weights, rotation, translation) if posed is None
+               else np.array(posed, dtype=float, copy=True))
+    for b in bones:
+        moves = np.flatnonzero(weights[:, b] > 0)
+        if moves.size == 0:
+            continue
+        w_m = weights[moves, b]
+        own = (np.matmul(vertices[moves][None], np.swapaxes(rotation[:, b], 1, 2))
+               + translation[:, b, None, :])                               # (F, M, 3)
+        fit = np.flatnonzero(w_m >= min_weight)
+        rows, w_r = moves[fit], w_m[fit]
+        use = valid[:, rows]                                               # (F, R)
+        # What the other bones leave of each target, per unit of this bone's weight.
+        goal = (goal_all[:, rows] - blended[:, rows]) / w_r[None, :, None] + own[:, fit]
+        head, axis = heads[:, b, None, :], axes[:, b, None, :]
+        a, c = own[:, fit] - head, goal - head
+        # The angle about the axis: the parts across the axis only (its components drop out
+        # of the triple product and are taken off the dot product).
+        along_a, along_c = np.sum(a * axis, axis=-1), np.sum(c * axis, axis=-1)
+        triple = np.sum(axis * np.stack([a[..., 1] * c[..., 2] - a[..., 2] * c[..., 1],
+                                         a[..., 2] * c[..., 0] - a[..., 0] * c[..., 2],
+                                         a[..., 0] * c[..., 1] - a[..., 1] * c[..., 0]], -1), -1)
+        w2 = use * (w_r ** 2)[None]
+        sin = np.sum(w2 * triple, axis=1)
+        cos = np.sum(w2 * (np.sum(a * c, axis=-1) - along_a * along_c), axis=1)
+        theta = np.where(use.sum(axis=1) >= 3, np.arctan2(sin, cos), 0.0)
+        turn = Rotation.from_rotvec(axes[:, b] * theta[:, None]).as_matrix()   # (F, 3, 3)
+        rotation[:, b] = turn @ rotation[:, b]
+        translation[:, b] = (np.einsum("fij,fj->fi", turn, translation[:, b] - heads[:, b])
+                             + heads[:, b])
+        moved = np.matmul(own - head, np.swapaxes(turn, 1, 2)) + head
+        blended[:, moves] += w_m[None, :, None] * (moved - own)
+    return rotation, translation
+
+
 def smooth_weights(weights: np.ndarray, faces: np.ndarray, steps: int = 3,
                    rate: float = 0.5) -> np.ndarray:
     """Mesh-Laplacian diffusion of weights (rows renormalised)."""
@@ -309,14 +416,20 @@ def relax_stretch(vertices, faces, weights, rotation, translation, limit: float 
     motion = np.concatenate([np.swapaxes(rotation, 2, 3), translation[:, :, None, :]], axis=2)
     motion = motion.transpose(1, 2, 0, 3).reshape(4 * n_b, n_f * 3)
     homo = np.concatenate([vertices, np.ones((len(vertices), 1))], axis=1)
+    long = np.zeros(len(edges), dtype=bool)
+    check = np.arange(len(edges))                       # edges whose length may have changed
     for _ in range(int(rounds)):
-        lift = (weights[:, :, None] * homo[:, None, :]).reshape(len(weights), 4 * n_b)
-        long = np.zeros(len(edges), dtype=bool)
+        ends = np.unique(edges[check])
+        at = np.full(len(weights), -1)
+        at[ends] = np.arange(len(ends))
+        lift = (weights[ends, :, None] * homo[ends, None, :]).reshape(len(ends), 4 * n_b)
+        pair = at[edges[check]]
+        long[check] = False
         for start in range(0, n_f, 32):                 # 32 frames at a time bound the memory
             cols = slice(3 * start, 3 * min(start + 32, n_f))
-            posed = (lift @ motion[:, cols]).reshape(len(weights), -1, 3)
-            length = np.linalg.norm(posed[edges[:, 0]] - posed[edges[:, 1]], axis=2)  # (E, F')
-            long |= (length > limit * rest_len[:, None]).any(axis=1)
+            posed = (lift @ motion[:, cols]).reshape(len(ends), -1, 3)
+            length = np.linalg.norm(posed[pair[:, 0]] - posed[pair[:, 1]], axis=2)  # (E', F')
+            long[check] |= (length > limit * rest_len[check, None]).any(axis=1)
         if not long.any():
             break
         flagged = np.zeros(len(weights), dtype=bool)
@@ -327,6 +440,8 @@ def relax_stretch(vertices, faces, weights, rotation, translation, limit: float 
         for _ in range(int(steps)):
             averaged = mean_op @ weights
             weights[region] = averaged[region]
+        # Only edges with an end whose weights changed change length.
+        check = np.flatnonzero(region[edges[:, 0]] | region[edges[:, 1]])
     total = weights.sum(axis=1, keepdims=True)
     return weights / np.where(total > 0, total, 1.0)
 
@@ -391,13 +506,46 @@ def carried_distances(vertices, normals, rotation, translation, bones, clouds, t
     for f, (cloud, tree) in enumerate(zip(clouds, trees)):
         pos = np.einsum("nij,nj->ni", rotation[f][flat], vertices[rep]) + translation[f][flat]
         nrm = np.einsum("nij,nj->ni", rotation[f][flat], normals[rep])
-        dist, idx = tree.query(pos, k=neighbours, distance_upper_bound=limit)
+        # The nearest point first; only where its normal disagrees, the next ``neighbours``
+        # (the same minimum as querying all of them, a third of the time on samba).
+        dist, idx = tree.query(pos, distance_upper_bound=limit)
         ok = np.isfinite(dist)
-        idx_c = np.where(ok, idx, 0)
-        ok &= np.einsum("nkc,nc->nk", cloud[1][idx_c], nrm) > 0.0
-        best = np.where(ok, dist, np.inf).min(axis=1)
+        ok[ok] = np.einsum("nc,nc->n", cloud[1][idx[ok]], nrm[ok]) > 0.0
+        best = np.where(ok, dist, np.inf)
+        again = np.flatnonzero(~ok & np.isfinite(dist))
+        if again.size and neighbours > 1:
+            d_k, i_k = tree.query(pos[again], k=neighbours, distance_upper_bound=limit)
+            good = np.isfinite(d_k)
+            i_k = np.where(good, i_k, 0)
+            good &= np.einsum("nkc,nc->nk", cloud[1][i_k], nrm[again]) > 0.0
+            best[again] = np.where(good, d_k, np.inf).min(axis=1)
         out[f] = np.minimum(best, limit).reshape(n_v, k)
     return out
+
+
+def nnls_normal(gram, rhs) -> np.ndarray:
+    """Many small non-negative least-squares problems given by their normal equations:
+    ``argmin_{x >= 0} |A x - b|^2`` with ``gram = A^T A`` (N, K, K) and ``rhs = A^T b`` (N, K).
+
+    With ``gram = L L^T`` (batched Cholesky) the problem is ``|L^T x - L^{-1} rhs|^2`` up to a
+    constant: a K x K :func:`scipy.optimize.nnls` per problem instead of one over all of A's
+    rows (samba's weight fit: 75 rows a vertex; building them was most of its time).
+
+    Parameters
+    ----------
+    gram : (N, K, K) float array
+        Symmetric positive definite (the bind's prior rows make it so).
+    rhs : (N, K) float array
+
+    Returns
+    -------
+    (N, K) float array
+    """
+    from scipy.optimize import nnls
+    chol = np.linalg.cholesky(np.asarray(gram, dtype=float))
+    upper = np.swapaxes(chol, 1, 2)
+    y = np.linalg.solve(chol, np.asarray(rhs, dtype=float)[..., None])[..., 0]
+    return np.array([nnls(upper[n], y[n])[0] for n in range(len(y))]).reshape(y.shape)
 
 
 def twist_bones(parents, pose) -> np.ndarray:
@@ -417,11 +565,50 @@ def twist_bones(parents, pose) -> np.ndarray:
                      and np.count_nonzero(parents == pose.head_joint[b]) == 1], dtype=int)
 
 
+def _fit_weights(vertices, weights, cand, rotation, translation, targets, length: float,
+                 sum_weight: float, prior: float) -> np.ndarray:
+    """One round of the per-vertex weight fit of :func:`refine_weights`, all vertices at once.
+
+    For vertex ``v`` with candidate bones ``cand[v]`` (K) and the frames where it has a target
+    (F_v of them): non-negative least squares of the vertex carried by each candidate on those
+    frames against its targets, plus a sum-to-one row (``sum_weight``) and a pull toward the
+    old weights (``prior``), both in length units (``length`` per unit of weight per frame).
+    Built as normal equations over the frames and solved by :func:`nnls_batch`; rows are then
+    normalised (a vertex without targets keeps its weights).
+    """
+    n_v, k = cand.shape
+    seen = np.isfinite(targets[..., 0])                                   # (F, V)
+    count = seen.sum(axis=0)
+    carried = np.empty((len(rotation), n_v, 3, k))
+    for f in range(len(rotation)):
+        every = np.tensordot(vertices, rotation[f], axes=([1], [2])) + translation[f][None]
+        carried[f] = np.take_along_axis(every, cand[:, :, None], axis=1).transpose(0, 2, 1)
+    carried *= seen[:, :, None, None]
+    target = np.where(seen[..., None], targets, 0.0)
+    a = carried.transpose(1, 0, 2, 3).reshape(n_v, -1, k)                 # (V, 3F, K)
+    gram = np.matmul(np.swapaxes(a, 1, 2), a)
+    rhs = np.einsum("vrk,vr->vk", a, target.transpose(1, 0, 2).reshape(n_v, -1))
+    w0 = np.take_along_axis(weights, cand, axis=1)
+    scale2 = (length ** 2) * count                                        # (scale)^2 per vertex
+    gram += (sum_weight ** 2 * scale2)[:, None, None] * np.ones((k, k))
+    gram += (prior ** 2 * scale2)[:, None, None] * np.eye(k)
+    rhs += (sum_weight ** 2 * scale2)[:, None] + (prior ** 2 * scale2)[:, None] * w0
+    has = count > 0
+    sol = np.array(w0, copy=True)
+    sol[has] = nnls_normal(gram[has], rhs[has])
+    total = sol.sum(axis=1, keepdims=True)
+    sol = np.where(total > 1e-9, sol / np.where(total > 1e-9, total, 1.0), w0)
+    new = np.zeros_like(weights)
+    np.put_along_axis(new, cand, sol, axis=1)
+    return new
+
+
 def refine_weights(vertices, faces, weights, rotation, translation, surfaces, height: float,
                    iterations: int = 3, candidates: int = 6, max_distance: float = 0.05,
                    prior: float = 0.05, sum_weight: float = 3.0, smooth_steps: int = 3,
                    samples: int = 30000, bone_distance=None, progress=None,
-                   bidirectional: bool = False, twist=None, return_motions: bool = False):
+                   bidirectional: bool = False, twist=None, return_motions: bool = False,
+                   clouds=None, trees=None):
     """Weights (V, B) fitted to captured surfaces without vertex correspondence.
 
     Parameters
@@ -458,7 +645,7 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
         Rest distance of each vertex to each bone: candidates beyond a vertex's weighted bones
         are its nearest ones.
     progress : callable, optional
-        Called as ``progress(done, total)`` after each frame of each round.
+        Called as ``progress(done, total)`` after each round.
     bidirectional : bool
         Targets from both directions (:func:`backward_targets`).
     twist : tuple (bones, heads, axes), optional
@@ -467,11 +654,35 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
         and ``axes`` are (F, B, 3). The frames' rotations are then returned too.
     return_motions : bool
         Return ``(weights, rotation, translation)``.
+    clouds, trees : sequences, optional
+        The surfaces' samples (:func:`_surface_samples`) and their ``cKDTree``, when already
+        made (else made here with ``samples``).
 
     Returns
     -------
     (V, B) float array, or the tuple with the refitted (F, B, 3, 3) and (F, B, 3) motions
     """
+    steps = iter_refine_weights(vertices, faces, weights, rotation, translation, surfaces,
+                                height, iterations, candidates, max_distance, prior, sum_weight,
+                                smooth_steps, samples, bone_distance, bidirectional, twist,
+                                return_motions, clouds, trees)
+    while True:
+        try:
+            done, total = next(steps)
+        except StopIteration as stop:
+            return stop.value
+        if progress is not None:
+            progress(done, total)
+
+
+def iter_refine_weights(vertices, faces, weights, rotation, translation, surfaces,
+                        height: float, iterations: int = 3, candidates: int = 6,
+                        max_distance: float = 0.05, prior: float = 0.05, sum_weight: float = 3.0,
+                        smooth_steps: int = 3, samples: int = 30000, bone_distance=None,
+                        bidirectional: bool = False, twist=None, return_motions: bool = False,
+                        clouds=None, trees=None):
+    """:func:`refine_weights` as a generator: yields ``(round, rounds)`` after each round and
+    returns what :func:`refine_weights` returns."""
     vertices = np.asarray(vertices, dtype=float)
     weights = np.asarray(weights, dtype=float)
     rotation = np.array(rotation, dtype=float, copy=True)
@@ -482,48 +693,31 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
         raise InputError(f"refine: {n_f} surfaces, {n_b} bones and {n_v} vertices do not match "
                          f"motions {rotation.shape[:2]}")
     k = min(int(candidates), n_b)
-    clouds = [_surface_samples(s, samples, seed=f) for f, s in enumerate(surfaces)]
-    trees = [cKDTree(p) for p, _ in clouds]
+    if clouds is None:
+        clouds = [_surface_samples(s, samples, seed=f) for f, s in enumerate(surfaces)]
+    if trees is None:
+        trees = [cKDTree(p) for p, _ in clouds]
     limit = max_distance * height
     for it in range(int(iterations)):
         key = weights if bone_distance is None else weights - 1e-6 * bone_distance / height
         cand = np.argsort(-key, axis=1)[:, :k]
         targets = np.full((n_f, n_v, 3), np.nan)
+        posed = pose_frames(vertices, weights, rotation, translation)
+        normals = _vertex_normals(posed, faces)
         for f in range(n_f):
-            posed = skin(vertices, weights, rotation[f], translation[f])
-            found = surface_targets(posed, faces, clouds[f], trees[f], limit)
+            found = surface_targets(posed[f], faces, clouds[f], trees[f], limit,
+                                    normals=normals[f])
             if bidirectional:
-                found = backward_targets(posed, faces, clouds[f], limit, found)
-            if twist is not None:
-                bones, heads, axes = twist
-                rotation[f], translation[f] = fit_bone_motions(
-                    vertices, weights, rotation[f], translation[f], found, mode="twist",
-                    heads=heads[f], axes=axes[f], bones=bones)
+                found = backward_targets(posed[f], faces, clouds[f], limit, found)
             targets[f] = found
-            if progress is not None:
-                progress(it * n_f + f + 1, int(iterations) * n_f)
-        new = np.zeros_like(weights)
-        seen = np.isfinite(targets[..., 0])          # (F, V)
-        for v in range(n_v):
-            frames = np.flatnonzero(seen[:, v])
-            c = cand[v]
-            w0 = weights[v, c]
-            if frames.size == 0:
-                new[v, c] = w0
-                continue
-            # (F', 3, K): the vertex carried by each candidate bone on each seen frame.
-            carried = (np.einsum("fkij,j->fik", rotation[frames][:, c], vertices[v])
-                       + np.swapaxes(translation[frames][:, c], 1, 2))
-            # Soft rows in length units: a unit of weight costs ``REG_LENGTH * H`` per frame.
-            scale = REG_LENGTH * height * np.sqrt(frames.size)
-            a = np.vstack([carried.reshape(-1, k), sum_weight * scale * np.ones((1, k)),
-                           prior * scale * np.eye(k)])
-            b = np.concatenate([targets[frames, v].ravel(), [sum_weight * scale],
-                                prior * scale * w0])
-            sol, _ = nnls(a, b)
-            total = sol.sum()
-            new[v, c] = sol / total if total > 1e-9 else w0
-        weights = smooth_weights(new, faces, steps=smooth_steps)
+        if twist is not None:
+            bones, heads, axes = twist
+            rotation, translation = fit_twists(vertices, weights, rotation, translation,
+                                               targets, heads, axes, bones, posed=posed)
+        yield it + 1, int(iterations)
+        weights = _fit_weights(vertices, weights, cand, rotation, translation, targets,
+                               REG_LENGTH * height, sum_weight, prior)
+        weights = smooth_weights(weights, faces, steps=smooth_steps)
     if return_motions:
         return weights, rotation, translation
     return weights
