@@ -176,7 +176,8 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
                       lambda frame: (capture.load(capture.frames.index(frame))
                                      if frame in available else None),
                       fit, refine_height(rest_mesh),
-                      twist=bool(options.extra.get("refine_twist", True))),
+                      twist=bool(options.extra.get("refine_twist", True)),
+                      workers=int(options.jobs) if options.jobs and options.jobs > 0 else -1),
         lambda done, total, message: Progress("skinning", done, total, message,
                                               fraction("skinning", done, total)))
     if twist is not None:

@@ -172,3 +172,73 @@ def test_bind_of_a_synthetic_capture_holds():
         mesh = trimesh.Trimesh(posed, rest.faces, process=False)
         assert refine.chamfer(mesh, shape.mesh(canonical[f]), samples=4000) / HEIGHT < 0.015
         assert refine.stretched_faces(rest.faces, verts, posed)[1].max() < 3.0
+
+
+def test_roll_fit_of_many_frames_at_once_is_the_per_frame_fit():
+    """fit_twists (all frames in one set of array operations) gives what fit_bone_motions'
+    roll update gives frame by frame, bones in the same order, including frames where targets
+    are missing; with exact targets it recovers the roll."""
+    rng = np.random.default_rng(3)
+    n_v, n_b, n_f = 400, 3, 4
+    verts = rng.normal(size=(n_v, 3))
+    weights = rng.random((n_v, n_b))
+    weights[weights < 0.4] = 0.0
+    weights[weights.sum(axis=1) == 0, 0] = 1.0
+    weights /= weights.sum(axis=1, keepdims=True)
+    rot = Rotation.random(n_f * n_b, random_state=4).as_matrix().reshape(n_f, n_b, 3, 3)
+    trans = rng.normal(size=(n_f, n_b, 3))
+    heads = rng.normal(size=(n_f, n_b, 3))
+    axes = rng.normal(size=(n_f, n_b, 3))
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    targets = rng.normal(size=(n_f, n_v, 3))
+    targets[:, ::5] = np.nan
+    targets[2] = np.nan                                   # a frame with no target at all
+    order = [2, 0, 1]
+    r_all, t_all = refine.fit_twists(verts, weights, rot, trans, targets, heads, axes, order)
+    for f in range(n_f):
+        r, t = refine.fit_bone_motions(verts, weights, rot[f], trans[f], targets[f],
+                                       mode="twist", heads=heads[f], axes=axes[f], bones=order)
+        assert np.allclose(r_all[f], r, atol=1e-12) and np.allclose(t_all[f], t, atol=1e-12)
+    assert np.array_equal(r_all[2], rot[2])
+
+    # Exact targets from a known roll about each bone's axis through its head come back.
+    angles = rng.uniform(-0.6, 0.6, size=(n_f, n_b))
+    turned, moved = bind.with_twist(rot, trans, heads, axes, angles, range(n_b))
+    exact = refine.pose_frames(verts, weights, turned, moved)
+    r, t = rot, trans
+    for _ in range(40):
+        r, t = refine.fit_twists(verts, weights, r, t, exact, heads, axes, range(n_b))
+    assert bind.twist_angles(r, rot, axes, np.arange(n_b)) == pytest.approx(angles, abs=1e-6)
+
+
+def test_posing_and_normals_of_many_frames():
+    """pose_frames is skin() frame by frame; _vertex_normals of the posed frames point where
+    trimesh's do (the bind uses only their sides)."""
+    verts, faces = _tube(21, 12)
+    weights = _true_weights(verts)
+    rot, trans = _bends([-50, 30, 80])
+    trans = trans + [0.3, -0.2, 0.5]
+    posed = refine.pose_frames(verts, weights, rot, trans)
+    normals = refine._vertex_normals(posed, faces)
+    for f in range(3):
+        assert np.allclose(posed[f], refine.skin(verts, weights, rot[f], trans[f]), atol=1e-12)
+        reference = trimesh.Trimesh(posed[f], faces, process=False).vertex_normals
+        assert np.allclose(np.linalg.norm(normals[f], axis=1), 1.0)
+        assert np.min(np.einsum("vc,vc->v", normals[f], reference)) > 0.9
+
+
+def test_batched_nonnegative_least_squares_matches_scipy():
+    """nnls_normal (from the normal equations, as the weight fit builds them) gives scipy's
+    nnls on nearly collinear columns (a vertex carried by neighbouring bones) with a small
+    ridge, active constraints included."""
+    from scipy.optimize import nnls
+    rng = np.random.default_rng(6)
+    n, rows, k = 300, 60, 8
+    a = rng.normal(size=(n, rows, 1)) + 0.01 * rng.normal(size=(n, rows, k))
+    a = np.concatenate([a, 1e-3 * np.broadcast_to(np.eye(k), (n, k, k))], axis=1)
+    b = rng.normal(size=(n, rows + k))
+    expected = np.array([nnls(a[i], b[i])[0] for i in range(n)])
+    got = refine.nnls_normal(np.matmul(np.swapaxes(a, 1, 2), a), np.einsum("nrk,nr->nk", a, b))
+    assert np.count_nonzero(expected == 0) > n              # constraints are active
+    assert np.all(got >= 0)
+    assert np.allclose(got, expected, atol=1e-8)

@@ -59,7 +59,7 @@ SURFACE_SAMPLES = 30000
 
 def segment_by_motion(vertices, faces, rotation, translation, clouds, trees, height: float,
                       bone_distance, bones: int = SEGMENT_BONES, max_distance: float = 0.05,
-                      steps: int = SEGMENT_STEPS) -> np.ndarray:
+                      steps: int = SEGMENT_STEPS, workers: int = 1) -> np.ndarray:
     """Starting weights (V, B): each vertex on the bone that carries it closest to the
     captured surfaces, blended across the joints.
 
@@ -81,6 +81,8 @@ def segment_by_motion(vertices, faces, rotation, translation, clouds, trees, hei
         Distances are capped at this, in H (as the refinement's closest points).
     steps : int
         Laplacian smoothing steps of the one-hot labels.
+    workers : int
+        Threads of the closest-point queries.
 
     Returns
     -------
@@ -90,7 +92,7 @@ def segment_by_motion(vertices, faces, rotation, translation, clouds, trees, hei
     cand = np.argsort(bone_distance, axis=1)[:, :min(int(bones), n_b)]
     normals = refine._vertex_normals(vertices, faces)
     dist = refine.carried_distances(vertices, normals, rotation, translation, cand, clouds, trees,
-                                    max_distance * height)
+                                    max_distance * height, workers=workers)
     best = cand[np.arange(n_v), dist.mean(axis=0).argmin(axis=1)]
     weights = np.zeros((n_v, n_b))
     weights[np.arange(n_v), best] = 1.0
@@ -106,7 +108,8 @@ def bone_axes(pose, rotation) -> np.ndarray:
 
 def fit_frames_twist(vertices, faces, weights, rotation, translation, heads, axes, clouds,
                      trees, bones, height: float, rounds: int = TWIST_ROUNDS,
-                     max_distance: float = 0.05, max_vertices: int | None = ROLL_VERTICES):
+                     max_distance: float = 0.05, max_vertices: int | None = ROLL_VERTICES,
+                     workers: int = 1):
     """Frames' bone motions with the roll of ``bones`` fitted to their captured surfaces, all
     the given frames at once (each round: every frame's closest points, then
     :func:`core.output.refine.fit_twists`).
@@ -128,6 +131,8 @@ def fit_frames_twist(vertices, faces, weights, rotation, translation, heads, axe
     max_vertices : int, optional
         Fit on an even subset of at most this many of the vertices the rolling bones move
         (None: all).
+    workers : int
+        Threads of the closest-point queries.
 
     Returns
     -------
@@ -147,7 +152,7 @@ def fit_frames_twist(vertices, faces, weights, rotation, translation, heads, axe
         normals = refine._vertex_normals(posed, faces)[:, sub]
         posed = posed[:, sub]
         targets = np.stack([refine.surface_targets(posed[f], None, clouds[f], trees[f], limit,
-                                                   normals=normals[f])
+                                                   normals=normals[f], workers=workers)
                             for f in range(len(clouds))])
         rotation, translation = refine.fit_twists(vertices[sub], weights[sub], rotation,
                                                   translation, targets, heads, axes, bones,
@@ -198,7 +203,7 @@ def twist_angles(rotation, reference, axes, bones) -> np.ndarray:
 
 def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int = 6,
              candidates: int = 10, twist: bool = True, roll_every: int = 1,
-             samples: int = SURFACE_SAMPLES):
+             samples: int = SURFACE_SAMPLES, workers: int = 1):
     """The bind of a result's rest mesh, as a generator of progress.
 
     Yields ``(done, total, message)`` and returns ``(weights, twist, rotation, translation)``:
@@ -226,6 +231,8 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         Fit the roll on every this many frames, the angles interpolated between.
     samples : int
         Area-uniform samples per captured surface added to its vertices for the closest points.
+    workers : int
+        Threads of the closest-point queries (the batch command's ``--jobs``; -1 all cores).
     """
     pose, rotation, translation = refine.bone_motions(result)
     vertices = np.asarray(rest_mesh.vertices, dtype=float)
@@ -255,14 +262,14 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
     trees = [cKDTree(c[0]) for c in clouds]
     if surfaces:
         weights = segment_by_motion(vertices, faces, rotation[rows], translation[rows], clouds,
-                                    trees, height, bone_distance)
+                                    trees, height, bone_distance, workers=workers)
         done += 1
         yield done, total, "segmented the rest mesh by the bones' motion"
         fitting = refine.iter_refine_weights(
             vertices, faces, weights, rotation[rows], translation[rows], surfaces, height,
             iterations=iterations, candidates=candidates, bone_distance=bone_distance,
             twist=(bones, heads[rows], axes[rows]) if len(bones) else None,
-            clouds=clouds, trees=trees)
+            clouds=clouds, trees=trees, workers=workers)
         while True:
             try:
                 round_, rounds = next(fitting)
@@ -299,7 +306,7 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
             if chunk:
                 rot_out[chunk], trans_out[chunk] = fit_frames_twist(
                     vertices, faces, weights, rotation[chunk], translation[chunk], heads[chunk],
-                    axes[chunk], c_clouds, c_trees, bones, height)
+                    axes[chunk], c_clouds, c_trees, bones, height, workers=workers)
                 seen[chunk] = True
         # Frames without a captured surface take their neighbours' roll (angles interpolated).
         known = np.flatnonzero(seen)

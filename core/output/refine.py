@@ -174,7 +174,7 @@ def pose_frames(vertices, weights, rotation, translation) -> np.ndarray:
 
 
 def surface_targets(posed, faces, cloud, tree, limit: float, neighbours: int = 8,
-                    normals=None):
+                    normals=None, workers: int = 1):
     """Each posed vertex's nearest captured surface point whose normal agrees with its own.
 
     Parameters
@@ -192,6 +192,8 @@ def surface_targets(posed, faces, cloud, tree, limit: float, neighbours: int = 8
         Nearest points examined for an agreeing normal.
     normals : (V, 3) float array, optional
         The posed mesh's vertex normals (computed when not given).
+    workers : int
+        Threads of the ``cKDTree`` queries (-1: all cores).
 
     Returns
     -------
@@ -204,13 +206,14 @@ def surface_targets(posed, faces, cloud, tree, limit: float, neighbours: int = 8
     points, snormals = cloud
     targets = np.full((n_v, 3), np.nan)
     # The nearest point first; only where its normal disagrees, the next ``neighbours``.
-    dist, idx = tree.query(posed, distance_upper_bound=limit)
+    dist, idx = tree.query(posed, distance_upper_bound=limit, workers=workers)
     ok = np.isfinite(dist)
     ok[ok] = np.einsum("vc,vc->v", snormals[idx[ok]], normals[ok]) > 0.0
     targets[ok] = points[idx[ok]]
     rest = np.flatnonzero(~ok & np.isfinite(dist))
     if rest.size and neighbours > 1:
-        dist, idx = tree.query(posed[rest], k=neighbours, distance_upper_bound=limit)
+        dist, idx = tree.query(posed[rest], k=neighbours, distance_upper_bound=limit,
+                               workers=workers)
         good = np.isfinite(dist)
         idx_c = np.where(good, idx, 0)
         good &= np.einsum("vkc,vc->vk", snormals[idx_c], normals[rest]) > 0.0
@@ -479,7 +482,7 @@ def backward_targets(posed, faces, cloud, limit: float, forward=None):
 
 
 def carried_distances(vertices, normals, rotation, translation, bones, clouds, trees,
-                      limit: float, neighbours: int = 8):
+                      limit: float, neighbours: int = 8, workers: int = 1):
     """How far each vertex, carried rigidly by each of its candidate bones, lands from each
     captured frame's surface (the nearest point with an agreeing normal).
 
@@ -494,6 +497,8 @@ def carried_distances(vertices, normals, rotation, translation, bones, clouds, t
         :func:`_surface_samples` of each frame and a ``cKDTree`` of its points.
     limit : float
         Distances are capped here (no agreeing point within it counts as ``limit``).
+    neighbours, workers : int
+        Nearest points examined for an agreeing normal; threads of the queries.
 
     Returns
     -------
@@ -508,13 +513,14 @@ def carried_distances(vertices, normals, rotation, translation, bones, clouds, t
         nrm = np.einsum("nij,nj->ni", rotation[f][flat], normals[rep])
         # The nearest point first; only where its normal disagrees, the next ``neighbours``
         # (the same minimum as querying all of them, a third of the time on samba).
-        dist, idx = tree.query(pos, distance_upper_bound=limit)
+        dist, idx = tree.query(pos, distance_upper_bound=limit, workers=workers)
         ok = np.isfinite(dist)
         ok[ok] = np.einsum("nc,nc->n", cloud[1][idx[ok]], nrm[ok]) > 0.0
         best = np.where(ok, dist, np.inf)
         again = np.flatnonzero(~ok & np.isfinite(dist))
         if again.size and neighbours > 1:
-            d_k, i_k = tree.query(pos[again], k=neighbours, distance_upper_bound=limit)
+            d_k, i_k = tree.query(pos[again], k=neighbours, distance_upper_bound=limit,
+                                  workers=workers)
             good = np.isfinite(d_k)
             i_k = np.where(good, i_k, 0)
             good &= np.einsum("nkc,nc->nk", cloud[1][i_k], nrm[again]) > 0.0
@@ -608,7 +614,7 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
                    prior: float = 0.05, sum_weight: float = 3.0, smooth_steps: int = 3,
                    samples: int = 30000, bone_distance=None, progress=None,
                    bidirectional: bool = False, twist=None, return_motions: bool = False,
-                   clouds=None, trees=None):
+                   clouds=None, trees=None, workers: int = 1):
     """Weights (V, B) fitted to captured surfaces without vertex correspondence.
 
     Parameters
@@ -657,6 +663,8 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
     clouds, trees : sequences, optional
         The surfaces' samples (:func:`_surface_samples`) and their ``cKDTree``, when already
         made (else made here with ``samples``).
+    workers : int
+        Threads of the closest-point queries.
 
     Returns
     -------
@@ -665,7 +673,7 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
     steps = iter_refine_weights(vertices, faces, weights, rotation, translation, surfaces,
                                 height, iterations, candidates, max_distance, prior, sum_weight,
                                 smooth_steps, samples, bone_distance, bidirectional, twist,
-                                return_motions, clouds, trees)
+                                return_motions, clouds, trees, workers)
     while True:
         try:
             done, total = next(steps)
@@ -680,7 +688,7 @@ def iter_refine_weights(vertices, faces, weights, rotation, translation, surface
                         max_distance: float = 0.05, prior: float = 0.05, sum_weight: float = 3.0,
                         smooth_steps: int = 3, samples: int = 30000, bone_distance=None,
                         bidirectional: bool = False, twist=None, return_motions: bool = False,
-                        clouds=None, trees=None):
+                        clouds=None, trees=None, workers: int = 1):
     """:func:`refine_weights` as a generator: yields ``(round, rounds)`` after each round and
     returns what :func:`refine_weights` returns."""
     vertices = np.asarray(vertices, dtype=float)
@@ -706,7 +714,7 @@ def iter_refine_weights(vertices, faces, weights, rotation, translation, surface
         normals = _vertex_normals(posed, faces)
         for f in range(n_f):
             found = surface_targets(posed[f], faces, clouds[f], trees[f], limit,
-                                    normals=normals[f])
+                                    normals=normals[f], workers=workers)
             if bidirectional:
                 found = backward_targets(posed[f], faces, clouds[f], limit, found)
             targets[f] = found
