@@ -53,7 +53,8 @@ def evaluate(capture, rest, weights, rot, trans, result, frames, samples):
     return np.array(chamfers), worst_ratio, stretched
 
 
-def bench(name, folder, result_path, every, fit_frames, samples, twist=True, roll_every=1):
+def bench(name, folder, result_path, every, fit_frames, samples, twist=True, roll_every=1,
+          jobs=1, options=None):
     t0 = time.time()
     result = read_result(result_path)
     capture = open_capture(folder)
@@ -71,7 +72,8 @@ def bench(name, folder, result_path, every, fit_frames, samples, twist=True, rol
                           lambda f: capture.load(capture.frames.index(f)) if f in available
                           else None,
                           pipeline._refine_frames(result, capture, fit_frames), height,
-                          twist=twist, roll_every=roll_every)
+                          twist=twist, roll_every=roll_every, workers=jobs,
+                          **(options or {}))
     while True:
         try:
             next(steps)
@@ -89,7 +91,8 @@ def bench(name, folder, result_path, every, fit_frames, samples, twist=True, rol
               f"{100 * ch.max():5.2f}% H (frame {frames[int(ch.argmax())]})  max stretch "
               f"{ratio:5.2f}x  faces > 3x: {count}")
     print(f"{name:14s} H {height:.3f}, {len(verts)} vertices, {len(frames)} frames scored, "
-          f"{min(fit_frames, len(result.frames))} fitted, roll on {len(result.frames)} frames: "
+          f"{min(fit_frames, len(result.frames))} fitted, roll on every {roll_every} of "
+          f"{len(result.frames)} frames: "
           f"bind {t_fit:.0f} s, total {time.time() - t0:.0f} s", flush=True)
     return before, after
 
@@ -102,18 +105,25 @@ def main(argv=None) -> int:
     parser.add_argument("--every", type=int, default=8, help="score every N-th frame")
     parser.add_argument("--fit-frames", type=int, default=24, help="frames the refinement fits")
     parser.add_argument("--samples", type=int, default=20000, help="chamfer samples a side")
-    parser.add_argument("--roll-every", type=int, default=1,
+    parser.add_argument("--roll-every", type=int, default=bind.ROLL_EVERY,
                         help="fit the roll on every N-th frame (interpolated between)")
+    parser.add_argument("--jobs", type=int, default=2,
+                        help="threads of the bind's closest-point queries (batch.py's --jobs)")
     parser.add_argument("--no-twist", action="store_true",
                         help="keep the result's bone roll (fit the weights only)")
+    parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                        help="another keyword of core.output.bind.fit_bind (a number)")
     args = parser.parse_args(argv)
+    options = {k: float(v) if "." in v else int(v)
+               for k, v in (o.split("=", 1) for o in args.option)}
     for name in args.names:
         path = Path(args.results) / f"{name}.json"
         if not path.exists():
             print(f"{name:14s} skipped: no {path}")
             continue
         bench(name, Path(args.realdata) / name, path, args.every, args.fit_frames, args.samples,
-              twist=not args.no_twist, roll_every=args.roll_every)
+              twist=not args.no_twist, roll_every=args.roll_every, jobs=args.jobs,
+              options=options)
     return 0
 
 

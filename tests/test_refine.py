@@ -107,3 +107,28 @@ def test_relax_stretch_evens_out_weights_across_a_tear():
     assert np.all(relaxed >= 0) and np.allclose(relaxed.sum(axis=1), 1.0)
     # Far from the tear the weights are unchanged.
     assert relaxed[0, 0] == pytest.approx(1.0) and relaxed[n - 1, 1] == pytest.approx(1.0)
+
+
+def test_harmonic_relaxation_blends_a_wide_tear():
+    """Two halves of a long strip that part by more than a few rings can absorb: averaging
+    steps spread the weights one ring a step and leave faces torn beyond 3x after all their
+    rounds; the harmonic fill blends the growing zone evenly at once and tears none, and the
+    strip's far ends keep their bone."""
+    xs = np.linspace(-3.0, 3.0, 121)                       # edges 0.05 long
+    verts = np.array([[x, y, 0.0] for y in (0.0, 0.05) for x in xs])
+    n = len(xs)
+    faces = np.array([[i, i + 1, n + i] for i in range(n - 1)]
+                     + [[i + 1, n + i + 1, n + i] for i in range(n - 1)])
+    weights = np.stack([(verts[:, 0] < 0), (verts[:, 0] >= 0)], axis=1).astype(float)
+    rot = np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy()
+    trans = np.array([[[-1.3, 0.0, 0.0], [1.3, 0.0, 0.0]]])       # the halves part by 2.6
+
+    def torn(w):
+        return int(refine.stretched_faces(faces, verts, refine.skin(verts, w, rot[0],
+                                                                    trans[0]))[0].sum())
+
+    assert torn(refine.relax_stretch(verts, faces, weights, rot, trans)) > 0
+    relaxed = refine.relax_stretch(verts, faces, weights, rot, trans, harmonic=True)
+    assert torn(relaxed) == 0
+    assert np.all(relaxed >= 0) and np.allclose(relaxed.sum(axis=1), 1.0)
+    assert relaxed[0, 0] == pytest.approx(1.0) and relaxed[n - 1, 1] == pytest.approx(1.0)

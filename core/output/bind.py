@@ -14,8 +14,8 @@ axes, which the joints alone do not observe. So:
 2. **Skinning decomposition without correspondence**
    (:func:`core.output.refine.refine_weights`): closest surface points with agreeing normals,
    per-vertex non-negative least squares over the candidate bones, alternated with the roll of
-   every one-child bone about its own axis (:func:`core.output.refine.fit_bone_motions`
-   "twist", the Dem Bones bone update restricted to the one rotation that moves no joint).
+   every one-child bone about its own axis (:func:`core.output.refine.fit_twists`, the
+   Dem Bones bone update restricted to the one rotation that moves no joint).
 3. **Roll on every frame** (:func:`fit_frames_twist`): with the final weights, each frame's
    roll fitted to that frame's captured surface (a few closest-point rounds).
 4. :func:`core.output.refine.relax_stretch` on every frame with those motions: no face of the
@@ -23,6 +23,13 @@ axes, which the joints alone do not observe. So:
 5. The rolls go into the result as ``extras["twist"]`` (:func:`twist_extras`), the roll
    reference :func:`core.output.bvh_export.solve_pose` reads, so the keyed armature, the BVH,
    the FBX and the bind carry one motion. The joints' positions are not touched.
+
+Cost (issue 14): every step works on all its frames at once -- posing by one matrix product
+(:func:`core.output.refine.pose_frames`), the roll update of a bone for all frames in one set
+of array operations (:func:`core.output.refine.fit_twists`), the per-vertex least squares from
+batched normal equations (:func:`core.output.refine.nnls_normal`) -- and the roll is fitted on
+an even subset of the vertices (:data:`ROLL_VERTICES`); what is left is mostly the closest-point
+queries (``cKDTree``, on ``workers`` threads) and loading the captured frames.
 """
 
 from __future__ import annotations
@@ -41,6 +48,16 @@ SEGMENT_BONES = 19
 #: 1.36% H, 4 steps 1.35%; 4 keeps the start smooth for the least squares).
 SEGMENT_STEPS = 4
 
+#: The segmentation uses every this many of the fitted frames (crane: every third frame
+#: 1.33% H mean chamfer, every frame 1.28% H; kept at every frame, screened below instead).
+SEGMENT_EVERY = 1
+
+#: The segmentation measures all its candidate bones on every SEGMENT_SCREEN-th frame and the
+#: SEGMENT_KEEP best of those on the others (samba: the same bone as the full search for 99.7%
+#: of the vertices, 12 s instead of 23 s at load 7).
+SEGMENT_SCREEN = 3
+SEGMENT_KEEP = 4
+
 #: Closest-point rounds of the roll on each frame (each round: targets, then the roll of every
 #: one-child bone); 3 rounds measured on samba settle the angle to well under a degree.
 TWIST_ROUNDS = 3
@@ -53,13 +70,20 @@ ROLL_CHUNK = 16
 #: the roll is a handful of angles a frame, each a weighted mean over a bone's vertices).
 ROLL_VERTICES = 4000
 
-#: Area-uniform samples per captured surface, added to its vertices, for the closest points.
-SURFACE_SAMPLES = 30000
+#: Area-uniform samples per captured surface, added to its vertices, for the closest points
+#: (crane: 30000 -> 10000 samples 1.27 -> 1.28% H mean chamfer; the vertices alone are ~10k).
+SURFACE_SAMPLES = 10000
+
+#: The roll is fitted on every ROLL_EVERY-th frame, interpolated between (crane: every frame or
+#: every third, 1.33% H mean chamfer both; samba every third 1.10% H, every second 1.16% H,
+#: with the other settings of that run; a third of the frames loaded).
+ROLL_EVERY = 3
 
 
 def segment_by_motion(vertices, faces, rotation, translation, clouds, trees, height: float,
                       bone_distance, bones: int = SEGMENT_BONES, max_distance: float = 0.05,
-                      steps: int = SEGMENT_STEPS, workers: int = 1) -> np.ndarray:
+                      steps: int = SEGMENT_STEPS, workers: int = 1,
+                      screen: int = SEGMENT_SCREEN, keep: int = SEGMENT_KEEP) -> np.ndarray:
     """Starting weights (V, B): each vertex on the bone that carries it closest to the
     captured surfaces, blended across the joints.
 
@@ -83,6 +107,9 @@ def segment_by_motion(vertices, faces, rotation, translation, clouds, trees, hei
         Laplacian smoothing steps of the one-hot labels.
     workers : int
         Threads of the closest-point queries.
+    screen, keep : int
+        All candidates are measured on every ``screen``-th frame, then each vertex's ``keep``
+        best of them on the rest (``screen`` 1: all candidates on all frames).
 
     Returns
     -------
@@ -91,9 +118,26 @@ def segment_by_motion(vertices, faces, rotation, translation, clouds, trees, hei
     n_v, n_b = bone_distance.shape
     cand = np.argsort(bone_distance, axis=1)[:, :min(int(bones), n_b)]
     normals = refine._vertex_normals(vertices, faces)
-    dist = refine.carried_distances(vertices, normals, rotation, translation, cand, clouds, trees,
-                                    max_distance * height, workers=workers)
-    best = cand[np.arange(n_v), dist.mean(axis=0).argmin(axis=1)]
+    limit = max_distance * height
+    n_f = len(clouds)
+    # Every bone on every ``screen``-th frame first; only each vertex's ``keep`` best of those
+    # on the other frames (samba: the full search's choice is among them for all but a few
+    # vertices, at half the queries).
+    first = np.arange(0, n_f, max(int(screen), 1))
+    others = np.setdiff1d(np.arange(n_f), first)
+    dist = refine.carried_distances(vertices, normals, rotation[first], translation[first], cand,
+                                    [clouds[f] for f in first], [trees[f] for f in first],
+                                    limit, workers=workers).sum(axis=0)
+    if others.size and keep < cand.shape[1]:
+        order = np.argsort(dist, axis=1, kind="stable")[:, :int(keep)]
+        cand = np.take_along_axis(cand, order, axis=1)
+        dist = np.take_along_axis(dist, order, axis=1)
+    if others.size:
+        dist = dist + refine.carried_distances(
+            vertices, normals, rotation[others], translation[others], cand,
+            [clouds[f] for f in others], [trees[f] for f in others], limit,
+            workers=workers).sum(axis=0)
+    best = cand[np.arange(n_v), dist.argmin(axis=1)]
     weights = np.zeros((n_v, n_b))
     weights[np.arange(n_v), best] = 1.0
     return refine.smooth_weights(weights, faces, steps=steps)
@@ -202,8 +246,9 @@ def twist_angles(rotation, reference, axes, bones) -> np.ndarray:
 
 
 def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int = 6,
-             candidates: int = 10, twist: bool = True, roll_every: int = 1,
-             samples: int = SURFACE_SAMPLES, workers: int = 1):
+             candidates: int = 10, twist: bool = True, roll_every: int = ROLL_EVERY,
+             samples: int = SURFACE_SAMPLES, workers: int = 1,
+             segment_every: int = SEGMENT_EVERY):
     """The bind of a result's rest mesh, as a generator of progress.
 
     Yields ``(done, total, message)`` and returns ``(weights, twist, rotation, translation)``:
@@ -233,6 +278,8 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         Area-uniform samples per captured surface added to its vertices for the closest points.
     workers : int
         Threads of the closest-point queries (the batch command's ``--jobs``; -1 all cores).
+    segment_every : int
+        The segmentation uses every this many of the fitted frames.
     """
     pose, rotation, translation = refine.bone_motions(result)
     vertices = np.asarray(rest_mesh.vertices, dtype=float)
@@ -261,8 +308,11 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         yield done, total, f"captured surface of frame {frame}"
     trees = [cKDTree(c[0]) for c in clouds]
     if surfaces:
-        weights = segment_by_motion(vertices, faces, rotation[rows], translation[rows], clouds,
-                                    trees, height, bone_distance, workers=workers)
+        seg = slice(None, None, max(int(segment_every), 1))
+        seg_rows = rows[seg]
+        weights = segment_by_motion(vertices, faces, rotation[seg_rows], translation[seg_rows],
+                                    clouds[seg], trees[seg], height, bone_distance,
+                                    workers=workers)
         done += 1
         yield done, total, "segmented the rest mesh by the bones' motion"
         fitting = refine.iter_refine_weights(

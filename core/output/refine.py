@@ -390,8 +390,27 @@ def smooth_weights(weights: np.ndarray, faces: np.ndarray, steps: int = 3,
     return weights / np.where(total > 0, total, 1.0)
 
 
+def _harmonic_fill(adj, degree, weights, region) -> np.ndarray:
+    """Weights with the ``region``'s rows replaced by the harmonic interpolation of the rest:
+    ``(D - A)_RR W_R = A_RB W_B`` (graph Laplacian; a region part with no outside neighbour
+    keeps its mean weights, by a small pull toward them)."""
+    from scipy.sparse.linalg import splu
+    inside = np.flatnonzero(region)
+    if inside.size == 0:
+        return weights
+    outside = np.flatnonzero(~region)
+    a_rr = adj[inside][:, inside]
+    a_rb = adj[inside][:, outside]
+    lap = sparse.diags(degree[inside] + 1e-6) - a_rr
+    rhs = a_rb @ weights[outside] + 1e-6 * weights[inside]
+    out = np.array(weights, copy=True)
+    out[inside] = splu(lap.tocsc()).solve(np.asarray(rhs))
+    return np.clip(out, 0.0, None)
+
+
 def relax_stretch(vertices, faces, weights, rotation, translation, limit: float = 2.0,
-                  rounds: int = 30, steps: int = 4, rings: int = 1) -> np.ndarray:
+                  rounds: int = 30, steps: int = 4, rings: int = 1, grow_after: int = 0,
+                  max_rings: int = 8, harmonic: bool = False) -> np.ndarray:
     """Even out the weights where faces stretch: vertices of edges longer than ``limit`` times
     their rest length on any of the given frames take their neighbours' mean weights (a few
     Laplacian steps restricted to them and their ``rings``-ring), round after round; every
@@ -403,6 +422,14 @@ def relax_stretch(vertices, faces, weights, rotation, translation, limit: float 
     2.0 and 30 rounds 128; the rest join parts that touch in the rest frame, a hand fused to
     the hip). With the bind's weights on all 175 samba frames: ``rings`` 1 leaves 20 faces
     beyond 3x at mean chamfer 1.25% H, 6 leaves 4 at 1.33% H.
+
+    ``grow_after`` > 0 widens the region only where it is needed: a vertex flagged in that many
+    rounds has its region grown by one more ring (and so on every ``grow_after`` rounds, up to
+    ``max_rings``), so two parts that part far (a hand leaving the hip it touched at rest) get
+    a blend zone as wide as their separation asks while every other seam keeps ``rings``.
+    ``harmonic`` replaces the averaging steps by their limit: the region's weights become the
+    harmonic interpolation of the weights around it (one sparse solve), so a wide zone blends
+    evenly at once instead of by slow diffusion (an averaging step moves weight one ring).
     """
     weights = np.array(weights, dtype=float, copy=True)
     faces = np.asarray(faces, dtype=np.int64)
@@ -421,6 +448,7 @@ def relax_stretch(vertices, faces, weights, rotation, translation, limit: float 
     homo = np.concatenate([vertices, np.ones((len(vertices), 1))], axis=1)
     long = np.zeros(len(edges), dtype=bool)
     check = np.arange(len(edges))                       # edges whose length may have changed
+    stuck = np.zeros(len(weights), dtype=int)           # rounds each vertex has been flagged
     for _ in range(int(rounds)):
         ends = np.unique(edges[check])
         at = np.full(len(weights), -1)
@@ -437,12 +465,22 @@ def relax_stretch(vertices, faces, weights, rotation, translation, limit: float 
             break
         flagged = np.zeros(len(weights), dtype=bool)
         flagged[edges[long].ravel()] = True
-        region = flagged
-        for _ in range(int(rings)):
-            region = region | (adj @ region.astype(float) > 0)
-        for _ in range(int(steps)):
-            averaged = mean_op @ weights
-            weights[region] = averaged[region]
+        stuck += flagged
+        extra = (np.minimum(stuck // int(grow_after), max(int(max_rings) - int(rings), 0))
+                 if grow_after > 0 else np.zeros(len(weights), dtype=int))
+        # The region: every vertex within its flagged neighbours' reach (rings + extra) of
+        # them, spread ring by ring as "level" (reach left + 1, 0 outside).
+        level = np.where(flagged, int(rings) + extra + 1, 0).astype(float)
+        for _ in range(int(rings) + int(extra[flagged].max(initial=0))):
+            level = np.maximum(level, adj.multiply(level[None, :]).max(axis=1).toarray().ravel()
+                               - 1.0)
+        region = level >= 1.0
+        if harmonic:
+            weights = _harmonic_fill(adj, degree, weights, region)
+        else:
+            for _ in range(int(steps)):
+                averaged = mean_op @ weights
+                weights[region] = averaged[region]
         # Only edges with an end whose weights changed change length.
         check = np.flatnonzero(region[edges[:, 0]] | region[edges[:, 1]])
     total = weights.sum(axis=1, keepdims=True)
@@ -548,10 +586,18 @@ def nnls_normal(gram, rhs) -> np.ndarray:
     (N, K) float array
     """
     from scipy.optimize import nnls
-    chol = np.linalg.cholesky(np.asarray(gram, dtype=float))
-    upper = np.swapaxes(chol, 1, 2)
-    y = np.linalg.solve(chol, np.asarray(rhs, dtype=float)[..., None])[..., 0]
-    return np.array([nnls(upper[n], y[n])[0] for n in range(len(y))]).reshape(y.shape)
+    gram = np.asarray(gram, dtype=float)
+    rhs = np.asarray(rhs, dtype=float)
+    # Where the unconstrained minimum is already non-negative it is the answer (the problem is
+    # strictly convex); the others go through nnls.
+    out = np.linalg.solve(gram, rhs[..., None])[..., 0]
+    rest = np.flatnonzero((out < 0).any(axis=1))
+    if rest.size:
+        chol = np.linalg.cholesky(gram[rest])
+        upper = np.swapaxes(chol, 1, 2)
+        y = np.linalg.solve(chol, rhs[rest][..., None])[..., 0]
+        out[rest] = np.array([nnls(upper[n], y[n])[0] for n in range(len(y))]).reshape(y.shape)
+    return out
 
 
 def twist_bones(parents, pose) -> np.ndarray:
