@@ -117,6 +117,11 @@ def test_segmentation_reads_the_rigid_parts_off_the_surfaces():
                                      steps=0)
     away = np.abs(verts[:, 0]) > 0.15
     assert np.mean(weights[away].argmax(axis=1) == truth[away].argmax(axis=1)) > 0.98
+    # Screened: both bones measured on the first frame only, each vertex's best one alone on
+    # the others -- the first frame (-60 degrees) already tells the parts apart.
+    screened = bind.segment_by_motion(verts, faces, rot, trans, clouds, trees, 2.0, dist,
+                                      steps=0, screen=3, keep=1)
+    assert np.mean(screened[away].argmax(axis=1) == truth[away].argmax(axis=1)) > 0.98
 
 
 def test_fitted_roll_is_what_the_exported_armature_carries():
