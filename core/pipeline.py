@@ -13,7 +13,8 @@ so the interface redraws and Esc cancels, the batch command and ``execute()`` dr
      integration, and the integrated structure fitted to every frame and named for
      retargeting (:mod:`core.kinematics.integrate`, with :mod:`core.human`),
      then the bind (:mod:`core.output.bind`): skinning weights of the rest frame fitted to
-     the captured frames, and the bones' roll fitted on every frame into the result's
+     the captured frames, and the bones' roll fitted on every third frame (interpolated
+     between) into the result's
      ``extras["twist"]`` (the joints' positions are not changed).
 """
 
@@ -194,7 +195,7 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
 
 
 #: Captured frames the bind's weights are fitted to (evenly spread; the roll is then fitted on
-#: every frame). Samba: 24 -> 48 frames changes the mean chamfer by 0.01% H (1.13 -> 1.14).
+#: every third frame, :data:`core.output.bind.ROLL_EVERY`). Samba: 24 -> 48 frames changes the mean chamfer by 0.01% H (1.13 -> 1.14).
 REFINE_FRAMES = 24
 
 

@@ -16,8 +16,9 @@ axes, which the joints alone do not observe. So:
    per-vertex non-negative least squares over the candidate bones, alternated with the roll of
    every one-child bone about its own axis (:func:`core.output.refine.fit_twists`, the
    Dem Bones bone update restricted to the one rotation that moves no joint).
-3. **Roll on every frame** (:func:`fit_frames_twist`): with the final weights, each frame's
-   roll fitted to that frame's captured surface (a few closest-point rounds).
+3. **Roll on every frame** (:func:`fit_frames_twist`): with the final weights, the roll of
+   every :data:`ROLL_EVERY`-th frame fitted to that frame's captured surface (a few
+   closest-point rounds), the angles interpolated between.
 4. :func:`core.output.refine.relax_stretch` on every frame with those motions: no face of the
    bound mesh is pulled into a long triangle.
 5. The rolls go into the result as ``extras["twist"]`` (:func:`twist_extras`), the roll
