@@ -14,8 +14,7 @@ so the interface redraws and Esc cancels, the batch command and ``execute()`` dr
      retargeting (:mod:`core.kinematics.integrate`, with :mod:`core.human`),
      then the bind (:mod:`core.output.bind`): skinning weights of the rest frame fitted to
      the captured frames, and the bones' roll fitted on every third frame (interpolated
-     between) into the result's
-     ``extras["twist"]`` (the joints' positions are not changed).
+     between) into the result's ``extras["twist"]`` (the joints' positions are not changed).
 """
 
 from __future__ import annotations
