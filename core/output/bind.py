@@ -14,15 +14,23 @@ axes, which the joints alone do not observe. So:
 2. **Skinning decomposition without correspondence**
    (:func:`core.output.refine.refine_weights`): closest surface points with agreeing normals,
    per-vertex non-negative least squares over the candidate bones, alternated with the roll of
-   every one-child bone about its own axis (:func:`core.output.refine.fit_bone_motions`
-   "twist", the Dem Bones bone update restricted to the one rotation that moves no joint).
-3. **Roll on every frame** (:func:`fit_frame_twist`): with the final weights, each frame's
-   roll fitted to that frame's captured surface (a few closest-point rounds).
+   every one-child bone about its own axis (:func:`core.output.refine.fit_twists`, the
+   Dem Bones bone update restricted to the one rotation that moves no joint).
+3. **Roll on every frame** (:func:`fit_frames_twist`): with the final weights, the roll of
+   every :data:`ROLL_EVERY`-th frame fitted to that frame's captured surface (a few
+   closest-point rounds), the angles interpolated between.
 4. :func:`core.output.refine.relax_stretch` on every frame with those motions: no face of the
    bound mesh is pulled into a long triangle.
 5. The rolls go into the result as ``extras["twist"]`` (:func:`twist_extras`), the roll
    reference :func:`core.output.bvh_export.solve_pose` reads, so the keyed armature, the BVH,
    the FBX and the bind carry one motion. The joints' positions are not touched.
+
+Cost (issue 14): every step works on all its frames at once -- posing by one matrix product
+(:func:`core.output.refine.pose_frames`), the roll update of a bone for all frames in one set
+of array operations (:func:`core.output.refine.fit_twists`), the per-vertex least squares from
+batched normal equations (:func:`core.output.refine.nnls_normal`) -- and the roll is fitted on
+an even subset of the vertices (:data:`ROLL_VERTICES`); what is left is mostly the closest-point
+queries (``cKDTree``, on ``workers`` threads) and loading the captured frames.
 """
 
 from __future__ import annotations
@@ -41,14 +49,42 @@ SEGMENT_BONES = 19
 #: 1.36% H, 4 steps 1.35%; 4 keeps the start smooth for the least squares).
 SEGMENT_STEPS = 4
 
+#: The segmentation uses every this many of the fitted frames (crane: every third frame
+#: 1.33% H mean chamfer, every frame 1.28% H; kept at every frame, screened below instead).
+SEGMENT_EVERY = 1
+
+#: The segmentation measures all its candidate bones on every SEGMENT_SCREEN-th frame and the
+#: SEGMENT_KEEP best of those on the others (samba: the same bone as the full search for 99.7%
+#: of the vertices, 12 s instead of 23 s at load 7).
+SEGMENT_SCREEN = 3
+SEGMENT_KEEP = 4
+
 #: Closest-point rounds of the roll on each frame (each round: targets, then the roll of every
 #: one-child bone); 3 rounds measured on samba settle the angle to well under a degree.
 TWIST_ROUNDS = 3
 
+#: Frames whose roll is fitted together (one set of array operations; 16 frames of samba's
+#: 10k vertices hold about 100 MB of intermediate arrays).
+ROLL_CHUNK = 16
+
+#: Vertices the per-frame roll is fitted on (an even subset of those the rolling bones move;
+#: the roll is a handful of angles a frame, each a weighted mean over a bone's vertices).
+ROLL_VERTICES = 4000
+
+#: Area-uniform samples per captured surface, added to its vertices, for the closest points
+#: (crane: 30000 -> 10000 samples 1.27 -> 1.28% H mean chamfer; the vertices alone are ~10k).
+SURFACE_SAMPLES = 10000
+
+#: The roll is fitted on every ROLL_EVERY-th frame, interpolated between (crane: every frame or
+#: every third, 1.33% H mean chamfer both; samba every third 1.10% H, every second 1.16% H,
+#: with the other settings of that run; a third of the frames loaded).
+ROLL_EVERY = 3
+
 
 def segment_by_motion(vertices, faces, rotation, translation, clouds, trees, height: float,
                       bone_distance, bones: int = SEGMENT_BONES, max_distance: float = 0.05,
-                      steps: int = SEGMENT_STEPS) -> np.ndarray:
+                      steps: int = SEGMENT_STEPS, workers: int = 1,
+                      screen: int = SEGMENT_SCREEN, keep: int = SEGMENT_KEEP) -> np.ndarray:
     """Starting weights (V, B): each vertex on the bone that carries it closest to the
     captured surfaces, blended across the joints.
 
@@ -70,6 +106,11 @@ def segment_by_motion(vertices, faces, rotation, translation, clouds, trees, hei
         Distances are capped at this, in H (as the refinement's closest points).
     steps : int
         Laplacian smoothing steps of the one-hot labels.
+    workers : int
+        Threads of the closest-point queries.
+    screen, keep : int
+        All candidates are measured on every ``screen``-th frame, then each vertex's ``keep``
+        best of them on the rest (``screen`` 1: all candidates on all frames).
 
     Returns
     -------
@@ -78,9 +119,26 @@ def segment_by_motion(vertices, faces, rotation, translation, clouds, trees, hei
     n_v, n_b = bone_distance.shape
     cand = np.argsort(bone_distance, axis=1)[:, :min(int(bones), n_b)]
     normals = refine._vertex_normals(vertices, faces)
-    dist = refine.carried_distances(vertices, normals, rotation, translation, cand, clouds, trees,
-                                    max_distance * height)
-    best = cand[np.arange(n_v), dist.mean(axis=0).argmin(axis=1)]
+    limit = max_distance * height
+    n_f = len(clouds)
+    # Every bone on every ``screen``-th frame first; only each vertex's ``keep`` best of those
+    # on the other frames (samba: the full search's choice is among them for all but a few
+    # vertices, at half the queries).
+    first = np.arange(0, n_f, max(int(screen), 1))
+    others = np.setdiff1d(np.arange(n_f), first)
+    dist = refine.carried_distances(vertices, normals, rotation[first], translation[first], cand,
+                                    [clouds[f] for f in first], [trees[f] for f in first],
+                                    limit, workers=workers).sum(axis=0)
+    if others.size and keep < cand.shape[1]:
+        order = np.argsort(dist, axis=1, kind="stable")[:, :int(keep)]
+        cand = np.take_along_axis(cand, order, axis=1)
+        dist = np.take_along_axis(dist, order, axis=1)
+    if others.size:
+        dist = dist + refine.carried_distances(
+            vertices, normals, rotation[others], translation[others], cand,
+            [clouds[f] for f in others], [trees[f] for f in others], limit,
+            workers=workers).sum(axis=0)
+    best = cand[np.arange(n_v), dist.argmin(axis=1)]
     weights = np.zeros((n_v, n_b))
     weights[np.arange(n_v), best] = 1.0
     return refine.smooth_weights(weights, faces, steps=steps)
@@ -93,37 +151,57 @@ def bone_axes(pose, rotation) -> np.ndarray:
     return np.einsum("fbij,bj->fbi", rotation, rest_dir)
 
 
-def fit_frame_twist(vertices, faces, weights, rotation, translation, heads, axes, surface,
-                    bones, height: float, rounds: int = TWIST_ROUNDS,
-                    max_distance: float = 0.05, samples: int = 30000, seed: int = 0):
-    """One frame's bone motions with the roll of ``bones`` fitted to its captured surface.
+def fit_frames_twist(vertices, faces, weights, rotation, translation, heads, axes, clouds,
+                     trees, bones, height: float, rounds: int = TWIST_ROUNDS,
+                     max_distance: float = 0.05, max_vertices: int | None = ROLL_VERTICES,
+                     workers: int = 1):
+    """Frames' bone motions with the roll of ``bones`` fitted to their captured surfaces, all
+    the given frames at once (each round: every frame's closest points, then
+    :func:`core.output.refine.fit_twists`).
 
     Parameters
     ----------
     vertices, faces, weights : the rest mesh and its (V, B) weights
-    rotation, translation : (B, 3, 3), (B, 3) float arrays
-        The frame's motions from the result.
-    heads, axes : (B, 3) float arrays
-        The frame's bone heads and unit directions.
-    surface : trimesh.Trimesh
-        The frame's captured surface.
+    rotation, translation : (F, B, 3, 3), (F, B, 3) float arrays
+        The frames' motions from the result.
+    heads, axes : (F, B, 3) float arrays
+        The frames' bone heads and unit directions.
+    clouds, trees : sequences of length F
+        Each frame's surface samples (:func:`core.output.refine._surface_samples`) and their
+        ``cKDTree``.
     bones : (K,) int array
         The bones that may roll (:func:`core.output.refine.twist_bones`).
-    height, rounds, max_distance, samples, seed
-        Body height H; closest-point rounds; farthest accepted point in H; surface samples.
+    height, rounds, max_distance
+        Body height H; closest-point rounds; farthest accepted point in H.
+    max_vertices : int, optional
+        Fit on an even subset of at most this many of the vertices the rolling bones move
+        (None: all).
+    workers : int
+        Threads of the closest-point queries.
 
     Returns
     -------
-    rotation, translation : the refitted (B, 3, 3), (B, 3) arrays
+    rotation, translation : the refitted (F, B, 3, 3), (F, B, 3) arrays
     """
-    cloud = refine._surface_samples(surface, samples, seed=seed)
-    tree = cKDTree(cloud[0])
+    limit = max_distance * height
+    # Only vertices a rolling bone moves by at least fit_twists' min_weight enter its fit; of
+    # those, an even subset of at most ``max_vertices`` (the angles are means over them).
+    sub = np.flatnonzero(weights[:, bones].max(axis=1) >= 0.05) if len(bones) else \
+        np.zeros(0, dtype=int)
+    if max_vertices and len(sub) > max_vertices:
+        sub = sub[np.linspace(0, len(sub) - 1, int(max_vertices)).round().astype(int)]
+    if sub.size == 0:
+        return rotation, translation
     for _ in range(int(rounds)):
-        posed = refine.skin(vertices, weights, rotation, translation)
-        targets = refine.surface_targets(posed, faces, cloud, tree, max_distance * height)
-        rotation, translation = refine.fit_bone_motions(
-            vertices, weights, rotation, translation, targets, mode="twist", heads=heads,
-            axes=axes, bones=bones)
+        posed = refine.pose_frames(vertices, weights, rotation, translation)
+        normals = refine._vertex_normals(posed, faces)[:, sub]
+        posed = posed[:, sub]
+        targets = np.stack([refine.surface_targets(posed[f], None, clouds[f], trees[f], limit,
+                                                   normals=normals[f], workers=workers)
+                            for f in range(len(clouds))])
+        rotation, translation = refine.fit_twists(vertices[sub], weights[sub], rotation,
+                                                  translation, targets, heads, axes, bones,
+                                                  posed=posed)
     return rotation, translation
 
 
@@ -169,7 +247,9 @@ def twist_angles(rotation, reference, axes, bones) -> np.ndarray:
 
 
 def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int = 6,
-             candidates: int = 10, twist: bool = True, roll_every: int = 1):
+             candidates: int = 10, twist: bool = True, roll_every: int = ROLL_EVERY,
+             samples: int = SURFACE_SAMPLES, workers: int = 1,
+             segment_every: int = SEGMENT_EVERY):
     """The bind of a result's rest mesh, as a generator of progress.
 
     Yields ``(done, total, message)`` and returns ``(weights, twist, rotation, translation)``:
@@ -195,6 +275,12 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         Fit the bones' roll (and return it for the result).
     roll_every : int
         Fit the roll on every this many frames, the angles interpolated between.
+    samples : int
+        Area-uniform samples per captured surface added to its vertices for the closest points.
+    workers : int
+        Threads of the closest-point queries (the batch command's ``--jobs``; -1 all cores).
+    segment_every : int
+        The segmentation uses every this many of the fitted frames.
     """
     pose, rotation, translation = refine.bone_motions(result)
     vertices = np.asarray(rest_mesh.vertices, dtype=float)
@@ -205,39 +291,74 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
     heads = pose.head
     axes = bone_axes(pose, rotation)
     bones = refine.twist_bones(result.parents, pose) if twist else np.zeros(0, dtype=int)
-    total = len(fit_frames) + n_frames + 2
-    surfaces, rows = [], []
-    for k, frame in enumerate(fit_frames):
+    step = max(int(roll_every), 1)
+    roll_rows = [f for f in range(n_frames) if f != pose.rest_index
+                 and (f % step == step // 2 or f == n_frames - 1)] if len(bones) else []
+    # Progress: each surface loaded (fitted frames, then the roll's), the segmentation, each
+    # weight round, the stretch relaxation.
+    total = len(fit_frames) + len(roll_rows) + 2 + int(iterations)
+    done = 0
+    surfaces, rows, clouds = [], [], []
+    for frame in fit_frames:
         surface = load(frame)
         if surface is not None:
             surfaces.append(surface)
             rows.append(result.frames.index(frame))
-        yield k + 1, total, f"captured surface of frame {frame}"
+            clouds.append(refine._surface_samples(surface, samples, seed=len(clouds)))
+        done += 1
+        yield done, total, f"captured surface of frame {frame}"
+    trees = [cKDTree(c[0]) for c in clouds]
     if surfaces:
-        clouds = [refine._surface_samples(s, 30000, seed=f) for f, s in enumerate(surfaces)]
-        trees = [cKDTree(c[0]) for c in clouds]
-        weights = segment_by_motion(vertices, faces, rotation[rows], translation[rows], clouds,
-                                    trees, height, bone_distance)
-        yield len(fit_frames) + 1, total, "segmented the rest mesh by the bones' motion"
-        weights = refine.refine_weights(
+        seg = slice(None, None, max(int(segment_every), 1))
+        seg_rows = rows[seg]
+        weights = segment_by_motion(vertices, faces, rotation[seg_rows], translation[seg_rows],
+                                    clouds[seg], trees[seg], height, bone_distance,
+                                    workers=workers)
+        done += 1
+        yield done, total, "segmented the rest mesh by the bones' motion"
+        fitting = refine.iter_refine_weights(
             vertices, faces, weights, rotation[rows], translation[rows], surfaces, height,
             iterations=iterations, candidates=candidates, bone_distance=bone_distance,
-            twist=(bones, heads[rows], axes[rows]) if len(bones) else None)
-    yield len(fit_frames) + 2, total, f"weights fitted to {len(surfaces)} captured frames"
+            twist=(bones, heads[rows], axes[rows]) if len(bones) else None,
+            clouds=clouds, trees=trees, workers=workers)
+        while True:
+            try:
+                round_, rounds = next(fitting)
+            except StopIteration as stop:
+                weights = stop.value
+                break
+            done += 1
+            yield done, total, (f"weights fitted to {len(surfaces)} captured frames, round "
+                                f"{round_} of {rounds}")
+    done = len(fit_frames) + 1 + int(iterations)
     rot_out, trans_out = rotation.copy(), translation.copy()
     if len(bones) and surfaces:
         seen = np.zeros(n_frames, dtype=bool)
         seen[pose.rest_index] = True              # the rest frame's rotations are the identity
-        for f, frame in enumerate(result.frames):
-            step = max(int(roll_every), 1)
-            skip = f == pose.rest_index or (f % step != step // 2 and f != n_frames - 1)
-            surface = None if skip else load(frame)
-            if surface is not None:
-                rot_out[f], trans_out[f] = fit_frame_twist(
-                    vertices, faces, weights, rotation[f], translation[f], heads[f], axes[f],
-                    surface, bones, height, seed=f)
-                seen[f] = True
-            yield len(fit_frames) + 3 + f, total, f"roll of the bones on frame {frame}"
+        cached = {r: (c, t) for r, c, t in zip(rows, clouds, trees)}
+        # The roll, a chunk of frames at a time (one set of array operations per chunk).
+        for start in range(0, len(roll_rows), ROLL_CHUNK):
+            chunk, c_clouds, c_trees = [], [], []
+            for f in roll_rows[start:start + ROLL_CHUNK]:
+                frame = result.frames[f]
+                if f in cached:
+                    cloud, tree = cached[f]
+                else:
+                    surface = load(frame)
+                    cloud = None if surface is None else refine._surface_samples(
+                        surface, samples, seed=f)
+                    tree = None if cloud is None else cKDTree(cloud[0])
+                if cloud is not None:
+                    chunk.append(f)
+                    c_clouds.append(cloud)
+                    c_trees.append(tree)
+                done += 1
+                yield done, total, f"roll of the bones on frame {frame}"
+            if chunk:
+                rot_out[chunk], trans_out[chunk] = fit_frames_twist(
+                    vertices, faces, weights, rotation[chunk], translation[chunk], heads[chunk],
+                    axes[chunk], c_clouds, c_trees, bones, height, workers=workers)
+                seen[chunk] = True
         # Frames without a captured surface take their neighbours' roll (angles interpolated).
         known = np.flatnonzero(seen)
         angles = np.unwrap(twist_angles(rot_out[known], rotation[known], axes[known], bones),
@@ -246,5 +367,6 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
                            for k in range(len(bones))], axis=1)
         rot_out, trans_out = with_twist(rotation, translation, heads, axes, angles, bones)
     weights = refine.relax_stretch(vertices, faces, weights, rot_out, trans_out)
+    yield total, total, "stretched faces relaxed on every frame"
     new_twist = twist_extras(result, pose, rot_out, bones) if len(bones) and surfaces else None
     return weights, new_twist, rot_out, trans_out
