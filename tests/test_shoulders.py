@@ -156,3 +156,25 @@ def test_an_elbow_in_the_trunk_goes_on_the_arm_circle_away_from_it():
     mid = 0.5 * (true[2] + true[4])
     assert np.hypot(*new[-1, 3, :2]) >= np.hypot(*mid[:2]) - 1e-6
     assert np.linalg.norm(new[-1, 3] - true[3]) / height < 0.02
+
+
+@pytest.mark.parametrize("shape", ["average", "heavy"])
+def test_shoulders_through_a_neck_target_off_the_neck(shape):
+    # the neck's target pulled forward off the neck (a run's deformation): the trunk's axis is
+    # 20 degrees off and the slices above the shoulders cut the neck and head obliquely
+    height = 1.75
+    pose = body.rest_pose(height, abduction=3.0)
+    occ, joints = _capture(shape, height, pose)
+    t, w = _targets(joints)
+    hips, neck = NAMES.index("hips"), NAMES.index("neck")
+    span = np.linalg.norm(t[0, neck] - t[0, hips])
+    forward = np.cross([0.0, 0.0, 1.0], joints["thigh.L"] - joints["thigh.R"])
+    forward /= np.linalg.norm(forward)
+    t[0, neck] += np.tan(np.radians(20.0)) * span * forward
+    new, changed = limbs.shoulders_from_surface(NAMES, t, w, [occ], height)
+    assert changed == {".L": 1, ".R": 1}
+    for side in (".L", ".R"):
+        err = np.linalg.norm(new[0, NAMES.index(f"upper_arm{side}")]
+                             - joints[f"upper_arm{side}"]) / height
+        # the upper-arm radius is known to +-0.005 H, the surface to a voxel (0.008 H)
+        assert err < 0.013, (side, err)

@@ -300,6 +300,10 @@ NECK_WAIST_BELOW = -0.02
 #: Least radius of a neck, in body heights (adult neck girth about 0.2 H: radius 0.03 H; a
 #: slice narrower than this at the waist is not across the neck).
 NECK_RADIUS = 0.02
+#: Widest a slice across the neck may be, from the trunk's axis to its surface, in body heights:
+#: the adult neck's radius (0.03 H) doubled for a slice cut obliquely by a leaning trunk or off
+#: the neck's centre by a turned head.
+NECK_WIDEST = 0.06
 #: Farthest the shoulder's top lies below the neck's waist, in body heights (the neck's whole
 #: length, Winter 0.05 H, with the shoulder's slope).
 NECK_TO_SHOULDER = 0.08
@@ -369,20 +373,32 @@ def shoulder_on_surface(occupancy, centre, axis, lateral, height):
     levels = np.arange(SHOULDER_LEVELS[0] * height, SHOULDER_LEVELS[1] * height,
                        -occupancy.pitch)
     exit_, _ = _exits(occupancy, centre + np.outer(levels, axis), axis, lateral, hi)
-    # down from the neck's waist to the first slice as wide as a shoulder
-    upper = np.flatnonzero(levels >= NECK_WAIST_BELOW * height)
-    waist = int(upper[np.argmin(np.nan_to_num(exit_[upper], nan=np.inf))])
-    wide = waist + np.flatnonzero(exit_[waist:] >= lo)
-    if len(wide) == 0 or wide[0] == waist or not exit_[waist] >= NECK_RADIUS * height:
-        return None                              # no shoulder, or no neck above it
-    if levels[waist] - levels[wide[0]] > NECK_TO_SHOULDER * height:
-        return None                              # the slice widens gradually: not a shoulder
+    # the first slice from the top as wide as a shoulder, with a neck just above it
+    wide = np.flatnonzero(exit_ >= lo)
+    if len(wide) == 0:
+        return None                              # no shoulder
+    above = np.flatnonzero((levels > levels[wide[0]])
+                           & (levels <= levels[wide[0]] + NECK_TO_SHOULDER * height))
+    neck = exit_[above]
+    neck = neck[np.isfinite(neck)]
+    if len(neck) == 0 or not NECK_RADIUS * height <= neck.min() <= NECK_WIDEST * height:
+        return None                              # an arm raised above it, or no neck above it
     level = levels[wide[0]] - UPPER_ARM_RADIUS * height
     at = centre + level * axis
     distance, direction = _exits(occupancy, at[None], axis, lateral, hi)
     if not lo <= distance[0] <= hi:
         return None                              # an arm raised along the shoulders' line
-    return at + (distance[0] - UPPER_ARM_RADIUS * height) * direction[0]
+    joint = at + (distance[0] - UPPER_ARM_RADIUS * height) * direction[0]
+    # Across the shoulders' line the joint is the middle of the shoulder's own section at its
+    # level: the section's long axis turns with arms swung in opposite directions (a run).
+    other = np.cross(axis, lateral)
+    pts = occupancy.inside_points() - at
+    cap = pts[(np.abs(pts @ axis) <= occupancy.pitch)
+              & (pts @ lateral >= SHOULDER_HALF_WIDTH[0] * height)
+              & (np.abs(pts @ other - (joint - at) @ other) <= SHOULDER_HALF_WIDTH[0] * height)]
+    if len(cap):
+        joint = joint + (float(np.mean(cap @ other)) - (joint - at) @ other) * other
+    return joint
 
 
 #: Percentile over frames of the head top's height above the body's lowest point taken as the
@@ -447,6 +463,14 @@ def shoulders_from_surface(names, targets, weights, occupancies, height, up=(0.0
         chest = pts[np.abs(level) <= occupancy.pitch]
         if len(chest) >= 10:
             centre = chest.mean(axis=0)
+            # the trunk's own section, without the arms beside it: the arms swung in opposite
+            # directions (a run) turn the whole slice's long axis off the shoulders' line
+            rel = chest - centre
+            rel = rel - np.outer(rel @ axis[f], axis[f])
+            trunk = chest[np.linalg.norm(rel, axis=1) <= SHOULDER_HALF_WIDTH[0] * height]
+            if len(trunk) >= 10:
+                chest = trunk
+                centre = chest.mean(axis=0)
             centre = centre - ((centre - targets[f, neck]) @ axis[f]) * axis[f]
             lines[f] = (centre, _long_axis(chest, axis[f]))
         else:
