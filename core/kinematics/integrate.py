@@ -190,7 +190,10 @@ class IntervalModel:
             self._waist = (key, axial.waist_arc(lines, occupancies, named.height))
         waist = self._waist[1]
         if waist is None:
-            return
+            # No frame shows a neck thinner than the head above it (a short, full neck buried
+            # in the shoulders): the template's neck, midway between its head and neck joints.
+            waist = 0.5 * (_template_from_top("head") + _template_from_top("neck")) * \
+                named.height
         total = float(axial.arc_lengths(
             np.vstack([all_joints[piece.reference, top_k], rest_nodes[path]]))[-1])
         # the template's spine joints, as fractions of the way from the hips to the neck
