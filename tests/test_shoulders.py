@@ -178,3 +178,39 @@ def test_shoulders_through_a_neck_target_off_the_neck(shape):
                              - joints[f"upper_arm{side}"]) / height
         # the upper-arm radius is known to +-0.005 H, the surface to a voxel (0.008 H)
         assert err < 0.013, (side, err)
+
+
+def _swing(pose, side, degrees):
+    """The arm of ``side`` swung forward (positive) about its shoulder, as in a run."""
+    pose = pose.copy()
+    J = body.J
+    lateral = pose[J["thigh.L"]] - pose[J["thigh.R"]]
+    lateral /= np.linalg.norm(lateral)
+    a = np.radians(degrees)
+    k = np.array([[0, -lateral[2], lateral[1]], [lateral[2], 0, -lateral[0]],
+                  [-lateral[1], lateral[0], 0]])
+    rot = np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
+    pivot = pose[J[f"upper_arm{side}"]]
+    for n in ("forearm", "hand", "hand_end"):
+        i = J[f"{n}{side}" if n != "hand_end" else f"hand{side}_end"]
+        pose[i] = pivot + rot @ (pose[i] - pivot)
+    return pose
+
+
+@pytest.mark.parametrize("shape", ["average", "heavy"])
+def test_shoulders_with_the_arms_swung_apart(shape):
+    # a run: one arm swung forward, the other back; the slice across the upper chest with both
+    # arms in it is turned off the shoulders' line, the trunk's own section is not
+    height = 1.75
+    pose = body.rest_pose(height, abduction=3.0)
+    forward = np.cross(pose[body.J["thigh.L"]] - pose[body.J["thigh.R"]], [0.0, 0.0, 1.0])
+    sign = -1.0 if forward @ (pose[body.J["toe.L"]] - pose[body.J["foot.L"]]) > 0 else 1.0
+    pose = _swing(_swing(pose, ".L", 45.0 * sign), ".R", -45.0 * sign)
+    occ, joints = _capture(shape, height, pose)
+    t, w = _targets(joints)
+    new, changed = limbs.shoulders_from_surface(NAMES, t, w, [occ], height)
+    assert changed == {".L": 1, ".R": 1}
+    for side in (".L", ".R"):
+        err = np.linalg.norm(new[0, NAMES.index(f"upper_arm{side}")]
+                             - joints[f"upper_arm{side}"]) / height
+        assert err < 0.02, (side, err)

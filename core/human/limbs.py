@@ -295,8 +295,6 @@ SHOULDER_HALF_WIDTH = (0.105, 0.13)
 #: 0.1 H off its place, and the shoulder joint lies 0.01-0.03 H below the neck's base (Winter:
 #: 0.818 H and 0.830 H) and the chin 0.06 H above it.
 SHOULDER_LEVELS = (0.12, -0.15)
-#: The neck's waist (the narrowest slice above the shoulders) is looked for above this level.
-NECK_WAIST_BELOW = -0.02
 #: Least radius of a neck, in body heights (adult neck girth about 0.2 H: radius 0.03 H; a
 #: slice narrower than this at the waist is not across the neck).
 NECK_RADIUS = 0.02
@@ -304,8 +302,8 @@ NECK_RADIUS = 0.02
 #: the adult neck's radius (0.03 H) doubled for a slice cut obliquely by a leaning trunk or off
 #: the neck's centre by a turned head.
 NECK_WIDEST = 0.06
-#: Farthest the shoulder's top lies below the neck's waist, in body heights (the neck's whole
-#: length, Winter 0.05 H, with the shoulder's slope).
+#: Farthest the shoulder's top lies below a slice across the neck, in body heights (the neck's
+#: whole length, Winter 0.05 H, with the shoulder's slope).
 NECK_TO_SHOULDER = 0.08
 #: Farthest a measured shoulder lies from its median place in the chest's frame, in body
 #: heights: a full shrug lifts it about 0.04 H (the clavicle's 0.12 H turned by 20 degrees).
