@@ -302,6 +302,8 @@ NECK_RADIUS = 0.02
 #: the adult neck's radius (0.03 H) doubled for a slice cut obliquely by a leaning trunk or off
 #: the neck's centre by a turned head.
 NECK_WIDEST = 0.06
+#: The neck's waist (the narrowest slice above the shoulders) is looked for above this level.
+NECK_WAIST_BELOW = -0.02
 #: Farthest the shoulder's top lies below a slice across the neck, in body heights (the neck's
 #: whole length, Winter 0.05 H, with the shoulder's slope).
 NECK_TO_SHOULDER = 0.08
@@ -316,6 +318,10 @@ UPRIGHT = 20.0
 #: Where the shoulders' line is measured: the upper chest, with the upper arms, is widest
 #: across (0.10 H below the neck's base, between the shoulders and the armpits).
 CHEST_LEVEL = -0.10
+#: Radius about the trunk's axis of the upper chest's own section, whose long axis is the
+#: shoulders' line, in body heights: the shoulder joints' typical distance from the axis (the
+#: middle of ``SHOULDER_HALF_WIDTH``); the arms lie outside it.
+TRUNK_SECTION = 0.5 * sum(SHOULDER_HALF_WIDTH)
 #: Ray directions around the shoulders' line searched for the shoulder's outer surface
 #: (degrees): the chest slice's long axis wanders from the line between the shoulder joints by
 #: the arms' swing in it.
@@ -362,16 +368,19 @@ def _exits(occupancy, centres, axis, lateral, reach):
     return first[rows, best], dirs[best]
 
 
-def shoulder_on_surface(occupancy, centre, axis, lateral, height):
-    """One shoulder joint from the body's surface, or None (module docstring of
-    :func:`shoulders_from_surface`). ``centre`` is the trunk's centre at the neck target's
-    level, ``lateral`` the unit direction towards this shoulder across ``axis``."""
-    lo = (SHOULDER_HALF_WIDTH[0] + UPPER_ARM_RANGE[0]) * height - occupancy.pitch
-    hi = (SHOULDER_HALF_WIDTH[1] + UPPER_ARM_RANGE[1]) * height + occupancy.pitch
-    levels = np.arange(SHOULDER_LEVELS[0] * height, SHOULDER_LEVELS[1] * height,
-                       -occupancy.pitch)
-    exit_, _ = _exits(occupancy, centre + np.outer(levels, axis), axis, lateral, hi)
-    # the first slice from the top as wide as a shoulder, with a neck just above it
+def _shoulder_top(exit_, levels, lo, height):
+    """Index of the level at the shoulder's top, or None: down from the neck's waist (the
+    narrowest slice above the neck's target) to the first slice as wide as a shoulder, within
+    ``NECK_TO_SHOULDER``; else, where the slices above are cut obliquely (a leaning trunk, the
+    head off the axis) and show no waist, the first slice from the top as wide as a shoulder
+    with a slice as narrow as a neck (``NECK_RADIUS`` to ``NECK_WIDEST``) within
+    ``NECK_TO_SHOULDER`` above it."""
+    upper = np.flatnonzero(levels >= NECK_WAIST_BELOW * height)
+    waist = int(upper[np.argmin(np.nan_to_num(exit_[upper], nan=np.inf))])
+    wide = waist + np.flatnonzero(exit_[waist:] >= lo)
+    if len(wide) and wide[0] != waist and exit_[waist] >= NECK_RADIUS * height \
+            and levels[waist] - levels[wide[0]] <= NECK_TO_SHOULDER * height:
+        return int(wide[0])
     wide = np.flatnonzero(exit_ >= lo)
     if len(wide) == 0:
         return None                              # no shoulder
@@ -381,7 +390,22 @@ def shoulder_on_surface(occupancy, centre, axis, lateral, height):
     neck = neck[np.isfinite(neck)]
     if len(neck) == 0 or not NECK_RADIUS * height <= neck.min() <= NECK_WIDEST * height:
         return None                              # an arm raised above it, or no neck above it
-    level = levels[wide[0]] - UPPER_ARM_RADIUS * height
+    return int(wide[0])
+
+
+def shoulder_on_surface(occupancy, centre, axis, lateral, height):
+    """One shoulder joint from the body's surface, or None (module docstring of
+    :func:`shoulders_from_surface`). ``centre`` is the trunk's centre at the neck target's
+    level, ``lateral`` the unit direction towards this shoulder across ``axis``."""
+    lo = (SHOULDER_HALF_WIDTH[0] + UPPER_ARM_RANGE[0]) * height - occupancy.pitch
+    hi = (SHOULDER_HALF_WIDTH[1] + UPPER_ARM_RANGE[1]) * height + occupancy.pitch
+    levels = np.arange(SHOULDER_LEVELS[0] * height, SHOULDER_LEVELS[1] * height,
+                       -occupancy.pitch)
+    exit_, _ = _exits(occupancy, centre + np.outer(levels, axis), axis, lateral, hi)
+    top = _shoulder_top(exit_, levels, lo, height)
+    if top is None:
+        return None
+    level = levels[top] - UPPER_ARM_RADIUS * height
     at = centre + level * axis
     distance, direction = _exits(occupancy, at[None], axis, lateral, hi)
     if not lo <= distance[0] <= hi:
@@ -465,7 +489,7 @@ def shoulders_from_surface(names, targets, weights, occupancies, height, up=(0.0
             # directions (a run) turn the whole slice's long axis off the shoulders' line
             rel = chest - centre
             rel = rel - np.outer(rel @ axis[f], axis[f])
-            trunk = chest[np.linalg.norm(rel, axis=1) <= SHOULDER_HALF_WIDTH[0] * height]
+            trunk = chest[np.linalg.norm(rel, axis=1) <= TRUNK_SECTION * height]
             if len(trunk) >= 10:
                 chest = trunk
                 centre = chest.mean(axis=0)
