@@ -214,3 +214,56 @@ def test_shoulders_with_the_arms_swung_apart(shape):
         err = np.linalg.norm(new[0, NAMES.index(f"upper_arm{side}")]
                              - joints[f"upper_arm{side}"]) / height
         assert err < 0.02, (side, err)
+
+
+ARM_NAMES = ["hips", "neck", "upper_arm.L", "forearm.L", "hand.L", "hand.L_end",
+             "upper_arm.R", "forearm.R", "hand.R", "hand.R_end"]
+
+
+def _arm_capture(shape, height, pose):
+    b = body.Body(height=height, shape=body.body_shape(shape))
+    occ = perg.occupancy_from_mesh(b.mesh(pose), height / 128.0)
+    joints = {n: pose[body.JOINTS.index(n)] for n in ARM_NAMES}
+    return occ, joints
+
+
+def _drawn_in_arms(joints, frames=6):
+    """Targets over ``frames`` frames whose last frame has elbows and wrists drawn onto the
+    trunk's front (the graph's deformation with no branch for the arm); the others are right."""
+    t = np.array([[joints[n] for n in ARM_NAMES]] * frames, float)
+    for side in (".L", ".R"):
+        for stem in ("forearm", "hand"):
+            j = ARM_NAMES.index(f"{stem}{side}")
+            t[-1, j] = 0.5 * (joints["hips"] + joints["neck"]) + [0.0, -0.02, -0.05]
+    return t, np.ones(t.shape[:2])
+
+
+@pytest.mark.parametrize("shape", ["heavy", "average"])
+def test_arms_hanging_against_the_trunk_from_the_surface(shape):
+    height = 1.75
+    pose = body.rest_pose(height, abduction=3.0)
+    occ, joints = _arm_capture(shape, height, pose)
+    t, w = _drawn_in_arms(joints)
+    new, changed = limbs.arms_from_surface(ARM_NAMES, t, w, [occ] * len(t), height)
+    assert changed == {".L": 1, ".R": 1}
+    for side in (".L", ".R"):
+        for stem in ("forearm", "hand"):
+            j = ARM_NAMES.index(f"{stem}{side}")
+            err = np.linalg.norm(new[-1, j] - joints[f"{stem}{side}"]) / height
+            # the arm's radius is known to +-0.005 H, the surface to a voxel (0.008 H)
+            assert err < 0.03, (stem, side, err)
+        # the hand's tip and the frames with the arms in place keep their targets
+        tip = ARM_NAMES.index(f"hand{side}_end")
+        assert np.array_equal(new[:, tip], t[:, tip])
+    assert np.array_equal(new[:-1], t[:-1])
+
+
+@pytest.mark.parametrize("shape", ["heavy", "average", "slim"])
+def test_arms_raised_keep_their_targets(shape):
+    height = 1.75
+    pose = body.t_pose(height)                      # arms along the shoulders' line
+    occ, joints = _arm_capture(shape, height, pose)
+    t, w = _drawn_in_arms(joints)
+    new, changed = limbs.arms_from_surface(ARM_NAMES, t, w, [occ] * len(t), height)
+    assert changed == {".L": 0, ".R": 0}
+    assert np.array_equal(new, t)

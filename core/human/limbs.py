@@ -624,6 +624,142 @@ def _elbow_on_circle(shoulder, wrist, upper, lower, hips, neck):
     return centre + r * out / n
 
 
+#: Ray directions around the shoulder's side searched for a hanging arm's outer surface
+#: (degrees): an arm against the trunk hangs at its side, swung forward or back by up to this.
+ARM_FAN = np.radians(np.arange(-30.0, 30.1, 7.5))
+
+
+def arms_from_surface(names, targets, weights, occupancies, height):
+    """Elbow and wrist targets (``forearm``, ``hand``) of arms hanging against the trunk.
+
+    Where an arm lies against the trunk the pERG has no branch for it, and the graph's elbow
+    and wrist targets are drawn into the trunk; the arm's outer surface is still there. Going
+    down the trunk from the (measured) shoulder, at each level the body's outermost surface on
+    the shoulder's side (rays across the trunk's axis, ``ARM_FAN`` about the shoulder's
+    direction) is the arm's; the arm's axis is ``UPPER_ARM_RADIUS`` inside it. The elbow is
+    where that axis is the upper arm's length from the shoulder, the wrist the forearm's length
+    further down (lengths as in :func:`elbows_from_arms`). Only frames whose elbow or wrist
+    target lies deeper than ``ELBOW_DEPTH``, or nearer the trunk's axis than the measured one
+    by more than the arm's width, are changed, and only where the axis stays at the shoulder's
+    side (its axis no nearer the trunk's axis than the shoulder less an arm's radius) down to the
+    wrist.
+    The hand's tip keeps its target: the pERG often still has the hand's end below the hips.
+
+    Returns a copy of ``targets`` and the number of frames changed per side.
+    """
+    if not all(n in names for n in ("hips", "neck")) or occupancies is None:
+        return targets, {}
+    targets = np.array(targets, dtype=float)
+    hips, neck = names.index("hips"), names.index("neck")
+    radius = UPPER_ARM_RADIUS * height
+    changed = {}
+    for side in (".L", ".R"):
+        keys = [sided(stem, side) for stem in ("upper_arm",) + _DISTAL_ARM]
+        if not all(k in names for k in keys):
+            continue
+        s, e, w, tip = (names.index(k) for k in keys)
+        seen = np.flatnonzero((weights[:, s] > 0) & (weights[:, e] > 0) & (weights[:, w] > 0)
+                              & (weights[:, hips] > 0) & (weights[:, neck] > 0))
+        deep = {}
+        for f in seen:
+            if occupancies[f] is not None:
+                deep[f] = -occupancies[f].signed_distance(targets[f, [e, w]])
+                occupancies[f].release()
+        good = [f for f, d in deep.items() if np.all(d <= ELBOW_DEPTH * height)]
+        upper, lower = _arm_lengths(targets, good, seen, s, e, w)
+        if upper is None:
+            continue
+        count = 0
+        for f, d in deep.items():
+            found = _hanging_arm(occupancies[f], targets[f, s], targets[f, hips],
+                                 targets[f, neck], upper, lower, radius)
+            occupancies[f].release()
+            if found is None:
+                continue
+            # drawn in: deeper than an elbow can lie, or nearer the trunk's axis than the arm
+            # the surface shows at the shoulder's side by more than the arm's width
+            axis = targets[f, neck] - targets[f, hips]
+            axis /= max(np.linalg.norm(axis), 1e-12)
+            off = lambda p: np.linalg.norm(np.cross(p - targets[f, hips], axis))
+            medial = any(off(targets[f, k]) < off(p) - 2.0 * radius
+                         for k, p in zip((e, w), found))
+            if np.all(d <= ELBOW_DEPTH * height) and not medial:
+                continue
+            targets[f, e], targets[f, w] = found
+            count += 1
+        changed[side] = count
+    return targets, changed
+
+
+def _arm_lengths(targets, good, seen, s, e, w):
+    """Upper arm and forearm lengths: medians over ``good`` frames, else Winter's shares of the
+    longest shoulder-wrist span over ``seen``."""
+    if len(good) >= ARM_MIN_FRAMES:
+        return (float(np.median(np.linalg.norm(targets[good, e] - targets[good, s], axis=1))),
+                float(np.median(np.linalg.norm(targets[good, w] - targets[good, e], axis=1))))
+    span = np.linalg.norm(targets[seen, w] - targets[seen, s], axis=1)
+    if len(span) == 0:
+        return None, None
+    longest = float(np.percentile(span, ARM_PERCENTILE))
+    reach = WINTER_ARM["upper_arm"] + WINTER_ARM["forearm"]
+    return longest * WINTER_ARM["upper_arm"] / reach, longest * WINTER_ARM["forearm"] / reach
+
+
+def _hanging_arm(occupancy, shoulder, hips, neck, upper, lower, radius):
+    """(elbow, wrist) on the axis of an arm hanging against the trunk, or None
+    (:func:`arms_from_surface`)."""
+    axis = neck - hips
+    axis /= max(np.linalg.norm(axis), 1e-12)
+    base = hips + ((shoulder - hips) @ axis) * axis          # the trunk's axis at the shoulder
+    out = shoulder - base
+    width = float(np.linalg.norm(out))
+    if width < 1e-9:
+        return None
+    out /= width
+    other = np.cross(axis, out)
+    dirs = np.cos(ARM_FAN)[:, None] * out + np.sin(ARM_FAN)[:, None] * other
+    step = 0.5 * occupancy.pitch
+    reach = width + 3.0 * radius
+    radii = np.arange(0.0, reach + step, step)
+    levels = np.arange(step, upper + lower + 2.0 * radius, step)
+    centres = base - levels[:, None] * axis
+    pts = centres[:, None, None, :] + dirs[None, :, None, :] * radii[None, None, :, None]
+    inside = occupancy.contains(pts.reshape(-1, 3)).reshape(len(levels), len(dirs), len(radii))
+    # the outermost inside point along each ray, the farthest over the fan
+    last = np.where(inside.any(axis=2), radii[len(radii) - 1 - np.argmax(inside[:, :, ::-1],
+                                                                           axis=2)], -np.inf)
+    best = np.argmax(last, axis=1)
+    rows = np.arange(len(levels))
+    reach_at = last[rows, best]
+    ok = reach_at - radius >= width - radius                  # still below the shoulder
+    stop = int(np.argmin(ok)) if not ok.all() else len(ok)
+    if stop == 0:
+        return None
+    arm = centres[:stop] + (reach_at[:stop] - radius)[:, None] * dirs[best[:stop]]
+    arm = np.vstack([shoulder, arm])
+    elbow = _at_distance(arm, shoulder, upper)
+    if elbow is None:
+        return None
+    k, point = elbow
+    wrist = _at_distance(np.vstack([point, arm[k:]]), point, lower)
+    if wrist is None:
+        return None
+    return point, wrist[1]
+
+
+def _at_distance(polyline, origin, distance):
+    """The first point along ``polyline`` (P, 3) at ``distance`` from ``origin`` (linear between
+    its points), with the index of the point after it; None if it never gets that far."""
+    d = np.linalg.norm(polyline - origin, axis=1)
+    beyond = np.flatnonzero(d >= distance)
+    if len(beyond) == 0 or beyond[0] == 0:
+        return None
+    k = int(beyond[0])
+    a, b = d[k - 1], d[k]
+    t = (distance - a) / (b - a) if b > a else 1.0
+    return k, polyline[k - 1] + t * (polyline[k] - polyline[k - 1])
+
+
 #: The arm joints below the shoulder, which follow it from side to side.
 _DISTAL_ARM = ("forearm", "hand", "hand_end")
 

@@ -556,6 +556,9 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
             targets, _ = limbs.shoulders_from_surface(names, targets, weights, occupancies,
                                                       height)
             targets, weights, _ = limbs.untangle_arms(names, targets, weights)
+            if options.extra.get("arms", True):
+                targets, _ = limbs.arms_from_surface(names, targets, weights, occupancies,
+                                                     height)
             if options.extra.get("elbows", True):
                 targets, _ = limbs.elbows_from_arms(names, targets, weights, occupancies,
                                                     height)
