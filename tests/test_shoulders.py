@@ -156,3 +156,114 @@ def test_an_elbow_in_the_trunk_goes_on_the_arm_circle_away_from_it():
     mid = 0.5 * (true[2] + true[4])
     assert np.hypot(*new[-1, 3, :2]) >= np.hypot(*mid[:2]) - 1e-6
     assert np.linalg.norm(new[-1, 3] - true[3]) / height < 0.02
+
+
+@pytest.mark.parametrize("shape", ["average", "heavy"])
+def test_shoulders_through_a_neck_target_off_the_neck(shape):
+    # the neck's target pulled forward off the neck (a run's deformation): the trunk's axis is
+    # 20 degrees off and the slices above the shoulders cut the neck and head obliquely
+    height = 1.75
+    pose = body.rest_pose(height, abduction=3.0)
+    occ, joints = _capture(shape, height, pose)
+    t, w = _targets(joints)
+    hips, neck = NAMES.index("hips"), NAMES.index("neck")
+    span = np.linalg.norm(t[0, neck] - t[0, hips])
+    forward = np.cross([0.0, 0.0, 1.0], joints["thigh.L"] - joints["thigh.R"])
+    forward /= np.linalg.norm(forward)
+    t[0, neck] += np.tan(np.radians(20.0)) * span * forward
+    new, changed = limbs.shoulders_from_surface(NAMES, t, w, [occ], height)
+    assert changed == {".L": 1, ".R": 1}
+    for side in (".L", ".R"):
+        err = np.linalg.norm(new[0, NAMES.index(f"upper_arm{side}")]
+                             - joints[f"upper_arm{side}"]) / height
+        # the upper-arm radius is known to +-0.005 H, the surface to a voxel (0.008 H)
+        assert err < 0.013, (side, err)
+
+
+def _swing(pose, side, degrees):
+    """The arm of ``side`` swung forward (positive) about its shoulder, as in a run."""
+    pose = pose.copy()
+    J = body.J
+    lateral = pose[J["thigh.L"]] - pose[J["thigh.R"]]
+    lateral /= np.linalg.norm(lateral)
+    a = np.radians(degrees)
+    k = np.array([[0, -lateral[2], lateral[1]], [lateral[2], 0, -lateral[0]],
+                  [-lateral[1], lateral[0], 0]])
+    rot = np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
+    pivot = pose[J[f"upper_arm{side}"]]
+    for n in ("forearm", "hand", "hand_end"):
+        i = J[f"{n}{side}" if n != "hand_end" else f"hand{side}_end"]
+        pose[i] = pivot + rot @ (pose[i] - pivot)
+    return pose
+
+
+@pytest.mark.parametrize("shape", ["average", "heavy"])
+def test_shoulders_with_the_arms_swung_apart(shape):
+    # a run: one arm swung forward, the other back; the slice across the upper chest with both
+    # arms in it is turned off the shoulders' line, the trunk's own section is not
+    height = 1.75
+    pose = body.rest_pose(height, abduction=3.0)
+    forward = np.cross(pose[body.J["thigh.L"]] - pose[body.J["thigh.R"]], [0.0, 0.0, 1.0])
+    sign = -1.0 if forward @ (pose[body.J["toe.L"]] - pose[body.J["foot.L"]]) > 0 else 1.0
+    pose = _swing(_swing(pose, ".L", 45.0 * sign), ".R", -45.0 * sign)
+    occ, joints = _capture(shape, height, pose)
+    t, w = _targets(joints)
+    new, changed = limbs.shoulders_from_surface(NAMES, t, w, [occ], height)
+    assert changed == {".L": 1, ".R": 1}
+    for side in (".L", ".R"):
+        err = np.linalg.norm(new[0, NAMES.index(f"upper_arm{side}")]
+                             - joints[f"upper_arm{side}"]) / height
+        assert err < 0.02, (side, err)
+
+
+ARM_NAMES = ["hips", "neck", "upper_arm.L", "forearm.L", "hand.L", "hand.L_end",
+             "upper_arm.R", "forearm.R", "hand.R", "hand.R_end"]
+
+
+def _arm_capture(shape, height, pose):
+    b = body.Body(height=height, shape=body.body_shape(shape))
+    occ = perg.occupancy_from_mesh(b.mesh(pose), height / 128.0)
+    joints = {n: pose[body.JOINTS.index(n)] for n in ARM_NAMES}
+    return occ, joints
+
+
+def _drawn_in_arms(joints, frames=6):
+    """Targets over ``frames`` frames whose last frame has elbows and wrists drawn onto the
+    trunk's front (the graph's deformation with no branch for the arm); the others are right."""
+    t = np.array([[joints[n] for n in ARM_NAMES]] * frames, float)
+    for side in (".L", ".R"):
+        for stem in ("forearm", "hand"):
+            j = ARM_NAMES.index(f"{stem}{side}")
+            t[-1, j] = 0.5 * (joints["hips"] + joints["neck"]) + [0.0, -0.02, -0.05]
+    return t, np.ones(t.shape[:2])
+
+
+@pytest.mark.parametrize("shape", ["heavy", "average"])
+def test_arms_hanging_against_the_trunk_from_the_surface(shape):
+    height = 1.75
+    pose = body.rest_pose(height, abduction=3.0)
+    occ, joints = _arm_capture(shape, height, pose)
+    t, w = _drawn_in_arms(joints)
+    new, changed = limbs.arms_from_surface(ARM_NAMES, t, w, [occ] * len(t), height)
+    assert changed == {".L": 1, ".R": 1}
+    for side in (".L", ".R"):
+        for stem in ("forearm", "hand"):
+            j = ARM_NAMES.index(f"{stem}{side}")
+            err = np.linalg.norm(new[-1, j] - joints[f"{stem}{side}"]) / height
+            # the arm's radius is known to +-0.005 H, the surface to a voxel (0.008 H)
+            assert err < 0.03, (stem, side, err)
+        # the hand's tip and the frames with the arms in place keep their targets
+        tip = ARM_NAMES.index(f"hand{side}_end")
+        assert np.array_equal(new[:, tip], t[:, tip])
+    assert np.array_equal(new[:-1], t[:-1])
+
+
+@pytest.mark.parametrize("shape", ["heavy", "average", "slim"])
+def test_arms_raised_keep_their_targets(shape):
+    height = 1.75
+    pose = body.t_pose(height)                      # arms along the shoulders' line
+    occ, joints = _arm_capture(shape, height, pose)
+    t, w = _drawn_in_arms(joints)
+    new, changed = limbs.arms_from_surface(ARM_NAMES, t, w, [occ] * len(t), height)
+    assert changed == {".L": 0, ".R": 0}
+    assert np.array_equal(new, t)

@@ -295,13 +295,17 @@ SHOULDER_HALF_WIDTH = (0.105, 0.13)
 #: 0.1 H off its place, and the shoulder joint lies 0.01-0.03 H below the neck's base (Winter:
 #: 0.818 H and 0.830 H) and the chin 0.06 H above it.
 SHOULDER_LEVELS = (0.12, -0.15)
-#: The neck's waist (the narrowest slice above the shoulders) is looked for above this level.
-NECK_WAIST_BELOW = -0.02
 #: Least radius of a neck, in body heights (adult neck girth about 0.2 H: radius 0.03 H; a
 #: slice narrower than this at the waist is not across the neck).
 NECK_RADIUS = 0.02
-#: Farthest the shoulder's top lies below the neck's waist, in body heights (the neck's whole
-#: length, Winter 0.05 H, with the shoulder's slope).
+#: Widest a slice across the neck may be, from the trunk's axis to its surface, in body heights:
+#: the adult neck's radius (0.03 H) doubled for a slice cut obliquely by a leaning trunk or off
+#: the neck's centre by a turned head.
+NECK_WIDEST = 0.06
+#: The neck's waist (the narrowest slice above the shoulders) is looked for above this level.
+NECK_WAIST_BELOW = -0.02
+#: Farthest the shoulder's top lies below a slice across the neck, in body heights (the neck's
+#: whole length, Winter 0.05 H, with the shoulder's slope).
 NECK_TO_SHOULDER = 0.08
 #: Farthest a measured shoulder lies from its median place in the chest's frame, in body
 #: heights: a full shrug lifts it about 0.04 H (the clavicle's 0.12 H turned by 20 degrees).
@@ -314,6 +318,10 @@ UPRIGHT = 20.0
 #: Where the shoulders' line is measured: the upper chest, with the upper arms, is widest
 #: across (0.10 H below the neck's base, between the shoulders and the armpits).
 CHEST_LEVEL = -0.10
+#: Radius about the trunk's axis of the upper chest's own section, whose long axis is the
+#: shoulders' line, in body heights: the shoulder joints' typical distance from the axis (the
+#: middle of ``SHOULDER_HALF_WIDTH``); the arms lie outside it.
+TRUNK_SECTION = 0.5 * sum(SHOULDER_HALF_WIDTH)
 #: Ray directions around the shoulders' line searched for the shoulder's outer surface
 #: (degrees): the chest slice's long axis wanders from the line between the shoulder joints by
 #: the arms' swing in it.
@@ -360,6 +368,31 @@ def _exits(occupancy, centres, axis, lateral, reach):
     return first[rows, best], dirs[best]
 
 
+def _shoulder_top(exit_, levels, lo, height):
+    """Index of the level at the shoulder's top, or None: down from the neck's waist (the
+    narrowest slice above the neck's target) to the first slice as wide as a shoulder, within
+    ``NECK_TO_SHOULDER``; else, where the slices above are cut obliquely (a leaning trunk, the
+    head off the axis) and show no waist, the first slice from the top as wide as a shoulder
+    with a slice as narrow as a neck (``NECK_RADIUS`` to ``NECK_WIDEST``) within
+    ``NECK_TO_SHOULDER`` above it."""
+    upper = np.flatnonzero(levels >= NECK_WAIST_BELOW * height)
+    waist = int(upper[np.argmin(np.nan_to_num(exit_[upper], nan=np.inf))])
+    wide = waist + np.flatnonzero(exit_[waist:] >= lo)
+    if len(wide) and wide[0] != waist and exit_[waist] >= NECK_RADIUS * height \
+            and levels[waist] - levels[wide[0]] <= NECK_TO_SHOULDER * height:
+        return int(wide[0])
+    wide = np.flatnonzero(exit_ >= lo)
+    if len(wide) == 0:
+        return None                              # no shoulder
+    above = np.flatnonzero((levels > levels[wide[0]])
+                           & (levels <= levels[wide[0]] + NECK_TO_SHOULDER * height))
+    neck = exit_[above]
+    neck = neck[np.isfinite(neck)]
+    if len(neck) == 0 or not NECK_RADIUS * height <= neck.min() <= NECK_WIDEST * height:
+        return None                              # an arm raised above it, or no neck above it
+    return int(wide[0])
+
+
 def shoulder_on_surface(occupancy, centre, axis, lateral, height):
     """One shoulder joint from the body's surface, or None (module docstring of
     :func:`shoulders_from_surface`). ``centre`` is the trunk's centre at the neck target's
@@ -369,20 +402,25 @@ def shoulder_on_surface(occupancy, centre, axis, lateral, height):
     levels = np.arange(SHOULDER_LEVELS[0] * height, SHOULDER_LEVELS[1] * height,
                        -occupancy.pitch)
     exit_, _ = _exits(occupancy, centre + np.outer(levels, axis), axis, lateral, hi)
-    # down from the neck's waist to the first slice as wide as a shoulder
-    upper = np.flatnonzero(levels >= NECK_WAIST_BELOW * height)
-    waist = int(upper[np.argmin(np.nan_to_num(exit_[upper], nan=np.inf))])
-    wide = waist + np.flatnonzero(exit_[waist:] >= lo)
-    if len(wide) == 0 or wide[0] == waist or not exit_[waist] >= NECK_RADIUS * height:
-        return None                              # no shoulder, or no neck above it
-    if levels[waist] - levels[wide[0]] > NECK_TO_SHOULDER * height:
-        return None                              # the slice widens gradually: not a shoulder
-    level = levels[wide[0]] - UPPER_ARM_RADIUS * height
+    top = _shoulder_top(exit_, levels, lo, height)
+    if top is None:
+        return None
+    level = levels[top] - UPPER_ARM_RADIUS * height
     at = centre + level * axis
     distance, direction = _exits(occupancy, at[None], axis, lateral, hi)
     if not lo <= distance[0] <= hi:
         return None                              # an arm raised along the shoulders' line
-    return at + (distance[0] - UPPER_ARM_RADIUS * height) * direction[0]
+    joint = at + (distance[0] - UPPER_ARM_RADIUS * height) * direction[0]
+    # Across the shoulders' line the joint is the middle of the shoulder's own section at its
+    # level: the section's long axis turns with arms swung in opposite directions (a run).
+    other = np.cross(axis, lateral)
+    pts = occupancy.inside_points() - at
+    cap = pts[(np.abs(pts @ axis) <= occupancy.pitch)
+              & (pts @ lateral >= SHOULDER_HALF_WIDTH[0] * height)
+              & (np.abs(pts @ other - (joint - at) @ other) <= SHOULDER_HALF_WIDTH[0] * height)]
+    if len(cap):
+        joint = joint + (float(np.mean(cap @ other)) - (joint - at) @ other) * other
+    return joint
 
 
 #: Percentile over frames of the head top's height above the body's lowest point taken as the
@@ -447,6 +485,14 @@ def shoulders_from_surface(names, targets, weights, occupancies, height, up=(0.0
         chest = pts[np.abs(level) <= occupancy.pitch]
         if len(chest) >= 10:
             centre = chest.mean(axis=0)
+            # the trunk's own section, without the arms beside it: the arms swung in opposite
+            # directions (a run) turn the whole slice's long axis off the shoulders' line
+            rel = chest - centre
+            rel = rel - np.outer(rel @ axis[f], axis[f])
+            trunk = chest[np.linalg.norm(rel, axis=1) <= TRUNK_SECTION * height]
+            if len(trunk) >= 10:
+                chest = trunk
+                centre = chest.mean(axis=0)
             centre = centre - ((centre - targets[f, neck]) @ axis[f]) * axis[f]
             lines[f] = (centre, _long_axis(chest, axis[f]))
         else:
@@ -576,6 +622,142 @@ def _elbow_on_circle(shoulder, wrist, upper, lower, hips, neck):
     if n < 1e-9:
         return centre
     return centre + r * out / n
+
+
+#: Ray directions around the shoulder's side searched for a hanging arm's outer surface
+#: (degrees): an arm against the trunk hangs at its side, swung forward or back by up to this.
+ARM_FAN = np.radians(np.arange(-30.0, 30.1, 7.5))
+
+
+def arms_from_surface(names, targets, weights, occupancies, height):
+    """Elbow and wrist targets (``forearm``, ``hand``) of arms hanging against the trunk.
+
+    Where an arm lies against the trunk the pERG has no branch for it, and the graph's elbow
+    and wrist targets are drawn into the trunk; the arm's outer surface is still there. Going
+    down the trunk from the (measured) shoulder, at each level the body's outermost surface on
+    the shoulder's side (rays across the trunk's axis, ``ARM_FAN`` about the shoulder's
+    direction) is the arm's; the arm's axis is ``UPPER_ARM_RADIUS`` inside it. The elbow is
+    where that axis is the upper arm's length from the shoulder, the wrist the forearm's length
+    further down (lengths as in :func:`elbows_from_arms`). Only frames whose elbow or wrist
+    target lies deeper than ``ELBOW_DEPTH``, or nearer the trunk's axis than the measured one
+    by more than the arm's width, are changed, and only where the axis stays at the shoulder's
+    side (its axis no nearer the trunk's axis than the shoulder less an arm's radius) down to the
+    wrist.
+    The hand's tip keeps its target: the pERG often still has the hand's end below the hips.
+
+    Returns a copy of ``targets`` and the number of frames changed per side.
+    """
+    if not all(n in names for n in ("hips", "neck")) or occupancies is None:
+        return targets, {}
+    targets = np.array(targets, dtype=float)
+    hips, neck = names.index("hips"), names.index("neck")
+    radius = UPPER_ARM_RADIUS * height
+    changed = {}
+    for side in (".L", ".R"):
+        keys = [sided(stem, side) for stem in ("upper_arm",) + _DISTAL_ARM]
+        if not all(k in names for k in keys):
+            continue
+        s, e, w, tip = (names.index(k) for k in keys)
+        seen = np.flatnonzero((weights[:, s] > 0) & (weights[:, e] > 0) & (weights[:, w] > 0)
+                              & (weights[:, hips] > 0) & (weights[:, neck] > 0))
+        deep = {}
+        for f in seen:
+            if occupancies[f] is not None:
+                deep[f] = -occupancies[f].signed_distance(targets[f, [e, w]])
+                occupancies[f].release()
+        good = [f for f, d in deep.items() if np.all(d <= ELBOW_DEPTH * height)]
+        upper, lower = _arm_lengths(targets, good, seen, s, e, w)
+        if upper is None:
+            continue
+        count = 0
+        for f, d in deep.items():
+            found = _hanging_arm(occupancies[f], targets[f, s], targets[f, hips],
+                                 targets[f, neck], upper, lower, radius)
+            occupancies[f].release()
+            if found is None:
+                continue
+            # drawn in: deeper than an elbow can lie, or nearer the trunk's axis than the arm
+            # the surface shows at the shoulder's side by more than the arm's width
+            axis = targets[f, neck] - targets[f, hips]
+            axis /= max(np.linalg.norm(axis), 1e-12)
+            off = lambda p: np.linalg.norm(np.cross(p - targets[f, hips], axis))
+            medial = any(off(targets[f, k]) < off(p) - 2.0 * radius
+                         for k, p in zip((e, w), found))
+            if np.all(d <= ELBOW_DEPTH * height) and not medial:
+                continue
+            targets[f, e], targets[f, w] = found
+            count += 1
+        changed[side] = count
+    return targets, changed
+
+
+def _arm_lengths(targets, good, seen, s, e, w):
+    """Upper arm and forearm lengths: medians over ``good`` frames, else Winter's shares of the
+    longest shoulder-wrist span over ``seen``."""
+    if len(good) >= ARM_MIN_FRAMES:
+        return (float(np.median(np.linalg.norm(targets[good, e] - targets[good, s], axis=1))),
+                float(np.median(np.linalg.norm(targets[good, w] - targets[good, e], axis=1))))
+    span = np.linalg.norm(targets[seen, w] - targets[seen, s], axis=1)
+    if len(span) == 0:
+        return None, None
+    longest = float(np.percentile(span, ARM_PERCENTILE))
+    reach = WINTER_ARM["upper_arm"] + WINTER_ARM["forearm"]
+    return longest * WINTER_ARM["upper_arm"] / reach, longest * WINTER_ARM["forearm"] / reach
+
+
+def _hanging_arm(occupancy, shoulder, hips, neck, upper, lower, radius):
+    """(elbow, wrist) on the axis of an arm hanging against the trunk, or None
+    (:func:`arms_from_surface`)."""
+    axis = neck - hips
+    axis /= max(np.linalg.norm(axis), 1e-12)
+    base = hips + ((shoulder - hips) @ axis) * axis          # the trunk's axis at the shoulder
+    out = shoulder - base
+    width = float(np.linalg.norm(out))
+    if width < 1e-9:
+        return None
+    out /= width
+    other = np.cross(axis, out)
+    dirs = np.cos(ARM_FAN)[:, None] * out + np.sin(ARM_FAN)[:, None] * other
+    step = 0.5 * occupancy.pitch
+    reach = width + 3.0 * radius
+    radii = np.arange(0.0, reach + step, step)
+    levels = np.arange(step, upper + lower + 2.0 * radius, step)
+    centres = base - levels[:, None] * axis
+    pts = centres[:, None, None, :] + dirs[None, :, None, :] * radii[None, None, :, None]
+    inside = occupancy.contains(pts.reshape(-1, 3)).reshape(len(levels), len(dirs), len(radii))
+    # the outermost inside point along each ray, the farthest over the fan
+    last = np.where(inside.any(axis=2), radii[len(radii) - 1 - np.argmax(inside[:, :, ::-1],
+                                                                           axis=2)], -np.inf)
+    best = np.argmax(last, axis=1)
+    rows = np.arange(len(levels))
+    reach_at = last[rows, best]
+    ok = reach_at - radius >= width - radius                  # still below the shoulder
+    stop = int(np.argmin(ok)) if not ok.all() else len(ok)
+    if stop == 0:
+        return None
+    arm = centres[:stop] + (reach_at[:stop] - radius)[:, None] * dirs[best[:stop]]
+    arm = np.vstack([shoulder, arm])
+    elbow = _at_distance(arm, shoulder, upper)
+    if elbow is None:
+        return None
+    k, point = elbow
+    wrist = _at_distance(np.vstack([point, arm[k:]]), point, lower)
+    if wrist is None:
+        return None
+    return point, wrist[1]
+
+
+def _at_distance(polyline, origin, distance):
+    """The first point along ``polyline`` (P, 3) at ``distance`` from ``origin`` (linear between
+    its points), with the index of the point after it; None if it never gets that far."""
+    d = np.linalg.norm(polyline - origin, axis=1)
+    beyond = np.flatnonzero(d >= distance)
+    if len(beyond) == 0 or beyond[0] == 0:
+        return None
+    k = int(beyond[0])
+    a, b = d[k - 1], d[k]
+    t = (distance - a) / (b - a) if b > a else 1.0
+    return k, polyline[k - 1] + t * (polyline[k] - polyline[k - 1])
 
 
 #: The arm joints below the shoulder, which follow it from side to side.
