@@ -32,15 +32,21 @@ def test_section_keeps_only_the_component_at_the_centre():
     assert abs(axial.section_radius(occ, np.zeros(3), (0, 0, 1), 0.2) - 0.04) < 0.003
 
 
-def test_waist_of_the_synthetic_body_lies_between_neck_and_head():
-    H = 1.75
+def _standing_body(H):
+    """The canonical body standing: its occupancy, pose and the axial path from the head top
+    down to the hips (as the pERG's trunk runs)."""
     bod = body.Body(height=H)
     pose = body.rest_pose(H)
-    occ = _occupancy(bod.mesh(pose), bod.voxel)
     J = body.J
-    # the axial path from the head top down to the hips (as the pERG's trunk runs)
     line = np.array([pose[J["head_end"]], pose[J["head"]], pose[J["neck"]], pose[J["chest"]],
                      pose[J["spine"]], pose[J["hips"]]])
+    return _occupancy(bod.mesh(pose), bod.voxel), pose, line
+
+
+def test_waist_of_the_synthetic_body_lies_between_neck_and_head():
+    H = 1.75
+    occ, pose, line = _standing_body(H)
+    J = body.J
     waist = axial.waist_arc([line], [occ], H)
     assert waist is not None
     top = pose[J["head_end"], 2]
@@ -75,10 +81,5 @@ def test_the_template_neck_where_no_frame_shows_a_waist():
 
 def test_a_measured_waist_is_kept():
     H = 1.75
-    bod = body.Body(height=H)
-    pose = body.rest_pose(H)
-    occ = _occupancy(bod.mesh(pose), bod.voxel)
-    J = body.J
-    line = np.array([pose[J["head_end"]], pose[J["head"]], pose[J["neck"]], pose[J["chest"]],
-                     pose[J["spine"]], pose[J["hips"]]])
+    occ, _, line = _standing_body(H)
     assert axial.neck_waist([line], [occ], H) == axial.waist_arc([line], [occ], H)

@@ -200,27 +200,40 @@ def surface_targets(posed, faces, cloud, tree, limit: float, neighbours: int = 8
     (V, 3) float array
         NaN rows where no point within ``limit`` agrees.
     """
-    n_v = len(posed)
     if normals is None:
         normals = _vertex_normals(posed, faces)
     points, snormals = cloud
-    targets = np.full((n_v, 3), np.nan)
-    # The nearest point first; only where its normal disagrees, the next ``neighbours``.
-    dist, idx = tree.query(posed, distance_upper_bound=limit, workers=workers)
-    ok = np.isfinite(dist)
-    ok[ok] = np.einsum("vc,vc->v", snormals[idx[ok]], normals[ok]) > 0.0
-    targets[ok] = points[idx[ok]]
-    rest = np.flatnonzero(~ok & np.isfinite(dist))
-    if rest.size and neighbours > 1:
-        dist, idx = tree.query(posed[rest], k=neighbours, distance_upper_bound=limit,
-                               workers=workers)
-        good = np.isfinite(dist)
-        idx_c = np.where(good, idx, 0)
-        good &= np.einsum("vkc,vc->vk", snormals[idx_c], normals[rest]) > 0.0
-        first = np.argmax(good, axis=1)
-        has = good[np.arange(rest.size), first]
-        targets[rest[has]] = points[idx_c[np.arange(rest.size), first][has]]
+    dist, idx = _nearest_agreeing(tree, snormals, posed, normals, limit, neighbours, workers)
+    targets = np.full((len(posed), 3), np.nan)
+    found = np.isfinite(dist)
+    targets[found] = points[idx[found]]
     return targets
+
+
+def _nearest_agreeing(tree, snormals, points, normals, limit, neighbours, workers):
+    """Per point, the distance to and index of the nearest cloud point within ``limit`` whose
+    normal agrees with the point's (inf and -1 where none among the ``neighbours`` nearest).
+
+    The nearest point first; only where its normal disagrees, the next ``neighbours`` (the same
+    answer as querying all of them, a third of the time on samba)."""
+    dist, idx = tree.query(points, distance_upper_bound=limit, workers=workers)
+    ok = np.isfinite(dist)
+    ok[ok] = np.einsum("nc,nc->n", snormals[idx[ok]], normals[ok]) > 0.0
+    best = np.where(ok, dist, np.inf)
+    best_idx = np.where(ok, idx, -1)
+    again = np.flatnonzero(~ok & np.isfinite(dist))
+    if again.size and neighbours > 1:
+        d_k, i_k = tree.query(points[again], k=neighbours, distance_upper_bound=limit,
+                              workers=workers)
+        good = np.isfinite(d_k)
+        i_k = np.where(good, i_k, 0)
+        good &= np.einsum("nkc,nc->nk", snormals[i_k], normals[again]) > 0.0
+        first = np.argmax(good, axis=1)           # the neighbours come nearest first
+        rows = np.arange(again.size)
+        has = good[rows, first]
+        best[again[has]] = d_k[rows, first][has]
+        best_idx[again[has]] = i_k[rows, first][has]
+    return best, best_idx
 
 
 def _procrustes(source, target, weight, centre=None, axis=None):
@@ -549,20 +562,7 @@ def carried_distances(vertices, normals, rotation, translation, bones, clouds, t
     for f, (cloud, tree) in enumerate(zip(clouds, trees)):
         pos = np.einsum("nij,nj->ni", rotation[f][flat], vertices[rep]) + translation[f][flat]
         nrm = np.einsum("nij,nj->ni", rotation[f][flat], normals[rep])
-        # The nearest point first; only where its normal disagrees, the next ``neighbours``
-        # (the same minimum as querying all of them, a third of the time on samba).
-        dist, idx = tree.query(pos, distance_upper_bound=limit, workers=workers)
-        ok = np.isfinite(dist)
-        ok[ok] = np.einsum("nc,nc->n", cloud[1][idx[ok]], nrm[ok]) > 0.0
-        best = np.where(ok, dist, np.inf)
-        again = np.flatnonzero(~ok & np.isfinite(dist))
-        if again.size and neighbours > 1:
-            d_k, i_k = tree.query(pos[again], k=neighbours, distance_upper_bound=limit,
-                                  workers=workers)
-            good = np.isfinite(d_k)
-            i_k = np.where(good, i_k, 0)
-            good &= np.einsum("nkc,nc->nk", cloud[1][i_k], nrm[again]) > 0.0
-            best[again] = np.where(good, d_k, np.inf).min(axis=1)
+        best, _ = _nearest_agreeing(tree, cloud[1], pos, nrm, limit, neighbours, workers)
         out[f] = np.minimum(best, limit).reshape(n_v, k)
     return out
 
