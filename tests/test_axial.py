@@ -65,21 +65,3 @@ def test_no_waist_on_a_plain_rod():
     line = np.array([[0, 0, 0.5], [0, 0, -0.5]], float)
     assert axial.waist_arc([line], [occ], 1.0) is None
 
-
-def test_the_template_neck_where_no_frame_shows_a_waist():
-    mesh = trimesh.creation.cylinder(radius=0.05, height=1.0, sections=48)
-    occ = _occupancy(mesh, 0.01)
-    line = np.array([[0, 0, 0.5], [0, 0, -0.5]], float)
-    H = 1.6
-    waist = axial.neck_waist([line], [occ], H)
-    assert abs(waist - axial.TEMPLATE_WAIST * H) < 1e-12
-    # the head and neck joints land on the template's (Winter: 0.12 H and 0.17 H from the top)
-    arcs = axial.axial_arcs(waist, H, 0.43 * H, {})
-    assert abs(arcs["head"] - 0.12 * H) < 0.005 * H
-    assert abs(arcs["neck"] - 0.17 * H) < 0.005 * H
-
-
-def test_a_measured_waist_is_kept():
-    H = 1.75
-    occ, _, line = _standing_body(H)
-    assert axial.neck_waist([line], [occ], H) == axial.waist_arc([line], [occ], H)

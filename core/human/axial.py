@@ -32,10 +32,6 @@ SECTION_TILTS = (25.0, 50.0)
 SECTION_EXTENT = 0.08
 #: Frames of an interval on which the waist is measured.
 SAMPLE_FRAMES = 5
-#: Where the neck's waist is taken when no frame shows one (a short, full neck buried in the
-#: shoulders), in body heights from the head top: the template's neck, midway between its head
-#: (0.12 H) and neck (0.17 H) joints (:data:`core.human.naming.TEMPLATES`).
-TEMPLATE_WAIST = 0.145
 
 
 def section_radius(occupancy, centre, normal, extent: float) -> float:
@@ -155,13 +151,6 @@ def waist_arc(path_points, occupancies, height: float):
     if not found:
         return None
     return float(np.median(found))
-
-
-def neck_waist(path_points, occupancies, height: float) -> float:
-    """The neck waist's arc distance from the head top: measured (:func:`waist_arc`), or the
-    template's (``TEMPLATE_WAIST``) where no frame shows a neck thinner than the head."""
-    found = waist_arc(path_points, occupancies, height)
-    return TEMPLATE_WAIST * height if found is None else found
 
 
 def axial_arcs(waist: float, height: float, hips_arc: float, spine_fractions) -> dict:

@@ -164,7 +164,7 @@ class IntervalModel:
 
         Sets ``axial_path`` (model nodes from the head top's node down to the hips' node) and
         ``axial_places`` (joint -> fraction of that path's length, the head top's surface point
-        first); where no frame shows a waist, the template's (:func:`axial.neck_waist`).
+        first); leaves them unset where the shape shows no waist.
         """
         named, piece = self.named, self.piece
         names = named.names
@@ -187,8 +187,10 @@ class IntervalModel:
                                           axial.SAMPLE_FRAMES).astype(int))
             lines = [np.vstack([all_joints[f, top_k], self.tracks[f][path]]) for f in picks]
             occupancies = [structures[self.indices[f]].occupancy for f in picks]
-            self._waist = (key, axial.neck_waist(lines, occupancies, named.height))
+            self._waist = (key, axial.waist_arc(lines, occupancies, named.height))
         waist = self._waist[1]
+        if waist is None:
+            return
         total = float(axial.arc_lengths(
             np.vstack([all_joints[piece.reference, top_k], rest_nodes[path]]))[-1])
         # the template's spine joints, as fractions of the way from the hips to the neck
