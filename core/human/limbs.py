@@ -393,10 +393,11 @@ def _shoulder_top(exit_, levels, lo, height):
     return int(wide[0])
 
 
-def shoulder_on_surface(occupancy, centre, axis, lateral, height):
+def shoulder_on_surface(occupancy, centre, axis, lateral, height, points=None):
     """One shoulder joint from the body's surface, or None (module docstring of
     :func:`shoulders_from_surface`). ``centre`` is the trunk's centre at the neck target's
-    level, ``lateral`` the unit direction towards this shoulder across ``axis``."""
+    level, ``lateral`` the unit direction towards this shoulder across ``axis``; ``points``
+    the occupancy's :meth:`~core.shape.perg.Occupancy.inside_points` where already made."""
     lo = (SHOULDER_HALF_WIDTH[0] + UPPER_ARM_RANGE[0]) * height - occupancy.pitch
     hi = (SHOULDER_HALF_WIDTH[1] + UPPER_ARM_RANGE[1]) * height + occupancy.pitch
     levels = np.arange(SHOULDER_LEVELS[0] * height, SHOULDER_LEVELS[1] * height,
@@ -414,7 +415,7 @@ def shoulder_on_surface(occupancy, centre, axis, lateral, height):
     # Across the shoulders' line the joint is the middle of the shoulder's own section at its
     # level: the section's long axis turns with arms swung in opposite directions (a run).
     other = np.cross(axis, lateral)
-    pts = occupancy.inside_points() - at
+    pts = (occupancy.inside_points() if points is None else points) - at
     cap = pts[(np.abs(pts @ axis) <= occupancy.pitch)
               & (pts @ lateral >= SHOULDER_HALF_WIDTH[0] * height)
               & (np.abs(pts @ other - (joint - at) @ other) <= SHOULDER_HALF_WIDTH[0] * height)]
@@ -512,11 +513,12 @@ def shoulders_from_surface(names, targets, weights, occupancies, height, up=(0.0
     measured = {".L": {}, ".R": {}}
     for f, (centre, lateral) in lines.items():
         basis = _chest_basis(axis[f], flip * lateral)
+        points = occupancies[f].inside_points()
         for side, sign in ((".L", 1.0), (".R", -1.0)):
             if weights[f, names.index(f"upper_arm{side}")] <= 0:
                 continue
             joint = shoulder_on_surface(occupancies[f], centre, axis[f], sign * basis[0],
-                                        height)
+                                        height, points=points)
             if joint is not None:
                 measured[side][f] = basis @ (joint - centre)
         occupancies[f].release()
@@ -580,17 +582,9 @@ def elbows_from_arms(names, targets, weights, occupancies, height):
                 depth[f] = -float(occupancies[f].signed_distance(targets[f, e][None])[0])
                 occupancies[f].release()
         good = seen[np.nan_to_num(depth[seen], nan=np.inf) <= ELBOW_DEPTH * height]
-        if len(good) >= ARM_MIN_FRAMES:
-            upper = float(np.median(np.linalg.norm(targets[good, e] - targets[good, s], axis=1)))
-            lower = float(np.median(np.linalg.norm(targets[good, w] - targets[good, e], axis=1)))
-        else:
-            span = np.linalg.norm(targets[seen, w] - targets[seen, s], axis=1)
-            if len(span) == 0:
-                continue
-            longest = float(np.percentile(span, ARM_PERCENTILE))
-            reach = WINTER_ARM["upper_arm"] + WINTER_ARM["forearm"]
-            upper = longest * WINTER_ARM["upper_arm"] / reach
-            lower = longest * WINTER_ARM["forearm"] / reach
+        upper, lower = _arm_lengths(targets, good, seen, s, e, w)
+        if upper is None:
+            continue
         bad = seen[np.nan_to_num(depth[seen], nan=-np.inf) > ELBOW_DEPTH * height]
         for f in bad:
             targets[f, e] = _elbow_on_circle(targets[f, s], targets[f, w], upper, lower,
@@ -731,7 +725,7 @@ def _hanging_arm(occupancy, shoulder, hips, neck, upper, lower, radius):
     best = np.argmax(last, axis=1)
     rows = np.arange(len(levels))
     reach_at = last[rows, best]
-    ok = reach_at - radius >= width - radius                  # still below the shoulder
+    ok = reach_at >= width        # the axis (reach - radius) no nearer than width - radius
     stop = int(np.argmin(ok)) if not ok.all() else len(ok)
     if stop == 0:
         return None
