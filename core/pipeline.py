@@ -27,6 +27,7 @@ from typing import Callable, Generator
 import numpy as np
 
 from .errors import InputError
+from .generators import drain, relay
 from .formats.result import KinematicResult
 
 # Relative weight of each stage in the overall progress fraction.
@@ -171,7 +172,7 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
     rest_mesh = capture.load(rest_index)
     fit = _refine_frames(result, capture, int(options.extra.get("refine_frames", REFINE_FRAMES)))
     available = set(capture.frames)
-    weights, twist, _, _ = yield from _steps(
+    weights, twist, _, _ = yield from relay(
         bind.fit_bind(result, rest_mesh,
                       lambda frame: (capture.load(capture.frames.index(frame))
                                      if frame in available else None),
@@ -196,16 +197,6 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
 #: Captured frames the bind's weights are fitted to (evenly spread; the roll is then fitted on
 #: every third frame, :data:`core.output.bind.ROLL_EVERY`). Samba: 24 -> 48 frames changes the mean chamfer by 0.01% H (1.13 -> 1.14).
 REFINE_FRAMES = 24
-
-
-def _steps(generator, wrap):
-    """Re-yield a stage generator's ``(done, total, message)`` as ``wrap(...)``; its return."""
-    while True:
-        try:
-            done, total, message = next(generator)
-        except StopIteration as stop:
-            return stop.value
-        yield wrap(done, total, message)
 
 
 def _refine_frames(result, capture, count: int) -> list:
@@ -251,11 +242,4 @@ def run_extras(capture, structures, timings) -> dict:
 def run_pipeline(options: PipelineOptions,
                  on_progress: Callable[[Progress], None] | None = None) -> PipelineOutput:
     """Drain ``iter_pipeline``, passing each progress item to ``on_progress``."""
-    generator = iter_pipeline(options)
-    while True:
-        try:
-            progress = next(generator)
-        except StopIteration as stop:
-            return stop.value
-        if on_progress is not None:
-            on_progress(progress)
+    return drain(iter_pipeline(options), on_progress)

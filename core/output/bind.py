@@ -38,6 +38,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..generators import relay
 from . import refine, skinning
 from .bvh_export import frame_from
 
@@ -321,15 +322,10 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
             iterations=iterations, candidates=candidates, bone_distance=bone_distance,
             twist=(bones, heads[rows], axes[rows]) if len(bones) else None,
             clouds=clouds, trees=trees, workers=workers)
-        while True:
-            try:
-                round_, rounds = next(fitting)
-            except StopIteration as stop:
-                weights = stop.value
-                break
-            done += 1
-            yield done, total, (f"weights fitted to {len(surfaces)} captured frames, round "
-                                f"{round_} of {rounds}")
+        start = done
+        weights = yield from relay(fitting, lambda round_, rounds: (
+            start + round_, total,
+            f"weights fitted to {len(surfaces)} captured frames, round {round_} of {rounds}"))
     done = len(fit_frames) + 1 + int(iterations)
     rot_out, trans_out = rotation.copy(), translation.copy()
     if len(bones) and surfaces:

@@ -39,6 +39,7 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
+from ..generators import drain
 from .bvh_export import solve_pose
 from .skinning import vertex_adjacency
 
@@ -625,7 +626,7 @@ def _fit_weights(vertices, weights, cand, rotation, translation, targets, length
     (F_v of them): non-negative least squares of the vertex carried by each candidate on those
     frames against its targets, plus a sum-to-one row (``sum_weight``) and a pull toward the
     old weights (``prior``), both in length units (``length`` per unit of weight per frame).
-    Built as normal equations over the frames and solved by :func:`nnls_batch`; rows are then
+    Built as normal equations over the frames and solved by :func:`nnls_normal`; rows are then
     normalised (a vertex without targets keeps its weights).
     """
     n_v, k = cand.shape
@@ -720,13 +721,7 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
                                 height, iterations, candidates, max_distance, prior, sum_weight,
                                 smooth_steps, samples, bone_distance, bidirectional, twist,
                                 return_motions, clouds, trees, workers)
-    while True:
-        try:
-            done, total = next(steps)
-        except StopIteration as stop:
-            return stop.value
-        if progress is not None:
-            progress(done, total)
+    return drain(steps, None if progress is None else lambda item: progress(*item))
 
 
 def iter_refine_weights(vertices, faces, weights, rotation, translation, surfaces,
