@@ -11,11 +11,12 @@ from core.synthetic import body
 NAMES = ["hips", "neck", "head_end", "thigh.L", "thigh.R", "upper_arm.L", "upper_arm.R"]
 
 
-def _capture(shape, height, pose):
+def _capture(shape, height, pose, names=None):
+    """The body's occupancy in ``pose`` and its joints named in ``names`` (default NAMES)."""
     b = body.Body(height=height, shape=body.body_shape(shape))
     mesh = b.mesh(pose)
     occ = perg.occupancy_from_mesh(mesh, height / 128.0)
-    joints = {n: pose[body.JOINTS.index(n)] for n in NAMES}
+    joints = {n: pose[body.JOINTS.index(n)] for n in (NAMES if names is None else names)}
     return occ, joints
 
 
@@ -220,13 +221,6 @@ ARM_NAMES = ["hips", "neck", "upper_arm.L", "forearm.L", "hand.L", "hand.L_end",
              "upper_arm.R", "forearm.R", "hand.R", "hand.R_end"]
 
 
-def _arm_capture(shape, height, pose):
-    b = body.Body(height=height, shape=body.body_shape(shape))
-    occ = perg.occupancy_from_mesh(b.mesh(pose), height / 128.0)
-    joints = {n: pose[body.JOINTS.index(n)] for n in ARM_NAMES}
-    return occ, joints
-
-
 def _drawn_in_arms(joints, frames=6):
     """Targets over ``frames`` frames whose last frame has elbows and wrists drawn onto the
     trunk's front (the graph's deformation with no branch for the arm); the others are right."""
@@ -242,7 +236,7 @@ def _drawn_in_arms(joints, frames=6):
 def test_arms_hanging_against_the_trunk_from_the_surface(shape):
     height = 1.75
     pose = body.rest_pose(height, abduction=3.0)
-    occ, joints = _arm_capture(shape, height, pose)
+    occ, joints = _capture(shape, height, pose, ARM_NAMES)
     t, w = _drawn_in_arms(joints)
     new, changed = limbs.arms_from_surface(ARM_NAMES, t, w, [occ] * len(t), height)
     assert changed == {".L": 1, ".R": 1}
@@ -262,7 +256,7 @@ def test_arms_hanging_against_the_trunk_from_the_surface(shape):
 def test_arms_raised_keep_their_targets(shape):
     height = 1.75
     pose = body.t_pose(height)                      # arms along the shoulders' line
-    occ, joints = _arm_capture(shape, height, pose)
+    occ, joints = _capture(shape, height, pose, ARM_NAMES)
     t, w = _drawn_in_arms(joints)
     new, changed = limbs.arms_from_surface(ARM_NAMES, t, w, [occ] * len(t), height)
     assert changed == {".L": 0, ".R": 0}
