@@ -247,3 +247,54 @@ def test_batched_nonnegative_least_squares_matches_scipy():
     assert np.count_nonzero(expected == 0) > n              # constraints are active
     assert np.all(got >= 0)
     assert np.allclose(got, expected, atol=1e-8)
+
+
+def test_point_to_plane_weight_fit_ignores_a_slide_along_the_surface():
+    """Targets on the true posed surface but slid along it (the nearest point of a capture
+    without correspondence): the point-to-plane fit (``tangential`` 0) recovers the true
+    weights, the point-to-point fit is pulled off them by the slide. Checked where the plane
+    sees the weights: where the two bones carry a vertex apart across the surface on some
+    frame (at the joint's crease they carry it apart along the surface only, and there the
+    prior decides)."""
+    verts, faces = _tube(31, 12)
+    truth = _true_weights(verts)
+    rot, trans = _bends([-60, -30, 30, 60, 80])
+    posed = refine.pose_frames(verts, truth, rot, trans)                   # (F, V, 3)
+    normals = refine._vertex_normals(posed, faces)
+    rng = np.random.default_rng(3)
+    slide = np.cross(normals, rng.normal(size=normals.shape))
+    slide *= 0.05 / np.linalg.norm(slide, axis=-1, keepdims=True)          # 5% of the length
+    targets = posed + slide
+    start = np.stack([verts[:, 0] < 0.25, verts[:, 0] >= 0.25], axis=1).astype(float)
+    cand = np.tile(np.arange(2), (len(verts), 1))
+    apart = np.einsum("fbij,vj->fvbi", rot, verts) + trans[:, None]        # (F, V, 2, 3)
+    apart = apart[:, :, 1] - apart[:, :, 0]
+    across = np.abs(np.sum(apart * normals, axis=-1)) / np.maximum(
+        np.linalg.norm(apart, axis=-1), 1e-12)
+    near = (np.abs(verts[:, 0]) < 0.3) & (across.max(axis=0) > 0.3)
+    errors = {}
+    for tangential in (0.0, 1.0):
+        fitted = refine._fit_weights(verts, start, cand, rot, trans, targets, 0.02 * 2.0,
+                                     3.0, 1e-4, target_normals=normals, tangential=tangential)
+        errors[tangential] = np.abs(fitted - truth)[near, 1].mean()
+    assert errors[0.0] < 0.01, errors                  # the slide is orthogonal to the normal
+    assert errors[1.0] > 5 * errors[0.0], errors
+
+
+def test_point_to_plane_refinement_converges_in_fewer_rounds():
+    """The tube of the test above without correspondence (another tessellation captured): in
+    three rounds the point-to-plane fit gets closer to the true weights than point-to-point."""
+    verts, faces = _tube(61, 20)
+    truth = _true_weights(verts)
+    rot, trans = _bends([-70, -40, 40, 70, 90])
+    c_verts, c_faces = _tube(83, 27)
+    surfaces = [trimesh.Trimesh(refine.skin(c_verts, _true_weights(c_verts), rot[f], trans[f]),
+                                c_faces, process=False) for f in range(len(rot))]
+    start = np.stack([verts[:, 0] < 0.25, verts[:, 0] >= 0.25], axis=1).astype(float)
+    near = np.abs(verts[:, 0]) < 0.4
+    errors = {}
+    for tangential in (0.0, 1.0):
+        refined = refine.refine_weights(verts, faces, start, rot, trans, surfaces, height=2.0,
+                                        iterations=3, samples=20000, tangential=tangential)
+        errors[tangential] = np.abs(refined - truth)[near, 1].mean()
+    assert errors[0.0] < 0.8 * errors[1.0], errors

@@ -76,6 +76,14 @@ ROLL_VERTICES = 4000
 #: (crane: 30000 -> 10000 samples 1.27 -> 1.28% H mean chamfer; the vertices alone are ~10k).
 SURFACE_SAMPLES = 10000
 
+#: Weight of a closest point's offset along the captured surface against its offset across it
+#: in the weight fit (0: point-to-plane, Chen & Medioni's ICP metric; 1: point-to-point). The
+#: nearest sample to a misplaced vertex says how far it is off the surface, not where along it
+#: the vertex belongs (no correspondence), so only the normal part is fitted; the prior and
+#: sum-to-one rows keep each vertex's system positive definite. Samba (6 rounds): point-to-point
+#: 1.12% H mean chamfer, 0.3 -> 1.07, 0.1 -> 1.06, 0 -> 1.05; crane 1.18 both at 1 and 0.1.
+TANGENTIAL = 0.0
+
 #: The roll is fitted on every ROLL_EVERY-th frame, interpolated between (crane: every frame or
 #: every third, 1.33% H mean chamfer both; samba every third 1.10% H, every second 1.16% H,
 #: with the other settings of that run; a third of the frames loaded).
@@ -250,7 +258,7 @@ def twist_angles(rotation, reference, axes, bones) -> np.ndarray:
 def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int = 6,
              candidates: int = 10, twist: bool = True, roll_every: int = ROLL_EVERY,
              samples: int = SURFACE_SAMPLES, workers: int = 1,
-             segment_every: int = SEGMENT_EVERY):
+             segment_every: int = SEGMENT_EVERY, tangential: float = TANGENTIAL):
     """The bind of a result's rest mesh, as a generator of progress.
 
     Yields ``(done, total, message)`` and returns ``(weights, twist, rotation, translation)``:
@@ -297,7 +305,7 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
                  and (f % step == step // 2 or f == n_frames - 1)] if len(bones) else []
     # Progress: each surface loaded (fitted frames, then the roll's), the segmentation, each
     # weight round, the stretch relaxation.
-    total = len(fit_frames) + len(roll_rows) + 2 + int(iterations)
+    total = len(fit_frames) + len(roll_rows) + 3 + int(iterations)
     done = 0
     surfaces, rows, clouds = [], [], []
     for frame in fit_frames:
@@ -321,12 +329,19 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
             vertices, faces, weights, rotation[rows], translation[rows], surfaces, height,
             iterations=iterations, candidates=candidates, bone_distance=bone_distance,
             twist=(bones, heads[rows], axes[rows]) if len(bones) else None,
-            clouds=clouds, trees=trees, workers=workers)
+            clouds=clouds, trees=trees, workers=workers, tangential=float(tangential),
+            return_motions=True)
         start = done
-        weights = yield from relay(fitting, lambda round_, rounds: (
+        weights, fit_rot, fit_trans = yield from relay(fitting, lambda round_, rounds: (
             start + round_, total,
             f"weights fitted to {len(surfaces)} captured frames, round {round_} of {rounds}"))
-    done = len(fit_frames) + 1 + int(iterations)
+        # Tears first, on the fitted frames with the roll the rounds fitted there, so that the
+        # roll below is fitted to the weights the bind keeps (samba: relaxing after the roll
+        # left 1.17% H mean chamfer, before it 1.12% H; crane 1.31 -> 1.18% H).
+        weights = refine.relax_stretch(vertices, faces, weights, fit_rot, fit_trans)
+        done += 1
+        yield done, total, "stretched faces relaxed on the fitted frames"
+    done = len(fit_frames) + 2 + int(iterations)
     rot_out, trans_out = rotation.copy(), translation.copy()
     if len(bones) and surfaces:
         seen = np.zeros(n_frames, dtype=bool)

@@ -175,7 +175,7 @@ def pose_frames(vertices, weights, rotation, translation) -> np.ndarray:
 
 
 def surface_targets(posed, faces, cloud, tree, limit: float, neighbours: int = 8,
-                    normals=None, workers: int = 1):
+                    normals=None, workers: int = 1, return_normals: bool = False):
     """Each posed vertex's nearest captured surface point whose normal agrees with its own.
 
     Parameters
@@ -208,6 +208,10 @@ def surface_targets(posed, faces, cloud, tree, limit: float, neighbours: int = 8
     targets = np.full((len(posed), 3), np.nan)
     found = np.isfinite(dist)
     targets[found] = points[idx[found]]
+    if return_normals:
+        target_normals = np.full((len(posed), 3), np.nan)
+        target_normals[found] = snormals[idx[found]]
+        return targets, target_normals
     return targets
 
 
@@ -619,7 +623,8 @@ def twist_bones(parents, pose) -> np.ndarray:
 
 
 def _fit_weights(vertices, weights, cand, rotation, translation, targets, length: float,
-                 sum_weight: float, prior: float) -> np.ndarray:
+                 sum_weight: float, prior: float, target_normals=None,
+                 tangential: float = 1.0) -> np.ndarray:
     """One round of the per-vertex weight fit of :func:`refine_weights`, all vertices at once.
 
     For vertex ``v`` with candidate bones ``cand[v]`` (K) and the frames where it has a target
@@ -638,6 +643,15 @@ def _fit_weights(vertices, weights, cand, rotation, translation, targets, length
         carried[f] = np.take_along_axis(every, cand[:, :, None], axis=1).transpose(0, 2, 1)
     carried *= seen[:, :, None, None]
     target = np.where(seen[..., None], targets, 0.0)
+    if target_normals is not None and tangential < 1.0:
+        # Point-to-plane: the miss along the target's normal counts fully, the slide along the
+        # surface by ``tangential`` (residual n n^T d + tangential (I - n n^T) d; with the
+        # metric's square root P = n n^T + tangential (I - n n^T), rows P A and P t).
+        nrm = np.where(seen[..., None], np.nan_to_num(target_normals), 0.0)     # (F, V, 3)
+        nn = nrm[..., :, None] * nrm[..., None, :]
+        root = nn + tangential * (np.eye(3) - nn)
+        carried = np.matmul(root, carried)
+        target = np.einsum("fvij,fvj->fvi", root, target)
     a = carried.transpose(1, 0, 2, 3).reshape(n_v, -1, k)                 # (V, 3F, K)
     gram = np.matmul(np.swapaxes(a, 1, 2), a)
     rhs = np.einsum("vrk,vr->vk", a, target.transpose(1, 0, 2).reshape(n_v, -1))
@@ -661,7 +675,7 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
                    prior: float = 0.05, sum_weight: float = 3.0, smooth_steps: int = 3,
                    samples: int = 30000, bone_distance=None, progress=None,
                    bidirectional: bool = False, twist=None, return_motions: bool = False,
-                   clouds=None, trees=None, workers: int = 1):
+                   clouds=None, trees=None, workers: int = 1, tangential: float = 1.0):
     """Weights (V, B) fitted to captured surfaces without vertex correspondence.
 
     Parameters
@@ -712,6 +726,10 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
         made (else made here with ``samples``).
     workers : int
         Threads of the closest-point queries.
+    tangential : float
+        Weight of each closest point's offset along the captured surface (its normal's plane)
+        against its offset across it: 1 point-to-point, 0 point-to-plane (the bind's default,
+        :data:`core.output.bind.TANGENTIAL`).
 
     Returns
     -------
@@ -720,7 +738,7 @@ def refine_weights(vertices, faces, weights, rotation, translation, surfaces, he
     steps = iter_refine_weights(vertices, faces, weights, rotation, translation, surfaces,
                                 height, iterations, candidates, max_distance, prior, sum_weight,
                                 smooth_steps, samples, bone_distance, bidirectional, twist,
-                                return_motions, clouds, trees, workers)
+                                return_motions, clouds, trees, workers, tangential)
     return drain(steps, None if progress is None else lambda item: progress(*item))
 
 
@@ -729,7 +747,7 @@ def iter_refine_weights(vertices, faces, weights, rotation, translation, surface
                         max_distance: float = 0.05, prior: float = 0.05, sum_weight: float = 3.0,
                         smooth_steps: int = 3, samples: int = 30000, bone_distance=None,
                         bidirectional: bool = False, twist=None, return_motions: bool = False,
-                        clouds=None, trees=None, workers: int = 1):
+                        clouds=None, trees=None, workers: int = 1, tangential: float = 1.0):
     """:func:`refine_weights` as a generator: yields ``(round, rounds)`` after each round and
     returns what :func:`refine_weights` returns."""
     vertices = np.asarray(vertices, dtype=float)
@@ -751,11 +769,13 @@ def iter_refine_weights(vertices, faces, weights, rotation, translation, surface
         key = weights if bone_distance is None else weights - 1e-6 * bone_distance / height
         cand = np.argsort(-key, axis=1)[:, :k]
         targets = np.full((n_f, n_v, 3), np.nan)
+        target_normals = np.full((n_f, n_v, 3), np.nan)
         posed = pose_frames(vertices, weights, rotation, translation)
         normals = _vertex_normals(posed, faces)
         for f in range(n_f):
-            found = surface_targets(posed[f], faces, clouds[f], trees[f], limit,
-                                    normals=normals[f], workers=workers)
+            found, target_normals[f] = surface_targets(
+                posed[f], faces, clouds[f], trees[f], limit, normals=normals[f],
+                workers=workers, return_normals=True)
             if bidirectional:
                 found = backward_targets(posed[f], faces, clouds[f], limit, found)
             targets[f] = found
@@ -765,7 +785,8 @@ def iter_refine_weights(vertices, faces, weights, rotation, translation, surface
                                                targets, heads, axes, bones, posed=posed)
         yield it + 1, int(iterations)
         weights = _fit_weights(vertices, weights, cand, rotation, translation, targets,
-                               REG_LENGTH * height, sum_weight, prior)
+                               REG_LENGTH * height, sum_weight, prior,
+                               target_normals=target_normals, tangential=tangential)
         weights = smooth_weights(weights, faces, steps=smooth_steps)
     if return_motions:
         return weights, rotation, translation
