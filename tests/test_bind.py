@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from core.output import bind, refine, skinning
@@ -298,3 +299,21 @@ def test_point_to_plane_refinement_converges_in_fewer_rounds():
                                         iterations=3, samples=20000, tangential=tangential)
         errors[tangential] = np.abs(refined - truth)[near, 1].mean()
     assert errors[0.0] < 0.8 * errors[1.0], errors
+
+
+def test_surface_targets_return_the_normals_of_the_points_they_pick():
+    """The point-to-plane fit takes each target's own surface normal: the normal of the cloud
+    point picked (agreeing with the vertex's), NaN where no point is within reach."""
+    verts, faces = _tube(21, 10)
+    cloud = (verts.copy(), refine._vertex_normals(verts, faces))
+    tree = cKDTree(cloud[0])
+    posed = verts + 0.01 * cloud[1]                                         # pushed outward
+    posed[0] += 10.0                                                         # out of reach
+    targets, normals = refine.surface_targets(posed, faces, cloud, tree, limit=0.1,
+                                              return_normals=True)
+    found = np.isfinite(targets[:, 0])
+    assert not found[0] and np.isnan(normals[0]).all()
+    idx = tree.query(targets[found])[1]
+    assert np.allclose(normals[found], cloud[1][idx])
+    mesh_normals = refine._vertex_normals(posed, faces)
+    assert np.all(np.sum(normals[found] * mesh_normals[found], axis=1) > 0)

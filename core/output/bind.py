@@ -13,15 +13,20 @@ axes, which the joints alone do not observe. So:
    the labels then diffused a few mesh-Laplacian steps so the skin blends across joints.
 2. **Skinning decomposition without correspondence**
    (:func:`core.output.refine.refine_weights`): closest surface points with agreeing normals,
-   per-vertex non-negative least squares over the candidate bones, alternated with the roll of
-   every one-child bone about its own axis (:func:`core.output.refine.fit_twists`, the
-   Dem Bones bone update restricted to the one rotation that moves no joint).
-3. **Roll on every frame** (:func:`fit_frames_twist`): with the final weights, the roll of
+   per-vertex non-negative least squares over the candidate bones on the point-to-plane metric
+   (:data:`TANGENTIAL`), alternated with the roll of every one-child bone about its own axis
+   (:func:`core.output.refine.fit_twists`, the Dem Bones bone update restricted to the one
+   rotation that moves no joint).
+3. :func:`core.output.refine.relax_stretch` on the fitted frames: the weights' tears evened out
+   before the roll is fitted to them (relaxing after the roll left the roll fitted to weights
+   the bind no longer has; with point-to-point targets, ``bench/bench_bind.py`` on crane's
+   result file: 1.30 -> 1.21% H mean chamfer).
+4. **Roll on every frame** (:func:`fit_frames_twist`): with those weights, the roll of
    every :data:`ROLL_EVERY`-th frame fitted to that frame's captured surface (a few
    closest-point rounds), the angles interpolated between.
-4. :func:`core.output.refine.relax_stretch` on every frame with those motions: no face of the
-   bound mesh is pulled into a long triangle.
-5. The rolls go into the result as ``extras["twist"]`` (:func:`twist_extras`), the roll
+5. :func:`core.output.refine.relax_stretch` on every frame with those motions: no face of the
+   bound mesh is pulled into a long triangle (few edges are left to even out here).
+6. The rolls go into the result as ``extras["twist"]`` (:func:`twist_extras`), the roll
    reference :func:`core.output.bvh_export.solve_pose` reads, so the keyed armature, the BVH,
    the FBX and the bind carry one motion. The joints' positions are not touched.
 
@@ -80,8 +85,11 @@ SURFACE_SAMPLES = 10000
 #: in the weight fit (0: point-to-plane, Chen & Medioni's ICP metric; 1: point-to-point). The
 #: nearest sample to a misplaced vertex says how far it is off the surface, not where along it
 #: the vertex belongs (no correspondence), so only the normal part is fitted; the prior and
-#: sum-to-one rows keep each vertex's system positive definite. Samba (6 rounds): point-to-point
-#: 1.12% H mean chamfer, 0.3 -> 1.07, 0.1 -> 1.06, 0 -> 1.05; crane 1.18 both at 1 and 0.1.
+#: sum-to-one rows keep each vertex's system positive definite (where two bones carry a vertex
+#: apart only along the surface, at a joint's crease, they and the smoothing decide). With the
+#: relaxation before the roll, ``bench/bench_bind.py``: crane 1.21% H mean chamfer at 1, 0.1
+#: and 0 (faces > 3x: 33, 22, 20); samba 1.09% H at 0 (a variant harness rolling on the scored
+#: frames: point-to-point 1.12, 0.3 -> 1.07, 0.1 -> 1.06, 0 -> 1.05).
 TANGENTIAL = 0.0
 
 #: The roll is fitted on every ROLL_EVERY-th frame, interpolated between (crane: every frame or
