@@ -132,3 +132,34 @@ def test_harmonic_relaxation_blends_a_wide_tear():
     assert torn(relaxed) == 0
     assert np.all(relaxed >= 0) and np.allclose(relaxed.sum(axis=1), 1.0)
     assert relaxed[0, 0] == pytest.approx(1.0) and relaxed[n - 1, 1] == pytest.approx(1.0)
+
+
+def test_tear_clamp_acts_on_torn_edges_only():
+    """The bind's last relaxation (``limit`` = the tear, harmonic, grown where it stays torn):
+    a strip stretched to 2.2x at a blend zone is left as it is (the averaging relaxation at 2x
+    changes it), and the same strip parted far enough to tear comes back with no face beyond
+    3x."""
+    from core.output.bind import TEAR
+    xs = np.linspace(-3.0, 3.0, 121)                       # edges 0.05 long
+    verts = np.array([[x, y, 0.0] for y in (0.0, 0.05) for x in xs])
+    n = len(xs)
+    faces = np.array([[i, i + 1, n + i] for i in range(n - 1)]
+                     + [[i + 1, n + i + 1, n + i] for i in range(n - 1)])
+    weights = np.stack([(verts[:, 0] < 0), (verts[:, 0] >= 0)], axis=1).astype(float)
+    weights[np.isclose(verts[:, 0], 0.0)] = 0.5            # one blended column of vertices
+    rot = np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy()
+    clamp = dict(limit=TEAR, harmonic=True, grow_after=1)
+
+    def posed_ratio(w, trans):
+        return refine.stretched_faces(faces, verts, refine.skin(verts, w, rot[0], trans[0]))[1]
+
+    mild = np.array([[[-0.06, 0.0, 0.0], [0.06, 0.0, 0.0]]])       # blend edges 0.05 -> 0.11
+    assert 2.0 < posed_ratio(weights, mild).max() < TEAR
+    assert np.array_equal(refine.relax_stretch(verts, faces, weights, rot, mild, **clamp),
+                          weights)
+    assert not np.allclose(refine.relax_stretch(verts, faces, weights, rot, mild), weights)
+    far = np.array([[[-0.6, 0.0, 0.0], [0.6, 0.0, 0.0]]])
+    assert posed_ratio(weights, far).max() > TEAR
+    clamped = refine.relax_stretch(verts, faces, weights, rot, far, **clamp)
+    assert posed_ratio(clamped, far).max() <= TEAR
+    assert clamped[0, 0] == pytest.approx(1.0) and clamped[n - 1, 1] == pytest.approx(1.0)

@@ -84,13 +84,25 @@ SURFACE_SAMPLES = 10000
 #: Weight of a closest point's offset along the captured surface against its offset across it
 #: in the weight fit (0: point-to-plane, Chen & Medioni's ICP metric; 1: point-to-point). The
 #: nearest sample to a misplaced vertex says how far it is off the surface, not where along it
-#: the vertex belongs (no correspondence), so only the normal part is fitted; the prior and
-#: sum-to-one rows keep each vertex's system positive definite (where two bones carry a vertex
-#: apart only along the surface, at a joint's crease, they and the smoothing decide). With the
-#: relaxation before the roll, ``bench/bench_bind.py``: crane 1.21% H mean chamfer at 1, 0.1
-#: and 0 (faces > 3x: 33, 22, 20); samba 1.09% H at 0 (a variant harness rolling on the scored
-#: frames: point-to-point 1.12, 0.3 -> 1.07, 0.1 -> 1.06, 0 -> 1.05).
-TANGENTIAL = 0.0
+#: the vertex belongs (no correspondence), so the normal part counts most; pure point-to-plane
+#: is blind where two bones carry a vertex apart only along the surface (a joint's crease),
+#: which the part kept along the surface still sees. Measured, not fitted to one capture
+#: (``bench/bench_bind.py``, with the relaxation before the roll): crane 1.21% H mean chamfer at
+#: 1, 0.1 and 0 (faces > 3x: 33, 22, 20); horse gallop 0.84 / 0.85 / 0.87 / 0.90% H at
+#: 1 / 0.3 / 0.1 / 0; samba 1.09% H at 0 (a variant harness rolling on the scored frames:
+#: point-to-point 1.12, 0.3 -> 1.07, 0.1 -> 1.06, 0 -> 1.05). 0.3 gives up little on either.
+TANGENTIAL = 0.3
+
+#: The stretch that counts as a tear (issue 13: no face beyond 3x its rest edge length). The
+#: last relaxation, on every frame after the roll, acts on these edges only, harmonically, the
+#: region grown one ring a round where it stays torn (``relax_stretch(grow_after=1)``, up to its
+#: ``max_rings``). Variant harness, the roll refitted on the scored frames, faces beyond 3x on
+#: any of the 175 frames: samba 65 -> 14 at the same mean chamfer (1.051% H), crane 79 -> 14 at
+#: +0.013% H, against the averaging relaxation (limit 2x) run again. Blending until none is
+#: left (32 rings) costs samba 0.37% H: what remains joins parts that move apart (samba's own
+#: captured surface stretches 179 faces beyond 3x against its rest frame, up to 6.0x; crane's 7,
+#: up to 3.6x).
+TEAR = 3.0
 
 #: The roll is fitted on every ROLL_EVERY-th frame, interpolated between (crane: every frame or
 #: every third, 1.33% H mean chamfer both; samba every third 1.10% H, every second 1.16% H,
@@ -385,7 +397,13 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         angles = np.stack([np.interp(np.arange(n_frames), known, angles[:, k])
                            for k in range(len(bones))], axis=1)
         rot_out, trans_out = with_twist(rotation, translation, heads, axes, angles, bones)
-    weights = refine.relax_stretch(vertices, faces, weights, rot_out, trans_out)
+    if not surfaces:
+        weights = refine.relax_stretch(vertices, faces, weights, rot_out, trans_out)
+    # The clamp on every frame: only edges torn by the issue's own measure, each such region
+    # blended harmonically and widened a ring every round it stays torn (the averaging before
+    # the roll left few of them; this one costs almost no chamfer where it acts).
+    weights = refine.relax_stretch(vertices, faces, weights, rot_out, trans_out, limit=TEAR,
+                                   harmonic=True, grow_after=1)
     yield total, total, "stretched faces relaxed on every frame"
     new_twist = twist_extras(result, pose, rot_out, bones) if len(bones) and surfaces else None
     return weights, new_twist, rot_out, trans_out
