@@ -359,7 +359,7 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         # roll below is fitted to the weights the bind keeps (samba: relaxing after the roll
         # left 1.17% H mean chamfer, before it 1.12% H; crane 1.31 -> 1.18% H).
         weights = refine.relax_stretch(vertices, faces, weights, fit_rot, fit_trans)
-        done += 1
+        done = start + int(iterations) + 1
         yield done, total, "stretched faces relaxed on the fitted frames"
     done = len(fit_frames) + 2 + int(iterations)
     rot_out, trans_out = rotation.copy(), translation.copy()
