@@ -481,3 +481,28 @@ def test_a_cut_in_a_still_forearm_yields_to_the_sequences_elbow():
     elbow = (1 - t) * X[u] + t * X[v]
     assert abs(np.linalg.norm(tip - elbow) - 0.17) < 0.01
     assert roles["upper_arm.L"][:2] == (1, 1)
+
+
+def test_given_facing_sides_from_the_hips_in_a_crossed_stride():
+    """A runner's stride parts the knees and feet forward and back, and a crossover step
+    puts each foot beyond the midline: with the facing given (an interval named from its
+    neighbour's), the sides come from the hip joints, not from where the feet are."""
+    X, parents, truth = figure()
+    by = {n: i for i, n in enumerate(truth)}
+    P = X.copy()
+    for side, fwd, cross in ((".L", -0.25, -0.09), (".R", 0.25, 0.09)):
+        hip = X[by["thigh" + side]]
+        for n in ("shin", "foot", "toe", "toe_end"):
+            k = by[n.replace("_end", side + "_end") if "_end" in n else n + side]
+            drop = hip[2] - X[k, 2]
+            # the leg swung forward (-Y) or back and across the midline, proportional to depth
+            P[k] = X[k] + np.array([cross, fwd, 0.0]) * drop / 0.5
+    # the same body facing -Y, and turned round to face +Y (its left then at -X)
+    for facing, turn in (((0.0, -1.0, 0.0), 1.0), ((0.0, 1.0, 0.0), -1.0)):
+        Xf = P * np.array([turn, turn, 1.0])
+        sk = naming.name_joints(parents, Xf, Xf[None], facing=facing)
+        assert sk.facing_cue == "given"
+        got = {n: truth[sk.source[i]] for i, n in enumerate(sk.names) if sk.source[i] >= 0}
+        for n in ("thigh", "shin", "foot", "upper_arm", "hand"):
+            assert got[n + ".L"] == n + ".L"
+            assert got[n + ".R"] == n + ".R"

@@ -732,14 +732,14 @@ def _name_human(adj, X, P, up, roles, facing, links=None, arm=None):
     if H <= 0:
         raise InputError("rest: the skeleton has no extent")
     # sides
+    # the lateral axis from the hip joints (the legs' first joints) when there are any: a
+    # stride parts the knees and feet forward and back, not sideways
+    lat = [lg[1:2] if len(lg) > 2 else lg[1:] for lg in legs]
     if facing is not None:
         fwd = np.repeat(_unit(_horizontal(np.asarray(facing, float), up))[None], len(P), 0)
-        n = _unit(np.cross(_horizontal(P[:, legs[0][1:]].mean(1) - P[:, legs[1][1:]].mean(1),
-                                       up), up))
+        n = _unit(np.cross(_horizontal(P[:, lat[0]].mean(1) - P[:, lat[1]].mean(1), up), up))
         a_left, cue = bool(np.sum(fwd * n) > 0), "given"
     else:
-        # the lateral axis from the hip joints (the legs' first joints) when there are any
-        lat = [lg[1:2] if len(lg) > 2 else lg[1:] for lg in legs]
         fwd, a_left, cue = estimate_facing(P, up, lat[0], lat[1],
                                            feet=[(lg[-2], lg[-1]) for lg in legs], root=hips,
                                            length=leg_arc,
