@@ -43,6 +43,12 @@ INCOHERENT_WEIGHT = 0.5
 #: Outside the coherent intervals, the farthest (in median edge lengths) a model end is pulled
 #: to one of the frame's ends (:class:`core.kinematics.deform.DeformParams` ``end_reach``).
 INCOHERENT_END_REACH = 3.0
+#: Weight of the body's surface around the bones in the motion fit (``fit_motion``'s
+#: ``surface_weight``), relative to a joint observed in a coherent interval: each bone sample
+#: drawn to the middle of its part of the surface counts as one observed joint, so a limb
+#: that touches the body (its joints only deformed, at ``INCOHERENT_WEIGHT``) stays where
+#: its surface is.
+SURFACE_WEIGHT = 1.0
 
 
 @dataclass
@@ -555,8 +561,17 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
             occupancies = [s.occupancy for s in structures]
             height = limbs.stature(names, targets, weights, occupancies) or \
                 reference.named.height
-            targets, _ = limbs.shoulders_from_surface(names, targets, weights, occupancies,
-                                                      height)
+            measured, _ = limbs.shoulders_from_surface(names, targets, weights, occupancies,
+                                                       height)
+            sides = [index_of[n] for n in ("upper_arm.L", "upper_arm.R") if n in index_of]
+            # frames whose trunk joints no neck waist placed (the clustering's cuts)
+            no_waist = np.array([models[int(m)].axial_places is None for m in owner])
+            both = np.all(np.any(measured[:, sides] != targets[:, sides], axis=2), axis=1) \
+                if len(sides) == 2 else np.zeros(n, bool)
+            targets = measured
+            if options.extra.get("neck", True):
+                targets, _ = limbs.neck_from_shoulders(names, measured, weights,
+                                                       both & no_waist, height)
             targets, weights, _ = limbs.untangle_arms(names, targets, weights)
             if options.extra.get("arms", True):
                 targets, _ = limbs.arms_from_surface(names, targets, weights, occupancies,
@@ -568,7 +583,8 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
     rest_index = _rest_index(options, frames, reference)
     fit = motion.fit_motion(parents, targets, weights,
                             inside=[s.occupancy for s in structures], rest_frame=rest_index,
-                            **{"mirror": mirror_pairs(names), **options.extra.get("motion", {})})
+                            **{"mirror": mirror_pairs(names), "surface_weight": SURFACE_WEIGHT,
+                               **options.extra.get("motion", {})})
     yield progress("motion", 1, 1, "one skeleton fitted to every frame")
     close_stage("motion")
 
