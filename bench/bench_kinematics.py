@@ -94,7 +94,8 @@ def ensure_capture(name: str, make_motion, out: Path, cameras: int, jobs: int):
                 and p.get("body") == motion.shape.to_dict()
                 and p.get("motion_parameters", {}).get("start")
                 == jsonable(motion.parameters).get("start")
-                and p.get("source") == motion.source)
+                # the clip's file, wherever the checkout that wrote the capture lies
+                and Path(str(p.get("source"))).name == Path(str(motion.source)).name)
         if same and p.get("cameras", 0) >= cameras:
             return capture
     t = time.perf_counter()

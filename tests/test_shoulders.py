@@ -295,3 +295,32 @@ def test_the_neck_goes_to_the_shoulders_level_where_no_waist_placed_it():
     w2[0, names.index("upper_arm.R")] = 0.0
     new2, changed2 = limbs.neck_from_shoulders(names, t, w2, np.array([True, True]), height)
     assert changed2 == 1 and np.array_equal(new2[0], t[0])
+
+
+def test_legs_named_the_other_way_round_from_the_shoulders_are_swapped():
+    """A run of frames whose hip joints point left-to-right opposite to the measured shoulders
+    gets its legs swapped, targets and weights; a run that agrees keeps them."""
+    names = ["hips", "upper_arm.L", "upper_arm.R", "thigh.L", "shin.L", "foot.L", "thigh.R",
+             "shin.R", "foot.R"]
+    left = np.array([1.0, 0.0, 0.0])
+    frame = {"hips": [0, 0, 1.0], "upper_arm.L": [0.2, 0, 1.45], "upper_arm.R": [-0.2, 0, 1.45],
+             "thigh.L": [0.09, 0, 0.95], "shin.L": [0.1, -0.2, 0.5], "foot.L": [0.1, -0.1, 0.1],
+             "thigh.R": [-0.09, 0, 0.95], "shin.R": [-0.1, 0.2, 0.5], "foot.R": [-0.1, 0.3, 0.1]}
+    good = np.array([frame[n] for n in names], float)
+    bad = good.copy()
+    for stem in ("thigh", "shin", "foot"):
+        a, b = names.index(stem + ".L"), names.index(stem + ".R")
+        bad[[a, b]] = bad[[b, a]]
+    t = np.stack([bad, bad, bad, good, good])
+    w = np.ones((5, len(names)))
+    w[0, names.index("foot.L")] = 0.5                 # a weight travels with its joint
+    measured = np.array([True, True, False, True, True])
+    new, nw, swapped = limbs.legs_follow_shoulders(names, t, w, [[0, 1, 2], [3, 4]], measured)
+    assert swapped == 1
+    assert np.array_equal(new, np.stack([good] * 5))
+    assert nw[0, names.index("foot.R")] == 0.5 and nw[0, names.index("foot.L")] == 1.0
+    assert left @ (new[0, names.index("thigh.L")] - new[0, names.index("thigh.R")]) > 0
+    # with no frame whose shoulders were measured, a run keeps its legs
+    same, _, none = limbs.legs_follow_shoulders(names, t, w, [[0, 1, 2], [3, 4]],
+                                                np.zeros(5, bool))
+    assert none == 0 and np.array_equal(same, t)

@@ -36,7 +36,7 @@ from .naming import TEMPLATES
 __all__ = ["LIMB_ROOTS", "LIMB_WAY_UP", "CLAVICLE", "sphere_entry", "ray_sphere",
            "shoulder_entries", "place_limb_roots", "place_pelvis", "arm_length",
            "add_clavicles", "sided", "stature", "shoulders_from_surface", "untangle_arms",
-           "elbows_from_arms", "neck_from_shoulders"]
+           "elbows_from_arms", "neck_from_shoulders", "legs_follow_shoulders"]
 
 #: Winter's arm segments, in body heights.
 WINTER_ARM = {"upper_arm": 0.186, "forearm": 0.146, "hand": 0.108}
@@ -805,6 +805,49 @@ def neck_from_shoulders(names, targets, weights, frames, height):
             along = np.einsum("fi,fi->f", targets[ok, k] - targets[ok, hips], axis)
             targets[ok, k] += (fraction * span - along)[:, None] * axis
     return targets, int(np.sum(ok))
+
+
+#: The legs' joints that swap sides together (``legs_follow_shoulders``).
+_LEG = ("thigh", "shin", "foot", "toe", "toe_end")
+
+
+def legs_follow_shoulders(names, targets, weights, runs, measured):
+    """Swap the legs' sides in each run of frames whose hip joints lie the other way round
+    from the shoulders measured on the surface.
+
+    An interval names its legs from its own short stretch of motion, and a stride that parts
+    the knees forward and back can name them the wrong way round while its arms come out
+    right. The shoulders measured on the surface (:func:`shoulders_from_surface`) have one
+    left and right for the whole sequence, and a spine does not twist by a right angle, so
+    the hip joints' left-to-right line points the way the shoulders' does. A run (the frames
+    one interval's model placed, ``runs``: lists of frame indices) whose frames with both
+    shoulders ``measured`` (bool per frame) mostly disagree has its leg joints' targets and
+    weights swapped, left for right.
+
+    Returns copies of ``targets`` and ``weights`` and the number of runs swapped.
+    """
+    keys = ["upper_arm.L", "upper_arm.R", "thigh.L", "thigh.R"]
+    if not all(k in names for k in keys):
+        return targets, weights, 0
+    targets, weights = np.array(targets, dtype=float), np.array(weights, dtype=float)
+    sl, sr, hl, hr = (names.index(k) for k in keys)
+    agree = np.einsum("fi,fi->f", targets[:, hl] - targets[:, hr],
+                      targets[:, sl] - targets[:, sr])
+    seen = np.asarray(measured, bool) & np.all(weights[:, [sl, sr, hl, hr]] > 0, axis=1) \
+        & np.isfinite(agree)
+    pairs = [(names.index(sided(stem, ".L")), names.index(sided(stem, ".R"))) for stem in _LEG
+             if sided(stem, ".L") in names and sided(stem, ".R") in names]
+    swapped = 0
+    for run in runs:
+        run = np.asarray(run, int)
+        votes = agree[run][seen[run]]
+        if len(votes) == 0 or np.sum(votes < 0) <= np.sum(votes > 0):
+            continue
+        for l, r in pairs:
+            targets[run, l], targets[run, r] = targets[run, r].copy(), targets[run, l].copy()
+            weights[run, l], weights[run, r] = weights[run, r].copy(), weights[run, l].copy()
+        swapped += 1
+    return targets, weights, swapped
 
 
 def untangle_arms(names, targets, weights):

@@ -572,6 +572,12 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
             if options.extra.get("neck", True):
                 targets, _ = limbs.neck_from_shoulders(names, measured, weights,
                                                        both & no_waist, height)
+            # the runs of frames each interval's model placed: their legs named on their own
+            runs_of = [np.flatnonzero(owner == m) for m in range(len(models))]
+            runs_of = [r for run in runs_of for r in np.split(run, np.flatnonzero(
+                np.diff(run) > 1) + 1) if len(r)]
+            targets, weights, _ = limbs.legs_follow_shoulders(names, targets, weights, runs_of,
+                                                              both)
             targets, weights, _ = limbs.untangle_arms(names, targets, weights)
             if options.extra.get("arms", True):
                 targets, _ = limbs.arms_from_surface(names, targets, weights, occupancies,
