@@ -263,40 +263,6 @@ def test_arms_raised_keep_their_targets(shape):
     assert np.array_equal(new, t)
 
 
-def test_the_neck_goes_to_the_shoulders_level_where_no_waist_placed_it():
-    """A neck target the clustering cut low (no neck waist) moves up the trunk to the measured
-    shoulders' level; the head rides with it, the spine in proportion, the hips stay; a frame
-    the waist placed keeps its targets."""
-    height = 1.8
-    names = ["hips", "spine", "neck", "head", "head_end", "upper_arm.L", "upper_arm.R"]
-    lean = np.radians(20.0)
-    axis = np.array([0.0, np.sin(lean), np.cos(lean)])          # trunk leaning forward
-    left = np.array([1.0, 0.0, 0.0])
-    hips = np.array([0.1, 0.2, 1.0])
-    at = {"hips": 0.0, "spine": 0.1, "neck": 0.25, "head": 0.30, "head_end": 0.40}
-    frame = np.array([hips + at[n] * height * axis for n in names[:5]] +
-                     [hips + 0.27 * height * axis + s * 0.12 * height * left
-                      + 0.01 * height * np.array([0.0, -np.cos(lean), np.sin(lean)])
-                      for s in (1.0, -1.0)])
-    t = np.stack([frame, frame])
-    w = np.ones((2, len(names)))
-    new, changed = limbs.neck_from_shoulders(names, t, w, np.array([True, False]), height)
-    assert changed == 1
-    assert np.array_equal(new[1], t[1])
-    rise = (0.27 + limbs.NECK_ABOVE_SHOULDERS - 0.25) * height
-    # the template's spine: (0.43 - 0.35) / (0.43 - 0.17) of the way from the hips to the neck
-    spine = (0.08 / 0.26) * (0.27 + limbs.NECK_ABOVE_SHOULDERS) * height - 0.1 * height
-    for n, moved in (("neck", rise), ("head", rise), ("spine", spine),
-                     ("hips", 0.0), ("head_end", 0.0), ("upper_arm.L", 0.0)):
-        k = names.index(n)
-        assert np.allclose(new[0, k], t[0, k] + moved * axis, atol=1e-9), n
-    # a frame without both shoulders observed is left alone
-    w2 = w.copy()
-    w2[0, names.index("upper_arm.R")] = 0.0
-    new2, changed2 = limbs.neck_from_shoulders(names, t, w2, np.array([True, True]), height)
-    assert changed2 == 1 and np.array_equal(new2[0], t[0])
-
-
 def test_legs_named_the_other_way_round_from_the_shoulders_are_swapped():
     """A run of frames whose hip joints point left-to-right opposite to the measured shoulders
     gets its legs swapped, targets and weights; a run that agrees keeps them."""

@@ -31,12 +31,11 @@ from __future__ import annotations
 import numpy as np
 
 from .axial import arc_lengths
-from .naming import TEMPLATES
 
 __all__ = ["LIMB_ROOTS", "LIMB_WAY_UP", "CLAVICLE", "sphere_entry", "ray_sphere",
            "shoulder_entries", "place_limb_roots", "place_pelvis", "arm_length",
            "add_clavicles", "sided", "stature", "shoulders_from_surface", "untangle_arms",
-           "elbows_from_arms", "neck_from_shoulders", "legs_follow_shoulders"]
+           "elbows_from_arms", "legs_follow_shoulders"]
 
 #: Winter's arm segments, in body heights.
 WINTER_ARM = {"upper_arm": 0.186, "forearm": 0.146, "hand": 0.108}
@@ -757,54 +756,6 @@ def _at_distance(polyline, origin, distance):
 
 #: The arm joints below the shoulder, which follow it from side to side.
 _DISTAL_ARM = ("forearm", "hand", "hand_end")
-
-
-#: The neck's base (C7, the mocap skeletons' ``neck``) above the shoulder joints along the
-#: trunk: the human template's neck (0.830 H) over Winter's shoulder height (0.818 H).
-NECK_ABOVE_SHOULDERS = 0.830 - 0.818
-
-
-def neck_from_shoulders(names, targets, weights, frames, height):
-    """The neck (and the head on it) at the shoulders' level and the spine joints at the
-    template's places below it, in ``frames`` (bool per frame) whose trunk joints no neck
-    waist placed.
-
-    Where the neck shows no waist (a full neck, an oblique view of it) the trunk joints are
-    the clustering's cuts, which sit where the arms and legs move, not where the neck is. The
-    shoulders measured on the surface (:func:`shoulders_from_surface`) still say where the
-    shoulder girdle is, and the neck's base lies between the clavicles' inner ends,
-    ``NECK_ABOVE_SHOULDERS`` above the shoulder joints. Each such frame's neck moves along the
-    trunk (hips -> neck) to that level, the head rides on the neck and moves with it, and each
-    spine joint goes to its template fraction of the way from the hips to the neck (the same
-    fractions the neck's waist places them by, :mod:`core.human.axial`), each keeping its
-    offset across the trunk; the hips stay.
-
-    Returns a copy of ``targets`` and the number of frames changed.
-    """
-    needed = ("hips", "neck", "upper_arm.L", "upper_arm.R")
-    if not all(n in names for n in needed):
-        return targets, 0
-    targets = np.array(targets, dtype=float)
-    hips, neck = names.index("hips"), names.index("neck")
-    sides = [names.index("upper_arm.L"), names.index("upper_arm.R")]
-    ok = np.asarray(frames, bool) & np.all(weights[:, [hips, neck] + sides] > 0, axis=1)
-    if not np.any(ok):
-        return targets, 0
-    axis = targets[ok, neck] - targets[ok, hips]
-    axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
-    level = targets[ok][:, sides].mean(axis=1)
-    rise = np.einsum("fi,fi->f", level - targets[ok, neck], axis) + NECK_ABOVE_SHOULDERS * height
-    for name in ("neck", "head"):
-        if name in names:
-            targets[ok, names.index(name)] += rise[:, None] * axis
-    span = np.einsum("fi,fi->f", targets[ok, neck] - targets[ok, hips], axis)
-    from_top = {n: d for n, d, *_ in TEMPLATES["head"]}
-    for k, name in enumerate(names):
-        if name.startswith("spine") and name in from_top:
-            fraction = (from_top["hips"] - from_top[name]) / (from_top["hips"] - from_top["neck"])
-            along = np.einsum("fi,fi->f", targets[ok, k] - targets[ok, hips], axis)
-            targets[ok, k] += (fraction * span - along)[:, None] * axis
-    return targets, int(np.sum(ok))
 
 
 #: The legs' joints that swap sides together (``legs_follow_shoulders``).

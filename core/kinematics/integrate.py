@@ -564,14 +564,9 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
             measured, _ = limbs.shoulders_from_surface(names, targets, weights, occupancies,
                                                        height)
             sides = [index_of[n] for n in ("upper_arm.L", "upper_arm.R") if n in index_of]
-            # frames whose trunk joints no neck waist placed (the clustering's cuts)
-            no_waist = np.array([models[int(m)].axial_places is None for m in owner])
             both = np.all(np.any(measured[:, sides] != targets[:, sides], axis=2), axis=1) \
                 if len(sides) == 2 else np.zeros(n, bool)
             targets = measured
-            if options.extra.get("neck", True):
-                targets, _ = limbs.neck_from_shoulders(names, measured, weights,
-                                                       both & no_waist, height)
             # the runs of frames each interval's model placed: their legs named on their own
             runs_of = [np.flatnonzero(owner == m) for m in range(len(models))]
             runs_of = [r for run in runs_of for r in np.split(run, np.flatnonzero(
