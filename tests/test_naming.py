@@ -506,3 +506,31 @@ def test_given_facing_sides_from_the_hips_in_a_crossed_stride():
         for n in ("thigh", "shin", "foot", "upper_arm", "hand"):
             assert got[n + ".L"] == n + ".L"
             assert got[n + ".R"] == n + ".R"
+
+
+def test_the_knee_is_the_leg_joint_that_bends_most():
+    """A leg whose thigh the clustering cut in two (a full thigh deforming as it swings): of the
+    joints at a knee's share of the leg, the knee is the one that bends through the widest
+    range; a leg that hardly bends settles nothing."""
+    F = 30
+    flex = np.radians(np.linspace(0.0, 60.0, F))             # the knee bends 0-60 degrees
+    # crotch, a cut in the thigh, the knee, the ankle, the toe's tip (rest: straight down)
+    X = np.array([[0, 0, 0.48], [0, 0, 0.30], [0, 0, 0.20], [0, 0, 0.04], [0, -0.12, 0.0]])
+    P = np.repeat(X[None], F, 0).astype(float)
+    for f, a in enumerate(flex):
+        knee = X[2]
+        R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+        P[f, 3:] = knee + (X[3:] - knee) @ R.T
+    chain = [0, 1, 2, 3, 4]
+    arc = naming._arc(X, chain)
+    share = (arc[-1] - arc) / arc[-1]
+    assert all(naming._KNEE_SHARE[0] <= share[i] <= naming._KNEE_SHARE[1] for i in (1, 2))
+    assert naming.knee_of(P, X, chain) == 2
+    # the same leg bending at the cut instead
+    P2 = np.repeat(X[None], F, 0).astype(float)
+    for f, a in enumerate(flex):
+        R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+        P2[f, 2:] = X[1] + (X[2:] - X[1]) @ R.T
+    assert naming.knee_of(P2, X, chain) == 1
+    still = np.repeat(X[None], F, 0)
+    assert naming.knee_of(still, X, chain) is None

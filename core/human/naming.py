@@ -90,6 +90,11 @@ _ELBOW_WINDOW = (0.14, 0.30)
 #: The same as shares of the arm's length from the tip to the shoulder (Winter's elbow: 0.58;
 #: the CMU skeletons': 0.51); a folded arm's path cuts the elbow's corner, shortening both.
 _ELBOW_SHARE = (0.35, 0.68)
+#: Shares of the leg's path (its attachment on the trunk to the toe's tip) within which a knee
+#: is looked for: Winter's knee lies 0.361 H from the toe's tip, 0.54 of the way from the tip
+#: to the hips (0.674 H) and 0.58 of it to a crotch 0.05 H lower; the ankle (0.17) and the hip
+#: joint (0.90) lie well outside.
+_KNEE_SHARE = (0.40, 0.72)
 
 
 @dataclass
@@ -476,6 +481,25 @@ def elbow_of(P, X, chain, height, links=None, arm_length=None):
     return max(spreads, key=spreads.get)
 
 
+def knee_of(P, X, chain, links=None):
+    """Chain position of the leg's knee, or None: of the leg's joints found by motion within
+    ``_KNEE_SHARE`` of its path from the toe's tip, the one that bends through the widest range
+    (:func:`bend_ranges`), at least ``_ELBOW_BEND`` degrees (a leg that hardly bends settles
+    nothing). A full thigh that deforms as it swings can give the clustering a cut of its own;
+    the template's distances alone would then name that cut the knee."""
+    chain = list(chain)
+    if len(P) < 3 or len(chain) < 3:
+        return None
+    arc = _arc(X, chain, links)
+    share = (arc[-1] - arc) / max(arc[-1], 1e-12)
+    bends = bend_ranges(P, chain)
+    spreads = {i: bends[i - 1] for i in range(1, len(chain) - 1)
+               if _KNEE_SHARE[0] <= share[i] <= _KNEE_SHARE[1]}
+    if not spreads or max(spreads.values()) < _ELBOW_BEND:
+        return None
+    return max(spreads, key=spreads.get)
+
+
 def _rename_axial(out):
     """The axial chain: everything before the neck is the spine chain, numbered in order."""
     names = [o[0] for o in out]
@@ -779,6 +803,11 @@ def _name_human(adj, X, P, up, roles, facing, links=None, arm=None):
                 weak_bend = _ELBOW_BEND         # the sequence's elbow, not this motion's
             if len(P) >= 3:
                 bends = bend_ranges(P, chain)
+        elif kind == "leg":
+            knee = knee_of(P, X, chain)           # the leg's own line, as below
+            if knee is not None:
+                arc = _arc(X, chain)
+                anchors["shin"] = float(arc[-1] - arc[knee])
         entries = complete_branch(X, chain, kind, H, side, limb_links, anchors, bends,
                                   weak_bend)
         parent = at[chain[0]]
