@@ -48,6 +48,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 from scipy.sparse.csgraph import dijkstra
 
 from ..errors import InputError
@@ -225,27 +226,54 @@ def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
     sigma : float
         Width of the exponential weights of Eq. 3.
     target_tree : cKDTree, optional
-        Prebuilt tree of ``target``.
+        Not needed (kept for callers that pass one): the nearest neighbours of both sets come
+        from one (M, N) matrix of squared distances.
 
     Returns
     -------
     (N, 3) array
         ``sum alpha f_a / sum alpha + sum beta f_b / sum beta`` evaluated at the model nodes.
+
+    Notes
+    -----
+    The graphs are small (about 120 model nodes, 500 target points with the densified edges),
+    so one brute-force (M, N) matrix of squared distances (the coordinates' squares summed in
+    order x, y, z, as a k-d tree sums them) gives both one-way nearest-neighbour sets at the
+    cost of two tree queries' overhead, and the same neighbours. The target -> model drifts
+    ``f_b`` all sit on model nodes, so they are summed per node first and each distinct node's
+    weight is computed once (the same sums up to round-off: 1e-16 relative).
     """
-    tree = target_tree if target_tree is not None else cKDTree(target)
-    _, nn_t = tree.query(model)                      # model -> target pairs (m_a, m_b)
+    model = np.asarray(model, dtype=float)
+    target = np.asarray(target, dtype=float)
+    n = len(model)
+    sq = cdist(model, target, "sqeuclidean")              # (N, M)
+    nn_t = sq.argmin(axis=1)                              # model -> target pairs (m_a, m_b)
+    nn_m = sq.argmin(axis=0)                              # target -> model pairs (n_a, n_b)
     f_a = target[nn_t] - model
-    _, nn_m = cKDTree(model).query(target)           # target -> model pairs (n_a, n_b)
-    f_b = target - model[nn_m]
-    # Both terms' anchors are model nodes: one node-to-node distance matrix serves both.
-    d = _distances(model, model)
-    return _spread(model, model, f_a, sigma, d) + _spread_columns(d, nn_m, f_b, sigma)
+    # Both terms' anchors are model nodes: one node-to-node distance matrix serves both
+    # (cdist's distances are _distances' to the bit).
+    d = cdist(model, model)
+    # d's row minimum is its diagonal, 0: the weights are _spread's without the shift
+    w = np.exp(-d / sigma)
+    spread_a = (w @ f_a) / w.sum(axis=1, keepdims=True)
+    count = np.bincount(nn_m, minlength=n)
+    uniq = np.nonzero(count)[0]
+    grouped = np.empty((len(uniq), 3))
+    for c in range(3):     # sum over a node's targets of f_b = target - model[node]
+        grouped[:, c] = np.bincount(nn_m, weights=target[:, c], minlength=n)[uniq] \
+            - count[uniq] * model[uniq, c]
+    du = d[:, uniq]
+    wu = np.exp(-(du - du.min(axis=1, keepdims=True)) / sigma)
+    spread_b = (wu @ grouped) / (wu @ count[uniq].astype(float))[:, None]
+    return spread_a + spread_b
 
 
 def _as_inside(inside):
     """Normalise ``inside`` to (kind, fn): 'sd' for signed distance, 'in' for containment."""
     if inside is None:
         return None
+    if hasattr(inside, "sampled_distance"):          # an Occupancy: its faster sampling
+        return "sd", inside.sampled_distance
     if hasattr(inside, "signed_distance"):
         return "sd", inside.signed_distance
     if hasattr(inside, "contains"):
@@ -411,6 +439,10 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
     i, j = pairs[:, 0], pairs[:, 1]
     w = p.stiffness * p.far_stiffness ** (hop - 1.0)   # k_j per spring
     kl = w * rest_len
+    # b_i = sum_j k l_ij u_ij as one sparse product (F_int = -L x - b)
+    incidence = sp.csr_matrix((np.concatenate([kl, -kl]),
+                               (np.concatenate([i, j]), np.tile(np.arange(len(pairs)), 2))),
+                              shape=(n, len(pairs)))
     lap = sp.coo_matrix((np.concatenate([-w, -w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
                         shape=(n, n)).tocsr()
     lap = lap - sp.diags(np.asarray(lap.sum(axis=1)).ravel())
@@ -430,7 +462,6 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
         ts = np.arange(1, p.densify + 1) / (p.densify + 1)
         extra = target[te[:, 0], None] + ts[None, :, None] * (target[te[:, 1]] - target[te[:, 0]])[:, None]
         cloud = np.vstack([target, extra.reshape(-1, 3)])
-    tree = cKDTree(cloud)
     if te is not None and p.end_gain > 0 and len(edges):
         tdeg = np.bincount(te.ravel(), minlength=len(target))
         mdeg = np.bincount(edges.ravel(), minlength=n)
@@ -445,7 +476,7 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
     it = 0
     upd = np.inf
     for it in range(1, p.max_iter + 1):
-        f_ext = p.external_gain * external_force(x, cloud, sigma, tree)
+        f_ext = p.external_gain * external_force(x, cloud, sigma)
         if m_ends is not None:          # one-to-one end matching (feet close together)
             for m_a, t_a in zip(m_ends, t_ends):
                 cost = np.linalg.norm(x[m_a][:, None] - t_a[None], axis=2)
@@ -459,9 +490,7 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
                     f_ext[m_a[unseen]] += p.end_gain * (start[m_a[unseen]] - x[m_a[unseen]])
         d = x[j] - x[i]
         u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-        b = np.zeros_like(x)          # b_i = sum_j k l_ij u_ij  (F_int = -L x - b)
-        np.add.at(b, i, kl[:, None] * u)
-        np.add.at(b, j, -kl[:, None] * u)
+        b = incidence @ u
         rhs = (p.mass / h ** 2) * (x + h * v) + (p.damping / h) * x + f_ext - b
         x_new = solver.solve(rhs)
         fine = sigma <= p.project_below * sigma_end * 1.0001
