@@ -5,6 +5,7 @@ reference (k-d tree neighbours, per-column weights, the loop's trilinear field).
 
 import numpy as np
 import pytest
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from core.kinematics import deform
@@ -119,3 +120,76 @@ def test_interval_deformation_is_the_serial_reference(stick_interval, monkeypatc
     free = deform.deform_interval(model_pos, model_edges, targets, similarity, 0, **kwargs)
     assert np.abs(free - plain).max() > 1e-3         # and the bodies' projection moved it
     assert np.abs(fast - plain).max() <= 1e-9
+
+
+def test_branch_tasks_split_the_order_tree_at_its_heavy_path():
+    # frame 5 is the start; 4, 3, 2, 1, 0 hang one after another from it (the heavy path),
+    # 6 from 5 and 7, 8 from 6 (a branch of three), 9 from 3 (one frame: stays)
+    order = [(4, 5), (6, 5), (3, 4), (7, 6), (2, 3), (9, 3), (8, 7), (1, 2), (0, 1)]
+    assert deform._branch_tasks(order, 5, 4) == []
+    assert deform._branch_tasks(order, 5, 3) == [(5, [(6, 5), (7, 6), (8, 7)])]
+    tasks = deform._branch_tasks(order, 5, 1)
+    assert sorted(tasks) == [(3, [(9, 3)]), (5, [(6, 5), (7, 6), (8, 7)])]
+
+
+def test_interval_deformation_in_workers_is_the_serial_one(stick_interval, monkeypatch):
+    from core.workers import LocalExecutor, process_pool
+
+    graphs, targets, similarity, bodies = stick_interval
+    model_pos, model_edges = graphs[2]         # the middle pose: the order branches
+    kwargs = dict(inside=bodies, target_edges=[g[1] for g in graphs])
+    serial = deform.deform_interval(model_pos, model_edges, targets, similarity, 2, **kwargs)
+    monkeypatch.setattr(deform, "MIN_TASK_FRAMES", 1)
+    order = deform.deformation_order(similarity, 2)
+    assert deform._branch_tasks(order, 2, 1)       # some frames go to the worker
+    seen = []
+    executor = LocalExecutor(process_pool(1))
+    try:
+        parallel = deform.deform_interval(model_pos, model_edges, targets, similarity, 2,
+                                          executor=executor,
+                                          progress=lambda done, total: seen.append(done),
+                                          **kwargs)
+    finally:
+        executor.close()
+    assert seen == list(range(1, len(targets)))
+    assert np.abs(parallel - serial).max() <= 1e-12
+
+
+def test_split_candidates_sse_all_at_once_is_each_rigid_fit():
+    from core.kinematics import clustering
+    rng = np.random.default_rng(11)
+    ref = rng.normal(size=(40, 3))
+    turns = [np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(30)]
+    # two rigid halves moving apart (a joint), with noise
+    x = np.stack([np.vstack([ref[:20] @ r.T, ref[20:] @ (r @ turns[0]).T + 0.1])
+                  + rng.normal(0, 0.01, ref.shape) for r in turns])
+    nodes = np.arange(4, 38)
+    subsets = [nodes[:16], nodes[16:], nodes[:5], nodes[5:], nodes[::3], nodes[1::3]]
+    got = clustering._subset_sses(ref, x, nodes, subsets)
+    want = np.array([clustering._sse(ref, x, s) for s in subsets])
+    assert want.max() > 100 * want.min()           # good and bad cuts differ
+    assert np.allclose(got, want, rtol=1e-9, atol=0)
+
+
+def test_section_radii_of_many_planes_are_each_planes_radius(bent_occ):
+    from core.human import axial
+    rng = np.random.default_rng(4)
+    for trial in range(6):
+        centre = np.array([0.0, 0.0, rng.uniform(-0.2, 0.3)]) + rng.normal(0, 0.01, 3)
+        normals = axial.tilted_normals(rng.normal(size=3))
+        got = axial.section_radii(bent_occ, centre, normals, 0.12)
+        want = []
+        for normal in normals:                     # one plane at a time, as before
+            u, v = axial._plane_basis(normal)
+            spacing = 0.5 * bent_occ.pitch
+            g = np.arange(-0.12, 0.12 + 0.5 * spacing, spacing)
+            a, b = np.meshgrid(g, g, indexing="ij")
+            pts = centre + a[..., None] * u + b[..., None] * v
+            inside = bent_occ.signed_distance(pts.reshape(-1, 3)).reshape(a.shape) < 0
+            labels, _ = ndimage.label(inside)
+            seed = np.unravel_index(np.argmin(np.where(inside, a ** 2 + b ** 2, np.inf)),
+                                    a.shape)
+            want.append(np.sqrt(np.count_nonzero(labels == labels[seed]) * spacing ** 2
+                                / np.pi) if inside.any() else 0.0)
+        assert np.array_equal(got, np.array(want)), trial
+        assert got.max() > 0.03

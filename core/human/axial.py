@@ -41,19 +41,34 @@ def section_radius(occupancy, centre, normal, extent: float) -> float:
     the occupancy's pitch; the inside samples connected to the one nearest ``centre`` make the
     section (an arm beside the neck is another component and does not count).
     """
-    u, v = _plane_basis(normal)
+    return float(section_radii(occupancy, centre, [normal], extent)[0])
+
+
+def section_radii(occupancy, centre, normals, extent: float) -> np.ndarray:
+    """:func:`section_radius` through ``centre`` for each of ``normals``, (K,): the planes'
+    samples in one signed-distance call and one labelling (each plane its own components),
+    the same values as one call per plane."""
     spacing = 0.5 * occupancy.pitch
     g = np.arange(-extent, extent + 0.5 * spacing, spacing)
     a, b = np.meshgrid(g, g, indexing="ij")
-    points = centre + a[..., None] * u + b[..., None] * v
-    inside = occupancy.signed_distance(points.reshape(-1, 3)).reshape(a.shape) < 0
+    bases = [_plane_basis(normal) for normal in normals]
+    points = np.stack([centre + a[..., None] * u + b[..., None] * v for u, v in bases])
+    inside = occupancy.signed_distance(points.reshape(-1, 3)).reshape(points.shape[:3]) < 0
+    radii = np.zeros(len(normals))
     if not inside.any():
-        return 0.0
-    labels, _ = ndimage.label(inside)
+        return radii
+    # 4-connected within each plane (ndimage.label's default in 2D), never across planes
+    structure = np.zeros((3, 3, 3), bool)
+    structure[1] = ndimage.generate_binary_structure(2, 1)
+    labels, _ = ndimage.label(inside, structure=structure)
     r2 = a ** 2 + b ** 2
-    seed = np.unravel_index(np.argmin(np.where(inside, r2, np.inf)), a.shape)
-    area = np.count_nonzero(labels == labels[seed]) * spacing ** 2
-    return float(np.sqrt(area / np.pi))
+    for k in range(len(normals)):
+        if not inside[k].any():
+            continue
+        seed = np.unravel_index(np.argmin(np.where(inside[k], r2, np.inf)), a.shape)
+        area = np.count_nonzero(labels[k] == labels[k][seed]) * spacing ** 2
+        radii[k] = np.sqrt(area / np.pi)
+    return radii
 
 
 def _unit(v):
@@ -101,8 +116,9 @@ def radius_profile(points, occupancy, height: float, step: float):
     # the path's direction over a few centimetres: the nodes are sparse along the neck
     reach = 0.03 * height
     ahead, behind = points_at(points, arc, s + reach), points_at(points, arc, s - reach)
-    radii = np.array([min(section_radius(occupancy, c, m, SECTION_EXTENT * height)
-                          for m in tilted_normals(n)) for c, n in zip(at, ahead - behind)])
+    radii = np.array([section_radii(occupancy, c, tilted_normals(n),
+                                    SECTION_EXTENT * height).min()
+                      for c, n in zip(at, ahead - behind)])
     return s, radii
 
 

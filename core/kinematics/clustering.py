@@ -424,6 +424,39 @@ def _sse(ref, x, nodes):
     return float((rigid_fit(ref[nodes], x[:, nodes])[2] ** 2).sum())
 
 
+def _subset_sses(ref, x, nodes, subsets):
+    """:func:`_sse` of many subsets of ``nodes`` at once (the split's candidate parts).
+
+    The best rigid fit's squared residuals sum to ``E - 2 (s1 + s2 + d s3)`` per frame, ``E``
+    the subset's spread about its centroids (reference and frame), ``s`` the singular values of
+    their cross-covariance and ``d`` the sign of its determinant (Kabsch); each subset's sums
+    are its nodes' sums, so all subsets' covariances come from a few matrix products and one
+    batch of singular values. Equal to the fits' residuals up to round-off (1e-12 relative on
+    samba): the sums only rank the candidate cuts.
+    """
+    member = np.zeros((len(subsets), len(nodes)))
+    where = {v: k for k, v in enumerate(nodes)}
+    for k, sub in enumerate(subsets):
+        member[k, [where[v] for v in sub]] = 1.0
+    count = member.sum(axis=1)                               # (S,)
+    q = ref[nodes]                                           # (n, 3)
+    pts = x[:, nodes]                                        # (F, n, 3)
+    sum_q = member @ q                                       # (S, 3)
+    sum_p = np.matmul(member[None], pts)                     # (F, S, 3)
+    cross = np.matmul(member[None], (pts[:, :, None, :] * q[None, :, :, None])
+                      .reshape(len(pts), len(nodes), 9)).reshape(len(pts), len(subsets), 3, 3)
+    c0 = sum_q / count[:, None]
+    c = sum_p / count[None, :, None]
+    h = cross - count[None, :, None, None] * c0[None, :, :, None] * c[:, :, None, :]
+    spread = (member @ (q * q).sum(1) - count * (c0 * c0).sum(1))[None] \
+        + np.matmul(member[None], (pts * pts).sum(2)[..., None])[..., 0] \
+        - count[None] * (c * c).sum(2)
+    sv = np.linalg.svd(h, compute_uv=False)                  # (F, S, 3), descending
+    d = np.where(np.linalg.det(h) < 0, -1.0, 1.0)
+    fitted = sv[..., 0] + sv[..., 1] + d * sv[..., 2]
+    return np.maximum(spread - 2.0 * fitted, 0.0).sum(axis=0)
+
+
 def _split(ref, x, tedges, cost, p):
     """Top-down: split segments at the model edge that best separates two rigid motions.
 
@@ -532,9 +565,11 @@ def _split_pass(ref, x, tedges, cost, p, labels):
             if min(np.linalg.norm(np.ptp(ref[a], axis=0)),
                    np.linalg.norm(np.ptp(ref[b], axis=0))) < p.min_segment_length:
                 continue
-            options.append((_sse(ref, x, a) + _sse(ref, x, b), a, b))
+            options.append((a, b))
         if not options:
             continue
+        sse = _subset_sses(ref, x, nodes, [part for ab in options for part in ab])
+        options = [(sse[2 * k] + sse[2 * k + 1], a, b) for k, (a, b) in enumerate(options)]
         res = rigid_fit(ref[nodes], x[:, nodes])[2]
         pos_of = {v: k for k, v in enumerate(nodes)}
         for _, a, b in sorted(options, key=lambda o: o[0]):

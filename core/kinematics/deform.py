@@ -226,8 +226,7 @@ def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
     sigma : float
         Width of the exponential weights of Eq. 3.
     target_tree : cKDTree, optional
-        Not needed (kept for callers that pass one): the nearest neighbours of both sets come
-        from one (M, N) matrix of squared distances.
+        Prebuilt tree of ``target``.
 
     Returns
     -------
@@ -236,19 +235,17 @@ def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
 
     Notes
     -----
-    The graphs are small (about 120 model nodes, 500 target points with the densified edges),
-    so one brute-force (M, N) matrix of squared distances (the coordinates' squares summed in
-    order x, y, z, as a k-d tree sums them) gives both one-way nearest-neighbour sets at the
-    cost of two tree queries' overhead, and the same neighbours. The target -> model drifts
-    ``f_b`` all sit on model nodes, so they are summed per node first and each distinct node's
-    weight is computed once (the same sums up to round-off: 1e-16 relative).
+    The target -> model drifts ``f_b`` all sit on model nodes, so they are summed per node
+    first and each distinct node's weight is computed once: an (N, U) matrix of weights for
+    the U nodes some target point is nearest, instead of (N, M) (the same sums up to
+    round-off, 1e-16 relative).
     """
     model = np.asarray(model, dtype=float)
     target = np.asarray(target, dtype=float)
     n = len(model)
-    sq = cdist(model, target, "sqeuclidean")              # (N, M)
-    nn_t = sq.argmin(axis=1)                              # model -> target pairs (m_a, m_b)
-    nn_m = sq.argmin(axis=0)                              # target -> model pairs (n_a, n_b)
+    tree = target_tree if target_tree is not None else cKDTree(target)
+    _, nn_t = tree.query(model)                           # model -> target pairs (m_a, m_b)
+    _, nn_m = cKDTree(model).query(target)                # target -> model pairs (n_a, n_b)
     f_a = target[nn_t] - model
     # Both terms' anchors are model nodes: one node-to-node distance matrix serves both
     # (cdist's distances are _distances' to the bit).
@@ -258,14 +255,18 @@ def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
     spread_a = (w @ f_a) / w.sum(axis=1, keepdims=True)
     count = np.bincount(nn_m, minlength=n)
     uniq = np.nonzero(count)[0]
-    grouped = np.empty((len(uniq), 3))
-    for c in range(3):     # sum over a node's targets of f_b = target - model[node]
+    # per node: the sum over its targets of f_b = target - model[node], and their count (the
+    # weights' normaliser), as one (U, 4) matrix: one small matrix product (a matrix-vector
+    # product of its own would go to BLAS's threads, which cost far more than it does)
+    grouped = np.empty((len(uniq), 4))
+    for c in range(3):
         grouped[:, c] = np.bincount(nn_m, weights=target[:, c], minlength=n)[uniq] \
             - count[uniq] * model[uniq, c]
+    grouped[:, 3] = count[uniq]
     du = d[:, uniq]
     wu = np.exp(-(du - du.min(axis=1, keepdims=True)) / sigma)
-    spread_b = (wu @ grouped) / (wu @ count[uniq].astype(float))[:, None]
-    return spread_a + spread_b
+    spread_b = wu @ grouped
+    return spread_a + spread_b[:, :3] / spread_b[:, 3:]
 
 
 def _as_inside(inside):
@@ -462,6 +463,7 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
         ts = np.arange(1, p.densify + 1) / (p.densify + 1)
         extra = target[te[:, 0], None] + ts[None, :, None] * (target[te[:, 1]] - target[te[:, 0]])[:, None]
         cloud = np.vstack([target, extra.reshape(-1, 3)])
+    tree = cKDTree(cloud)
     if te is not None and p.end_gain > 0 and len(edges):
         tdeg = np.bincount(te.ravel(), minlength=len(target))
         mdeg = np.bincount(edges.ravel(), minlength=n)
@@ -476,7 +478,7 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
     it = 0
     upd = np.inf
     for it in range(1, p.max_iter + 1):
-        f_ext = p.external_gain * external_force(x, cloud, sigma)
+        f_ext = p.external_gain * external_force(x, cloud, sigma, tree)
         if m_ends is not None:          # one-to-one end matching (feet close together)
             for m_a, t_a in zip(m_ends, t_ends):
                 cost = np.linalg.norm(x[m_a][:, None] - t_a[None], axis=2)
@@ -550,10 +552,74 @@ def deformation_order(similarity, start: int) -> list[tuple[int, int]]:
     return order
 
 
+#: Smallest branch of the deformation order (frames) worth a task of its own in a worker
+#: process: a task carries its frames' bodies (about 0.3 MB each) and a worker takes about
+#: 0.1 s per frame (samba), so fewer frames save less than the hand-over costs.
+MIN_TASK_FRAMES = 8
+
+
+def _branch_tasks(order, start: int, min_frames: int) -> list:
+    """Independent branches of the deformation order, for worker processes.
+
+    The order is a tree (each frame is deformed from one frame deformed before it), so a
+    branch (a frame and everything deformed from it, directly or not) needs nothing from the
+    rest of the interval but its source frame's result. Along the heaviest path from
+    ``start`` (the branches with the most frames, which stay in this process), every other
+    branch of at least ``min_frames`` frames is a task.
+
+    Returns
+    -------
+    list of (source, pairs)
+        The frame whose result the branch starts from, and the branch's (target, source)
+        pairs in the order's own order.
+    """
+    children = {}
+    for t, src in order:
+        children.setdefault(src, []).append(t)
+    size = {}
+    for t, _ in reversed(order):                     # children come after their parents
+        size[t] = 1 + sum(size[c] for c in children.get(t, ()))
+    roots = {}
+    node = start
+    while children.get(node):
+        kids = sorted(children[node], key=lambda c: -size[c])
+        for c in kids[1:]:
+            if size[c] >= min_frames:
+                roots[c] = node
+        node = kids[0]
+    if not roots:
+        return []
+    branch_of = {}
+    for t, src in order:
+        if t in roots:
+            branch_of[t] = t
+        elif src in branch_of:
+            branch_of[t] = branch_of[src]
+    tasks = {r: [] for r in roots}
+    for t, src in order:
+        if t in branch_of:
+            tasks[branch_of[t]].append((t, src))
+    return [(roots[r], pairs) for r, pairs in tasks.items()]
+
+
+def _deform_branch(rest, model_edges, pairs, start_pos, targets, inside, params, target_edges):
+    """Deform one branch of the order in this process (:func:`deform_interval`'s loop over
+    ``pairs``, from ``start_pos``, the result of the branch's source frame); frame -> nodes."""
+    out = {pairs[0][1]: start_pos}
+    for t, s in pairs:
+        body = inside.get(t)
+        out[t] = deform_graph(rest, model_edges, targets[t], body, params, start_pos=out[s],
+                              target_edges=target_edges.get(t))
+        if hasattr(body, "release"):
+            body.release()
+    del out[pairs[0][1]]
+    return out
+
+
 def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start: int,
                     inside: Sequence | None = None, params: DeformParams = DeformParams(),
                     progress: Callable[[int, int], None] | None = None,
-                    target_edges: Sequence | None = None) -> np.ndarray:
+                    target_edges: Sequence | None = None, executor=None) -> np.ndarray:
     """Deform the initial model to every frame of a coherent interval (sec. 2.3.1).
 
     Parameters
@@ -575,6 +641,10 @@ def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start
         Called after each frame.
     target_edges : sequence of (E_f, 2) int arrays, optional
         Every frame's pERG edges (anchors the ends, see :func:`deform_graph`).
+    executor : core.workers.Executor, optional
+        Worker processes for the order's independent branches (:func:`_branch_tasks`); the
+        heaviest path stays in this process. Every frame is deformed from the same source
+        frame as without one, so the result is the same.
 
     Returns
     -------
@@ -588,15 +658,57 @@ def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start
         raise InputError("similarity: size does not match the number of target frames")
     out = np.empty((f, len(rest), 3))
     out[start] = rest
-    for done, (t, s) in enumerate(order, 1):
-        body = inside[t] if inside is not None else None
-        te = target_edges[t] if target_edges is not None else None
-        out[t] = deform_graph(rest, model_edges, targets[t], body, params, start_pos=out[s],
-                              target_edges=te)
-        if hasattr(body, "release"):
-            body.release()  # memory flat in the interval's length (Occupancy: field rebuilt)
-        if progress is not None:
-            progress(done, f - 1)
+    tasks = _branch_tasks(order, start, MIN_TASK_FRAMES) if executor is not None else []
+    waiting = {}                                     # source frame -> tasks starting there
+    for task in tasks:
+        waiting.setdefault(task[0], []).append(task[1])
+    elsewhere = {t for _, pairs in tasks for t, _ in pairs}
+    futures = []
+    done = 0
+
+    def submit(source):
+        for pairs in waiting.pop(source, ()):
+            frames = [t for t, _ in pairs]
+            args = (rest, model_edges, pairs, out[source].copy(),
+                    {t: targets[t] for t in frames},
+                    {t: inside[t] for t in frames} if inside is not None else {},
+                    params,
+                    {t: target_edges[t] for t in frames} if target_edges is not None else {})
+            try:
+                futures.append((args, executor.submit(_deform_branch, *args)))
+            except executor.lost:
+                futures.append((args, None))
+
+    try:
+        submit(start)
+        for t, s in order:
+            if t in elsewhere:
+                continue
+            body = inside[t] if inside is not None else None
+            te = target_edges[t] if target_edges is not None else None
+            out[t] = deform_graph(rest, model_edges, targets[t], body, params,
+                                  start_pos=out[s], target_edges=te)
+            if hasattr(body, "release"):
+                body.release()  # memory flat in the interval's length (Occupancy: field rebuilt)
+            submit(t)
+            done += 1
+            if progress is not None:
+                progress(done, f - 1)
+        for args, future in futures:
+            try:
+                branch = future.result() if future is not None else None
+            except executor.lost:
+                branch = None
+            if branch is None:               # the pool failed: the branch runs here
+                branch = _deform_branch(*args)
+            for t, nodes in branch.items():
+                out[t] = nodes
+                done += 1
+                if progress is not None:
+                    progress(done, f - 1)
+    finally:
+        if futures:
+            executor.cancel([fu for _, fu in futures if fu is not None])
     return out
 
 

@@ -27,6 +27,7 @@ result's positions are exactly that skeleton's forward kinematics.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, replace
 
 import networkx as nx
@@ -36,6 +37,7 @@ from ..errors import StructureError
 from ..formats.result import KinematicResult, jsonable
 from ..human import axial, limbs, naming
 from ..shape import topology
+from ..workers import LocalExecutor, process_pool
 from . import clustering, deform, motion, similarity
 
 #: Confidence of joints in frames reached by deformation outside a coherent interval.
@@ -378,20 +380,36 @@ def graph_arrays(perg):
 
 
 def interval_model(structures, indices, cluster_params=None, deform_params=None,
-                   progress=None) -> IntervalModel:
-    """Paper sec. 2.3 for one coherent interval: initial model, deformation, clustering."""
+                   progress=None, executor=None) -> IntervalModel:
+    """Paper sec. 2.3 for one coherent interval: initial model, deformation, clustering; with
+    an executor the deformation's independent branches run in its workers
+    (:func:`core.kinematics.deform.deform_interval`)."""
     subset = [structures[i] for i in indices]
     graphs = [graph_arrays(s.perg) for s in subset]
     targets = [g[0] for g in graphs]
+    # The two similarities are independent: with an executor the pose term is computed in a
+    # worker meanwhile (the worker then takes the deformation's branches too).
+    pose = None
+    if executor is not None:
+        try:
+            pose = executor.submit(deform.pose_similarity, targets)
+        except executor.lost:
+            pose = None
     shape_similarity = similarity.similarity_matrix(subset, max_pairs=800)
     start = similarity.initial_model_frame(subset, similarity=shape_similarity)
+    try:
+        pose = pose.result() if pose is not None else None
+    except executor.lost:
+        pose = None
+    if pose is None:
+        pose = deform.pose_similarity(targets)
     # The MRG similarity is pose-invariant; the pose term makes the order follow small changes.
-    combined = np.nan_to_num(shape_similarity, nan=0.0) * deform.pose_similarity(targets)
+    combined = np.nan_to_num(shape_similarity, nan=0.0) * pose
     model_pos, model_edges = graphs[start]
     tracks = deform.deform_interval(
         model_pos, model_edges, targets, combined, start,
         inside=[s.occupancy for s in subset], params=deform_params or deform.DeformParams(),
-        progress=progress, target_edges=[g[1] for g in graphs])
+        progress=progress, target_edges=[g[1] for g in graphs], executor=executor)
     params = cluster_params or clustering.ClusterParams()
     params = clustering.ClusterParams(**{**params.__dict__, "reference": start})
     piece = clustering.piecewise_structure(tracks, model_edges, params)
@@ -407,7 +425,8 @@ def interval_models(structures, runs, cluster_params=None, deform_params=None, e
     round-off otherwise (3e-15 m measured against a two-thread serial run)."""
     if executor is None or len(runs) < 2:
         for indices in runs:
-            yield interval_model(structures, indices, cluster_params, deform_params)
+            yield interval_model(structures, indices, cluster_params, deform_params,
+                                 executor=executor)
         return
     futures = [executor.submit(interval_model, {i: structures[i] for i in indices}, indices,
                                cluster_params, deform_params) for indices in runs]
@@ -416,6 +435,19 @@ def interval_models(structures, runs, cluster_params=None, deform_params=None, e
             yield future.result()
     finally:
         executor.cancel(futures)
+
+
+def _structure_pool(jobs):
+    """A local spawn pool for the structure stage (the intervals, and the deformation's
+    independent branches), or None for one job or where no pool can be made. Its workers start
+    on the first task, so a run that gives them none pays nothing."""
+    jobs = int(jobs) if jobs is not None and jobs > 0 else (os.cpu_count() or 1)
+    if jobs < 2:
+        return None
+    try:
+        return LocalExecutor(process_pool(jobs))
+    except (OSError, ValueError, ImportError, NotImplementedError):
+        return None
 
 
 def extend_ends_to_surface(model: IntervalModel, structures, reach: float = 0.3) -> None:
@@ -442,11 +474,18 @@ def extend_ends_to_surface(model: IntervalModel, structures, reach: float = 0.3)
         ends.append((j, tangent))
     # Frame by frame, each frame's distance field released after its ends (memory flat in the
     # interval's length).
+    steps = np.concatenate([[0.0], reach_steps])
     for f, occupancy in enumerate(occupancies):
-        for j, tangent in ends:
+        if not ends:
+            occupancy.release()
+            continue
+        # every end's ray in one call (the same points, so the same distances, as one call
+        # per end): the start, then the samples along the tangent
+        rays = np.stack([piece.positions[f, j] + np.concatenate(
+            [np.zeros((1, 3)), reach_steps[:, None] * tangent[f]]) for j, tangent in ends])
+        sds = occupancy.signed_distance(rays.reshape(-1, 3)).reshape(len(ends), len(steps))
+        for (j, tangent), sd in zip(ends, sds):
             start = piece.positions[f, j]
-            samples = start + reach_steps[:, None] * tangent[f]
-            sd = occupancy.signed_distance(np.vstack([start, samples]))
             outside = np.nonzero(sd[1:] > 0)[0]
             if len(outside) == 0 or sd[0] > 0:
                 continue
@@ -491,15 +530,23 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
     models = []
     coherent_runs = sorted((iv for iv in intervals if iv.coherent), key=lambda iv: iv.start)
     runs = [[i for i, f in enumerate(frames) if iv.start <= f <= iv.end] for iv in coherent_runs]
-    for k, (iv, model) in enumerate(zip(coherent_runs, interval_models(
-            structures, runs, cluster_params, deform_params, options.executor))):
-        model.interval = iv
-        extend_ends_to_surface(model, structures)
-        model.named = name_interval(model, mode)
-        models.append(model)
-        yield progress("structure", k + 1, len(coherent_runs),
-                       f"piecewise structure of frames {iv.start}-{iv.end}: "
-                       f"{model.piece.n_articulations} joints from motion")
+    executor, own = options.executor, False
+    if executor is None:
+        executor = _structure_pool(options.jobs)
+        own = executor is not None
+    try:
+        for k, (iv, model) in enumerate(zip(coherent_runs, interval_models(
+                structures, runs, cluster_params, deform_params, executor))):
+            model.interval = iv
+            extend_ends_to_surface(model, structures)
+            model.named = name_interval(model, mode)
+            models.append(model)
+            yield progress("structure", k + 1, len(coherent_runs),
+                           f"piecewise structure of frames {iv.start}-{iv.end}: "
+                           f"{model.piece.n_articulations} joints from motion")
+    finally:
+        if own:
+            executor.close()
     settle_naming(models, mode)
     for model in models:
         model.prepare_named(structures)
