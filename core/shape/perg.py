@@ -121,10 +121,7 @@ class Occupancy:
         one, are next to the inside boundary layer, so one Euclidean distance transform to that
         layer gives both signs: d - 1/2 voxel outside, -(d + 1/2) inside."""
         if self._sdf is None and self._edtz is not None:
-            k = np.frombuffer(zlib.decompress(self._edtz), dtype=np.uint16).reshape(self.shape)
-            # uint16 sums wrap like the differences did: exact for k < 2**16.
-            k = np.cumsum(k, axis=2, dtype=np.uint16)
-            self._sdf = self._signed(k)
+            self._sdf = self._signed(self._stored_k())
         if self._sdf is None:
             g = np.pad(self.grid, 1)
             layer = g & ~ndimage.binary_erosion(g)
@@ -149,16 +146,23 @@ class Occupancy:
                 self._edtz = zlib.compress(dk.tobytes(), 1)
         return self._sdf
 
-    def _signed(self, k: np.ndarray) -> np.ndarray:
+    def _stored_k(self) -> np.ndarray:
+        """The squared voxel distances k from their compressed copy."""
+        k = np.frombuffer(zlib.decompress(self._edtz), dtype=np.uint16).reshape(self.shape)
+        # uint16 sums wrap like the differences did: exact for k < 2**16.
+        return np.cumsum(k, axis=2, dtype=np.uint16)
+
+    def _signed(self, k: np.ndarray, dtype=np.float16) -> np.ndarray:
         """The float16 signed field from the squared voxel distances ``k`` to the inside
-        boundary layer: (d - 1/2) pitch outside, -(d + 1/2) pitch inside, d = sqrt(k).
+        boundary layer: (d - 1/2) pitch outside, -(d + 1/2) pitch inside, d = sqrt(k); with
+        ``dtype`` float32 the same float16 values, held in float32.
 
         Each voxel's value depends only on its k and side, so it is read from a table of every
         k up to the largest (the same float64 arithmetic and float16 rounding per entry)."""
         r = np.sqrt(np.arange(int(k.max()) + 1, dtype=np.float64))
         # Kept as float16 (half the memory; ~1e-3 relative precision is plenty here).
         table = np.stack([(r - 0.5) * self.pitch, -(r + 0.5) * self.pitch], 1).astype(np.float16)
-        return table.reshape(-1)[2 * k.astype(np.int64) + self.grid]
+        return table.astype(dtype).reshape(-1)[2 * k.astype(np.int64) + self.grid]
 
     def signed_distance(self, points) -> np.ndarray:
         """Approximate signed distance (negative inside), trilinear in the voxel distance field;
@@ -196,7 +200,13 @@ class Occupancy:
         for. Keeps a float32 copy of the field (float16 values are exact in it) until
         :meth:`release`; the per-frame shape stage keeps :meth:`signed_distance`."""
         if self._sdf32 is None:
-            self._sdf32 = self.distance_field().astype(np.float32)
+            if self._sdf is None and self._edtz is not None:
+                # straight from the stored squared distances: the float16 table's entries in
+                # float32 (the same values as the float16 field converted, without converting
+                # every voxel)
+                self._sdf32 = self._signed(self._stored_k(), np.float32)
+            else:
+                self._sdf32 = self.distance_field().astype(np.float32)
         idx = self._index(points)
         clipped = np.clip(idx, 0, np.array(self.shape) - 1)
         d = ndimage.map_coordinates(self._sdf32, clipped.T, output=np.float64, order=1,
