@@ -259,9 +259,10 @@ def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
     # weights' normaliser), as one (U, 4) matrix: one small matrix product (a matrix-vector
     # product of its own would go to BLAS's threads, which cost far more than it does)
     grouped = np.empty((len(uniq), 4))
-    for c in range(3):
-        grouped[:, c] = np.bincount(nn_m, weights=target[:, c], minlength=n)[uniq] \
-            - count[uniq] * model[uniq, c]
+    # the three coordinates in one bincount (bin 3 node + c; each bin's sum in target order)
+    sums = np.bincount((3 * nn_m[:, None] + np.arange(3)).ravel(), weights=target.ravel(),
+                       minlength=3 * n).reshape(n, 3)
+    grouped[:, :3] = sums[uniq] - count[uniq, None] * model[uniq]
     grouped[:, 3] = count[uniq]
     du = d[:, uniq]
     wu = np.exp(-(du - du.min(axis=1, keepdims=True)) / sigma)
@@ -481,7 +482,8 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
         f_ext = p.external_gain * external_force(x, cloud, sigma, tree)
         if m_ends is not None:          # one-to-one end matching (feet close together)
             for m_a, t_a in zip(m_ends, t_ends):
-                cost = np.linalg.norm(x[m_a][:, None] - t_a[None], axis=2)
+                diff = x[m_a][:, None] - t_a[None]
+                cost = np.sqrt((diff * diff).sum(axis=2))    # np.linalg.norm's own sums
                 rows, cols = linear_sum_assignment(cost)
                 near = cost[rows, cols] <= p.end_reach * scale
                 rows, cols = rows[near], cols[near]
@@ -491,7 +493,7 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
                     unseen = np.setdiff1d(np.arange(len(m_a)), rows)
                     f_ext[m_a[unseen]] += p.end_gain * (start[m_a[unseen]] - x[m_a[unseen]])
         d = x[j] - x[i]
-        u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        u = d / np.maximum(np.sqrt((d * d).sum(axis=1, keepdims=True)), 1e-12)
         b = incidence @ u
         rhs = (p.mass / h ** 2) * (x + h * v) + (p.damping / h) * x + f_ext - b
         x_new = solver.solve(rhs)

@@ -208,10 +208,11 @@ class Occupancy:
             else:
                 self._sdf32 = self.distance_field().astype(np.float32)
         idx = self._index(points)
-        clipped = np.clip(idx, 0, np.array(self.shape) - 1)
+        clipped = np.minimum(np.maximum(idx, 0), np.array(self.shape) - 1)   # np.clip's values
         d = ndimage.map_coordinates(self._sdf32, clipped.T, output=np.float64, order=1,
                                     mode="nearest", prefilter=False)
-        return d + np.linalg.norm(idx - clipped, axis=1) * self.pitch
+        off = idx - clipped
+        return d + np.sqrt((off * off).sum(axis=1)) * self.pitch
 
     def gradient(self, points) -> np.ndarray:
         """Unit gradient of the signed distance (outward), by central differences."""
