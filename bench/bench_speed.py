@@ -6,7 +6,10 @@ child and all its workers every 0.1 s. Printed per case: frames, median vertices
 seconds and frames per second end to end and per stage (shape = load + integral geodesic +
 Reeb graph + occupancy + pERG on all workers; structure = similarity, deformation, clustering,
 integration; motion = frames outside the coherent intervals and the skeleton fit; skinning),
-the peak resident memory summed over all processes, and the per-frame stage medians (seconds
+the structure stage's CPU seconds in the main process (its workers, which take the
+deformation order's independent branches and the pose similarity, not counted: on a busy
+machine CPU seconds say more than wall seconds), the peak resident memory summed over all
+processes, and the per-frame stage medians (seconds
 on one worker core) with the per-frame time over the vertex count.
 
 Cases (real captures are not in the repository: give their folder with ``--real``):
@@ -57,8 +60,8 @@ def run_child(spec: dict) -> dict:
     options = pipeline.PipelineOptions(source=spec["source"], kind=spec["kind"],
                                        topology=spec["topology"], up=spec["up"],
                                        jobs=spec["jobs"])
-    start = time.perf_counter()
-    last, order = {}, []
+    start, start_cpu = time.perf_counter(), time.process_time()
+    last, last_cpu, order = {}, {}, []
     generator = pipeline.iter_pipeline(options)
     while True:
         try:
@@ -69,17 +72,20 @@ def run_child(spec: dict) -> dict:
         if progress.stage not in last:
             order.append(progress.stage)
         last[progress.stage] = time.perf_counter()
+        last_cpu[progress.stage] = time.process_time()
     end = time.perf_counter()
     # A stage runs from the previous stage's last report to its own last report.
-    stage_s, before = {}, start
+    stage_s, stage_cpu, before, before_cpu = {}, {}, start, start_cpu
     for stage in order:
         stage_s[stage] = last[stage] - before
-        before = last[stage]
+        stage_cpu[stage] = last_cpu[stage] - before_cpu
+        before, before_cpu = last[stage], last_cpu[stage]
     structures = output.structures
     per_frame = {k: float(np.median([s.timings.get(k, 0.0) for s in structures]))
                  for k in FRAME_STAGES}
     verts = [s.n_vertices for s in structures]
     return {"frames": len(structures), "seconds": end - start, "stages": stage_s,
+            "stages_cpu": stage_cpu,
             "per_frame": per_frame, "vertices": float(np.median(verts)),
             "joints": len(output.result.joint_names),
             "frame_total": float(np.median([sum(s.timings.values()) for s in structures]))}
@@ -215,7 +221,7 @@ def main(argv=None) -> int:
           f"{TARGETS['reeb+perg']} s; structure <= {TARGETS['structure_s']} s on samba; "
           f"peak memory <= {TARGETS['peak_mb_1000']:.0f} MB at 1000 frames")
     print(f"{'case':<17}{'frames':>7}{'verts':>7}{'total s':>9}{'fps':>6}{'shape s':>9}"
-          f"{'fps':>6}{'struct s':>9}{'motion s':>9}{'peak MB':>9}{'joints':>7}")
+          f"{'fps':>6}{'struct s':>9}{'cpu s':>7}{'motion s':>9}{'peak MB':>9}{'joints':>7}")
     rows = []
     for case in cases:
         if case == "multiview":
@@ -237,6 +243,7 @@ def main(argv=None) -> int:
               f"{r['frames'] / r['seconds']:>6.2f}{st.get('shape', 0):>9.1f}"
               f"{r['frames'] / max(st.get('shape', 1e-9), 1e-9):>6.2f}"
               f"{st.get('structure', 0) + st.get('intervals', 0):>9.1f}"
+              f"{r['stages_cpu'].get('structure', 0) + r['stages_cpu'].get('intervals', 0):>7.1f}"
               f"{st.get('motion', 0):>9.1f}{r['peak_mb']:>9.0f}{r['joints']:>7}", flush=True)
         rows.append((case, r))
     if rows:
