@@ -32,7 +32,8 @@ def test_external_force_is_the_plain_one_to_round_off():
     for trial in range(5):
         model = rng.normal(size=(60, 3))
         target = model[rng.integers(0, 60, 200)] + rng.normal(0, 0.1, (200, 3))
-        for sigma in (0.02, 0.3, 3.0):
+        # 0.005: the distances span more than _EXP_FLOOR sigmas (the shifted weights)
+        for sigma in (0.005, 0.02, 0.3, 3.0):
             got = deform.external_force(model, target, sigma)
             want = _plain_external_force(model, target, sigma)
             assert np.abs(want).max() > 1e-3

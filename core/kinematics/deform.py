@@ -236,9 +236,12 @@ def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
     Notes
     -----
     The target -> model drifts ``f_b`` all sit on model nodes, so they are summed per node
-    first and each distinct node's weight is computed once: an (N, U) matrix of weights for
-    the U nodes some target point is nearest, instead of (N, M) (the same sums up to
-    round-off, 1e-16 relative).
+    first, and both terms' weights are the one (N, N) matrix ``exp(-d / sigma)`` of the model
+    nodes' distances: both spreads and their normalisers are one matrix product, instead of
+    an (N, M) matrix of weights for the second term. ``_spread`` shifts each row's distances
+    by its smallest so that no row's weights all underflow; that shift cancels in the
+    normalised sums, and it is only needed where distances span more than ``_EXP_FLOOR``
+    sigmas (:func:`_external_force_shifted`). The same sums up to round-off (1e-15 relative).
     """
     model = np.asarray(model, dtype=float)
     target = np.asarray(target, dtype=float)
@@ -250,16 +253,38 @@ def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
     # Both terms' anchors are model nodes: one node-to-node distance matrix serves both
     # (cdist's distances are _distances' to the bit).
     d = cdist(model, model)
-    # d's row minimum is its diagonal, 0: the weights are _spread's without the shift
-    w = np.exp(-d / sigma)
-    spread_a = (w @ f_a) / w.sum(axis=1, keepdims=True)
+    scaled = d / sigma
+    if scaled.max() >= _EXP_FLOOR:
+        return _external_force_shifted(model, target, sigma, d, f_a, nn_m)
+    w = np.exp(-scaled)
+    # One product for both terms: per node its f_a and 1 (Eq. 2's normaliser of the first
+    # term); the sum over the target points nearest it of f_b = target - model[node] and
+    # their count (the second term's). Nodes nearest no target point weigh nothing in it.
+    count = np.bincount(nn_m, minlength=n)
+    sums = np.bincount((3 * nn_m[:, None] + np.arange(3)).ravel(), weights=target.ravel(),
+                       minlength=3 * n).reshape(n, 3)
+    terms = np.empty((n, 8))
+    terms[:, :3] = f_a
+    terms[:, 3] = 1.0
+    terms[:, 4:7] = sums - count[:, None] * model
+    terms[:, 7] = count
+    spread = w @ terms
+    return spread[:, :3] / spread[:, 3:4] + spread[:, 4:7] / spread[:, 7:8]
+
+
+#: Largest distance / sigma whose weight exp(-x) is still a normal double (exp(-708) is the
+#: smallest): below it no weight vanishes, so each term's normaliser needs no shift.
+_EXP_FLOOR = 700.0
+
+
+def _external_force_shifted(model, target, sigma, d, f_a, nn_m):
+    """:func:`external_force`'s two spreads with each row's weights shifted by its nearest
+    anchor (``_spread``'s guard against underflow), for graphs whose distances span more than
+    ``_EXP_FLOOR`` sigmas."""
+    n = len(model)
     count = np.bincount(nn_m, minlength=n)
     uniq = np.nonzero(count)[0]
-    # per node: the sum over its targets of f_b = target - model[node], and their count (the
-    # weights' normaliser), as one (U, 4) matrix: one small matrix product (a matrix-vector
-    # product of its own would go to BLAS's threads, which cost far more than it does)
     grouped = np.empty((len(uniq), 4))
-    # the three coordinates in one bincount (bin 3 node + c; each bin's sum in target order)
     sums = np.bincount((3 * nn_m[:, None] + np.arange(3)).ravel(), weights=target.ravel(),
                        minlength=3 * n).reshape(n, 3)
     grouped[:, :3] = sums[uniq] - count[uniq, None] * model[uniq]
@@ -267,7 +292,7 @@ def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
     du = d[:, uniq]
     wu = np.exp(-(du - du.min(axis=1, keepdims=True)) / sigma)
     spread_b = wu @ grouped
-    return spread_a + spread_b[:, :3] / spread_b[:, 3:]
+    return _spread(model, model, f_a, sigma, d) + spread_b[:, :3] / spread_b[:, 3:]
 
 
 def _as_inside(inside):
