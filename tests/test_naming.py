@@ -481,3 +481,56 @@ def test_a_cut_in_a_still_forearm_yields_to_the_sequences_elbow():
     elbow = (1 - t) * X[u] + t * X[v]
     assert abs(np.linalg.norm(tip - elbow) - 0.17) < 0.01
     assert roles["upper_arm.L"][:2] == (1, 1)
+
+
+def test_given_facing_sides_from_the_hips_in_a_crossed_stride():
+    """A runner's stride parts the knees and feet forward and back, and a crossover step
+    puts each foot beyond the midline: with the facing given (an interval named from its
+    neighbour's), the sides come from the hip joints, not from where the feet are."""
+    X, parents, truth = figure()
+    by = {n: i for i, n in enumerate(truth)}
+    P = X.copy()
+    for side, fwd, cross in ((".L", -0.25, -0.09), (".R", 0.25, 0.09)):
+        hip = X[by["thigh" + side]]
+        for n in ("shin", "foot", "toe", "toe_end"):
+            k = by[n.replace("_end", side + "_end") if "_end" in n else n + side]
+            drop = hip[2] - X[k, 2]
+            # the leg swung forward (-Y) or back and across the midline, proportional to depth
+            P[k] = X[k] + np.array([cross, fwd, 0.0]) * drop / 0.5
+    # the same body facing -Y, and turned round to face +Y (its left then at -X)
+    for facing, turn in (((0.0, -1.0, 0.0), 1.0), ((0.0, 1.0, 0.0), -1.0)):
+        Xf = P * np.array([turn, turn, 1.0])
+        sk = naming.name_joints(parents, Xf, Xf[None], facing=facing)
+        assert sk.facing_cue == "given"
+        got = {n: truth[sk.source[i]] for i, n in enumerate(sk.names) if sk.source[i] >= 0}
+        for n in ("thigh", "shin", "foot", "upper_arm", "hand"):
+            assert got[n + ".L"] == n + ".L"
+            assert got[n + ".R"] == n + ".R"
+
+
+def test_the_knee_is_the_leg_joint_that_bends_most():
+    """A leg whose thigh the clustering cut in two (a full thigh deforming as it swings): of the
+    joints at a knee's share of the leg, the knee is the one that bends through the widest
+    range; a leg that hardly bends settles nothing."""
+    F = 30
+    flex = np.radians(np.linspace(0.0, 60.0, F))             # the knee bends 0-60 degrees
+    # crotch, a cut in the thigh, the knee, the ankle, the toe's tip (rest: straight down)
+    X = np.array([[0, 0, 0.48], [0, 0, 0.30], [0, 0, 0.20], [0, 0, 0.04], [0, -0.12, 0.0]])
+    P = np.repeat(X[None], F, 0).astype(float)
+    for f, a in enumerate(flex):
+        knee = X[2]
+        R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+        P[f, 3:] = knee + (X[3:] - knee) @ R.T
+    chain = [0, 1, 2, 3, 4]
+    arc = naming._arc(X, chain)
+    share = (arc[-1] - arc) / arc[-1]
+    assert all(naming._KNEE_SHARE[0] <= share[i] <= naming._KNEE_SHARE[1] for i in (1, 2))
+    assert naming.knee_of(P, X, chain) == 2
+    # the same leg bending at the cut instead
+    P2 = np.repeat(X[None], F, 0).astype(float)
+    for f, a in enumerate(flex):
+        R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+        P2[f, 2:] = X[1] + (X[2:] - X[1]) @ R.T
+    assert naming.knee_of(P2, X, chain) == 1
+    still = np.repeat(X[None], F, 0)
+    assert naming.knee_of(still, X, chain) is None

@@ -48,6 +48,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 from scipy.sparse.csgraph import dijkstra
 
 from ..errors import InputError
@@ -231,21 +232,75 @@ def external_force(model: np.ndarray, target: np.ndarray, sigma: float,
     -------
     (N, 3) array
         ``sum alpha f_a / sum alpha + sum beta f_b / sum beta`` evaluated at the model nodes.
+
+    Notes
+    -----
+    The target -> model drifts ``f_b`` all sit on model nodes, so they are summed per node
+    first, and both terms' weights are the one (N, N) matrix ``exp(-d / sigma)`` of the model
+    nodes' distances: both spreads and their normalisers are one matrix product, instead of
+    an (N, M) matrix of weights for the second term. ``_spread`` shifts each row's distances
+    by its smallest so that no row's weights all underflow; that shift cancels in the
+    normalised sums, and it is only needed where distances span more than ``_EXP_FLOOR``
+    sigmas (:func:`_external_force_shifted`). The same sums up to round-off (1e-15 relative).
     """
+    model = np.asarray(model, dtype=float)
+    target = np.asarray(target, dtype=float)
+    n = len(model)
     tree = target_tree if target_tree is not None else cKDTree(target)
-    _, nn_t = tree.query(model)                      # model -> target pairs (m_a, m_b)
+    _, nn_t = tree.query(model)                           # model -> target pairs (m_a, m_b)
+    _, nn_m = cKDTree(model).query(target)                # target -> model pairs (n_a, n_b)
     f_a = target[nn_t] - model
-    _, nn_m = cKDTree(model).query(target)           # target -> model pairs (n_a, n_b)
-    f_b = target - model[nn_m]
-    # Both terms' anchors are model nodes: one node-to-node distance matrix serves both.
-    d = _distances(model, model)
-    return _spread(model, model, f_a, sigma, d) + _spread_columns(d, nn_m, f_b, sigma)
+    # Both terms' anchors are model nodes: one node-to-node distance matrix serves both
+    # (cdist's distances are _distances' to the bit).
+    d = cdist(model, model)
+    scaled = d / sigma
+    if scaled.max() >= _EXP_FLOOR:
+        return _external_force_shifted(model, target, sigma, d, f_a, nn_m)
+    w = np.exp(-scaled)
+    # One product for both terms: per node its f_a and 1 (Eq. 2's normaliser of the first
+    # term); the sum over the target points nearest it of f_b = target - model[node] and
+    # their count (the second term's). Nodes nearest no target point weigh nothing in it.
+    count = np.bincount(nn_m, minlength=n)
+    sums = np.bincount((3 * nn_m[:, None] + np.arange(3)).ravel(), weights=target.ravel(),
+                       minlength=3 * n).reshape(n, 3)
+    terms = np.empty((n, 8))
+    terms[:, :3] = f_a
+    terms[:, 3] = 1.0
+    terms[:, 4:7] = sums - count[:, None] * model
+    terms[:, 7] = count
+    spread = w @ terms
+    return spread[:, :3] / spread[:, 3:4] + spread[:, 4:7] / spread[:, 7:8]
+
+
+#: Largest distance / sigma whose weight exp(-x) is still a normal double (exp(-708) is the
+#: smallest): below it no weight vanishes, so each term's normaliser needs no shift.
+_EXP_FLOOR = 700.0
+
+
+def _external_force_shifted(model, target, sigma, d, f_a, nn_m):
+    """:func:`external_force`'s two spreads with each row's weights shifted by its nearest
+    anchor (``_spread``'s guard against underflow), for graphs whose distances span more than
+    ``_EXP_FLOOR`` sigmas."""
+    n = len(model)
+    count = np.bincount(nn_m, minlength=n)
+    uniq = np.nonzero(count)[0]
+    grouped = np.empty((len(uniq), 4))
+    sums = np.bincount((3 * nn_m[:, None] + np.arange(3)).ravel(), weights=target.ravel(),
+                       minlength=3 * n).reshape(n, 3)
+    grouped[:, :3] = sums[uniq] - count[uniq, None] * model[uniq]
+    grouped[:, 3] = count[uniq]
+    du = d[:, uniq]
+    wu = np.exp(-(du - du.min(axis=1, keepdims=True)) / sigma)
+    spread_b = wu @ grouped
+    return _spread(model, model, f_a, sigma, d) + spread_b[:, :3] / spread_b[:, 3:]
 
 
 def _as_inside(inside):
     """Normalise ``inside`` to (kind, fn): 'sd' for signed distance, 'in' for containment."""
     if inside is None:
         return None
+    if hasattr(inside, "sampled_distance"):          # an Occupancy: its faster sampling
+        return "sd", inside.sampled_distance
     if hasattr(inside, "signed_distance"):
         return "sd", inside.signed_distance
     if hasattr(inside, "contains"):
@@ -411,6 +466,10 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
     i, j = pairs[:, 0], pairs[:, 1]
     w = p.stiffness * p.far_stiffness ** (hop - 1.0)   # k_j per spring
     kl = w * rest_len
+    # b_i = sum_j k l_ij u_ij as one sparse product (F_int = -L x - b)
+    incidence = sp.csr_matrix((np.concatenate([kl, -kl]),
+                               (np.concatenate([i, j]), np.tile(np.arange(len(pairs)), 2))),
+                              shape=(n, len(pairs)))
     lap = sp.coo_matrix((np.concatenate([-w, -w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
                         shape=(n, n)).tocsr()
     lap = lap - sp.diags(np.asarray(lap.sum(axis=1)).ravel())
@@ -448,7 +507,8 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
         f_ext = p.external_gain * external_force(x, cloud, sigma, tree)
         if m_ends is not None:          # one-to-one end matching (feet close together)
             for m_a, t_a in zip(m_ends, t_ends):
-                cost = np.linalg.norm(x[m_a][:, None] - t_a[None], axis=2)
+                diff = x[m_a][:, None] - t_a[None]
+                cost = np.sqrt((diff * diff).sum(axis=2))    # np.linalg.norm's own sums
                 rows, cols = linear_sum_assignment(cost)
                 near = cost[rows, cols] <= p.end_reach * scale
                 rows, cols = rows[near], cols[near]
@@ -458,10 +518,8 @@ def deform_graph(model_pos, model_edges, target_pos, inside=None,
                     unseen = np.setdiff1d(np.arange(len(m_a)), rows)
                     f_ext[m_a[unseen]] += p.end_gain * (start[m_a[unseen]] - x[m_a[unseen]])
         d = x[j] - x[i]
-        u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-        b = np.zeros_like(x)          # b_i = sum_j k l_ij u_ij  (F_int = -L x - b)
-        np.add.at(b, i, kl[:, None] * u)
-        np.add.at(b, j, -kl[:, None] * u)
+        u = d / np.maximum(np.sqrt((d * d).sum(axis=1, keepdims=True)), 1e-12)
+        b = incidence @ u
         rhs = (p.mass / h ** 2) * (x + h * v) + (p.damping / h) * x + f_ext - b
         x_new = solver.solve(rhs)
         fine = sigma <= p.project_below * sigma_end * 1.0001
@@ -521,10 +579,74 @@ def deformation_order(similarity, start: int) -> list[tuple[int, int]]:
     return order
 
 
+#: Smallest branch of the deformation order (frames) worth a task of its own in a worker
+#: process: a task carries its frames' bodies (about 0.3 MB each) and a worker takes about
+#: 0.1 s per frame (samba), so fewer frames save less than the hand-over costs.
+MIN_TASK_FRAMES = 8
+
+
+def _branch_tasks(order, start: int, min_frames: int) -> list:
+    """Independent branches of the deformation order, for worker processes.
+
+    The order is a tree (each frame is deformed from one frame deformed before it), so a
+    branch (a frame and everything deformed from it, directly or not) needs nothing from the
+    rest of the interval but its source frame's result. Along the heaviest path from
+    ``start`` (the branches with the most frames, which stay in this process), every other
+    branch of at least ``min_frames`` frames is a task.
+
+    Returns
+    -------
+    list of (source, pairs)
+        The frame whose result the branch starts from, and the branch's (target, source)
+        pairs in the order's own order.
+    """
+    children = {}
+    for t, src in order:
+        children.setdefault(src, []).append(t)
+    size = {}
+    for t, _ in reversed(order):                     # children come after their parents
+        size[t] = 1 + sum(size[c] for c in children.get(t, ()))
+    roots = {}
+    node = start
+    while children.get(node):
+        kids = sorted(children[node], key=lambda c: -size[c])
+        for c in kids[1:]:
+            if size[c] >= min_frames:
+                roots[c] = node
+        node = kids[0]
+    if not roots:
+        return []
+    branch_of = {}
+    for t, src in order:
+        if t in roots:
+            branch_of[t] = t
+        elif src in branch_of:
+            branch_of[t] = branch_of[src]
+    tasks = {r: [] for r in roots}
+    for t, src in order:
+        if t in branch_of:
+            tasks[branch_of[t]].append((t, src))
+    return [(roots[r], pairs) for r, pairs in tasks.items()]
+
+
+def _deform_branch(rest, model_edges, pairs, start_pos, targets, inside, params, target_edges):
+    """Deform one branch of the order in this process (:func:`deform_interval`'s loop over
+    ``pairs``, from ``start_pos``, the result of the branch's source frame); frame -> nodes."""
+    out = {pairs[0][1]: start_pos}
+    for t, s in pairs:
+        body = inside.get(t)
+        out[t] = deform_graph(rest, model_edges, targets[t], body, params, start_pos=out[s],
+                              target_edges=target_edges.get(t))
+        if hasattr(body, "release"):
+            body.release()
+    del out[pairs[0][1]]
+    return out
+
+
 def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start: int,
                     inside: Sequence | None = None, params: DeformParams = DeformParams(),
                     progress: Callable[[int, int], None] | None = None,
-                    target_edges: Sequence | None = None) -> np.ndarray:
+                    target_edges: Sequence | None = None, executor=None) -> np.ndarray:
     """Deform the initial model to every frame of a coherent interval (sec. 2.3.1).
 
     Parameters
@@ -546,6 +668,10 @@ def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start
         Called after each frame.
     target_edges : sequence of (E_f, 2) int arrays, optional
         Every frame's pERG edges (anchors the ends, see :func:`deform_graph`).
+    executor : core.workers.Executor, optional
+        Worker processes for the order's independent branches (:func:`_branch_tasks`); the
+        heaviest path stays in this process. Every frame is deformed from the same source
+        frame as without one, so the result is the same.
 
     Returns
     -------
@@ -559,15 +685,57 @@ def deform_interval(model_pos, model_edges, targets: Sequence, similarity, start
         raise InputError("similarity: size does not match the number of target frames")
     out = np.empty((f, len(rest), 3))
     out[start] = rest
-    for done, (t, s) in enumerate(order, 1):
-        body = inside[t] if inside is not None else None
-        te = target_edges[t] if target_edges is not None else None
-        out[t] = deform_graph(rest, model_edges, targets[t], body, params, start_pos=out[s],
-                              target_edges=te)
-        if hasattr(body, "release"):
-            body.release()  # memory flat in the interval's length (Occupancy: field rebuilt)
-        if progress is not None:
-            progress(done, f - 1)
+    tasks = _branch_tasks(order, start, MIN_TASK_FRAMES) if executor is not None else []
+    waiting = {}                                     # source frame -> tasks starting there
+    for task in tasks:
+        waiting.setdefault(task[0], []).append(task[1])
+    elsewhere = {t for _, pairs in tasks for t, _ in pairs}
+    futures = []
+    done = 0
+
+    def submit(source):
+        for pairs in waiting.pop(source, ()):
+            frames = [t for t, _ in pairs]
+            args = (rest, model_edges, pairs, out[source].copy(),
+                    {t: targets[t] for t in frames},
+                    {t: inside[t] for t in frames} if inside is not None else {},
+                    params,
+                    {t: target_edges[t] for t in frames} if target_edges is not None else {})
+            try:
+                futures.append((args, executor.submit(_deform_branch, *args)))
+            except executor.lost:
+                futures.append((args, None))
+
+    try:
+        submit(start)
+        for t, s in order:
+            if t in elsewhere:
+                continue
+            body = inside[t] if inside is not None else None
+            te = target_edges[t] if target_edges is not None else None
+            out[t] = deform_graph(rest, model_edges, targets[t], body, params,
+                                  start_pos=out[s], target_edges=te)
+            if hasattr(body, "release"):
+                body.release()  # memory flat in the interval's length (Occupancy: field rebuilt)
+            submit(t)
+            done += 1
+            if progress is not None:
+                progress(done, f - 1)
+        for args, future in futures:
+            try:
+                branch = future.result() if future is not None else None
+            except executor.lost:
+                branch = None
+            if branch is None:               # the pool failed: the branch runs here
+                branch = _deform_branch(*args)
+            for t, nodes in branch.items():
+                out[t] = nodes
+                done += 1
+                if progress is not None:
+                    progress(done, f - 1)
+    finally:
+        if futures:
+            executor.cancel([fu for _, fu in futures if fu is not None])
     return out
 
 

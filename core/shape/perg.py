@@ -68,6 +68,7 @@ class Occupancy:
         self._bits = np.packbits(grid.ravel())
         self._grid = None
         self._sdf = None
+        self._sdf32 = None
         self._edtz = None
 
     def __getstate__(self):
@@ -79,6 +80,7 @@ class Occupancy:
         self.__dict__.update(state)
         self._grid = None
         self._sdf = None
+        self._sdf32 = None
 
     @property
     def grid(self) -> np.ndarray:
@@ -93,6 +95,7 @@ class Occupancy:
         compressed copy)."""
         self._grid = None
         self._sdf = None
+        self._sdf32 = None
 
     def _index(self, points):
         return (np.asarray(points, dtype=float).reshape(-1, 3) - self.origin) / self.pitch
@@ -118,10 +121,7 @@ class Occupancy:
         one, are next to the inside boundary layer, so one Euclidean distance transform to that
         layer gives both signs: d - 1/2 voxel outside, -(d + 1/2) inside."""
         if self._sdf is None and self._edtz is not None:
-            k = np.frombuffer(zlib.decompress(self._edtz), dtype=np.uint16).reshape(self.shape)
-            # uint16 sums wrap like the differences did: exact for k < 2**16.
-            k = np.cumsum(k, axis=2, dtype=np.uint16)
-            self._sdf = self._signed(k)
+            self._sdf = self._signed(self._stored_k())
         if self._sdf is None:
             g = np.pad(self.grid, 1)
             layer = g & ~ndimage.binary_erosion(g)
@@ -146,16 +146,23 @@ class Occupancy:
                 self._edtz = zlib.compress(dk.tobytes(), 1)
         return self._sdf
 
-    def _signed(self, k: np.ndarray) -> np.ndarray:
+    def _stored_k(self) -> np.ndarray:
+        """The squared voxel distances k from their compressed copy."""
+        k = np.frombuffer(zlib.decompress(self._edtz), dtype=np.uint16).reshape(self.shape)
+        # uint16 sums wrap like the differences did: exact for k < 2**16.
+        return np.cumsum(k, axis=2, dtype=np.uint16)
+
+    def _signed(self, k: np.ndarray, dtype=np.float16) -> np.ndarray:
         """The float16 signed field from the squared voxel distances ``k`` to the inside
-        boundary layer: (d - 1/2) pitch outside, -(d + 1/2) pitch inside, d = sqrt(k).
+        boundary layer: (d - 1/2) pitch outside, -(d + 1/2) pitch inside, d = sqrt(k); with
+        ``dtype`` float32 the same float16 values, held in float32.
 
         Each voxel's value depends only on its k and side, so it is read from a table of every
         k up to the largest (the same float64 arithmetic and float16 rounding per entry)."""
         r = np.sqrt(np.arange(int(k.max()) + 1, dtype=np.float64))
         # Kept as float16 (half the memory; ~1e-3 relative precision is plenty here).
         table = np.stack([(r - 0.5) * self.pitch, -(r + 0.5) * self.pitch], 1).astype(np.float16)
-        return table.reshape(-1)[2 * k.astype(np.int64) + self.grid]
+        return table.astype(dtype).reshape(-1)[2 * k.astype(np.int64) + self.grid]
 
     def signed_distance(self, points) -> np.ndarray:
         """Approximate signed distance (negative inside), trilinear in the voxel distance field;
@@ -185,6 +192,27 @@ class Occupancy:
                     d += wxy * wz[dz] * flat_sdf[col + iz[dz]]
         off = np.linalg.norm(idx - clipped, axis=1) * self.pitch
         return d + off
+
+    def sampled_distance(self, points) -> np.ndarray:
+        """:meth:`signed_distance` by ``scipy.ndimage.map_coordinates`` (linear, in one call):
+        the same trilinear interpolation of the same field up to round-off (5e-17 m measured
+        on samba), in half the time on the hundred-odd points a graph deformation step asks
+        for. Keeps a float32 copy of the field (float16 values are exact in it) until
+        :meth:`release`; the per-frame shape stage keeps :meth:`signed_distance`."""
+        if self._sdf32 is None:
+            if self._sdf is None and self._edtz is not None:
+                # straight from the stored squared distances: the float16 table's entries in
+                # float32 (the same values as the float16 field converted, without converting
+                # every voxel)
+                self._sdf32 = self._signed(self._stored_k(), np.float32)
+            else:
+                self._sdf32 = self.distance_field().astype(np.float32)
+        idx = self._index(points)
+        clipped = np.minimum(np.maximum(idx, 0), np.array(self.shape) - 1)   # np.clip's values
+        d = ndimage.map_coordinates(self._sdf32, clipped.T, output=np.float64, order=1,
+                                    mode="nearest", prefilter=False)
+        off = idx - clipped
+        return d + np.sqrt((off * off).sum(axis=1)) * self.pitch
 
     def gradient(self, points) -> np.ndarray:
         """Unit gradient of the signed distance (outward), by central differences."""
