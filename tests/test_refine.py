@@ -109,17 +109,25 @@ def test_relax_stretch_evens_out_weights_across_a_tear():
     assert relaxed[0, 0] == pytest.approx(1.0) and relaxed[n - 1, 1] == pytest.approx(1.0)
 
 
-def test_harmonic_relaxation_blends_a_wide_tear():
-    """Two halves of a long strip that part by more than a few rings can absorb: averaging
-    steps spread the weights one ring a step and leave faces torn beyond 3x after all their
-    rounds; the harmonic fill blends the growing zone evenly at once and tears none, and the
-    strip's far ends keep their bone."""
-    xs = np.linspace(-3.0, 3.0, 121)                       # edges 0.05 long
+def _strip():
+    """A strip of 2 x 121 vertices (edges 0.05 long) from x = -3 to 3, its faces, and its
+    weights: the left half on bone 0, the right half on bone 1."""
+    xs = np.linspace(-3.0, 3.0, 121)
     verts = np.array([[x, y, 0.0] for y in (0.0, 0.05) for x in xs])
     n = len(xs)
     faces = np.array([[i, i + 1, n + i] for i in range(n - 1)]
                      + [[i + 1, n + i + 1, n + i] for i in range(n - 1)])
     weights = np.stack([(verts[:, 0] < 0), (verts[:, 0] >= 0)], axis=1).astype(float)
+    return verts, faces, weights
+
+
+def test_harmonic_relaxation_blends_a_wide_tear():
+    """Two halves of a long strip that part by more than a few rings can absorb: averaging
+    steps spread the weights one ring a step and leave faces torn beyond 3x after all their
+    rounds; the harmonic fill blends the growing zone evenly at once and tears none, and the
+    strip's far ends keep their bone."""
+    verts, faces, weights = _strip()
+    n = len(verts) // 2
     rot = np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy()
     trans = np.array([[[-1.3, 0.0, 0.0], [1.3, 0.0, 0.0]]])       # the halves part by 2.6
 
@@ -140,12 +148,8 @@ def test_tear_clamp_acts_on_torn_edges_only():
     changes it), and the same strip parted far enough to tear comes back with no face beyond
     3x."""
     from core.output.bind import TEAR
-    xs = np.linspace(-3.0, 3.0, 121)                       # edges 0.05 long
-    verts = np.array([[x, y, 0.0] for y in (0.0, 0.05) for x in xs])
-    n = len(xs)
-    faces = np.array([[i, i + 1, n + i] for i in range(n - 1)]
-                     + [[i + 1, n + i + 1, n + i] for i in range(n - 1)])
-    weights = np.stack([(verts[:, 0] < 0), (verts[:, 0] >= 0)], axis=1).astype(float)
+    verts, faces, weights = _strip()
+    n = len(verts) // 2
     weights[np.isclose(verts[:, 0], 0.0)] = 0.5            # one blended column of vertices
     rot = np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy()
     clamp = dict(limit=TEAR, harmonic=True, grow_after=1)
