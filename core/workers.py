@@ -18,6 +18,7 @@ the same calls on a ``dask.distributed`` cluster (the batch command's ``--schedu
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import importlib
 import importlib.util
@@ -103,6 +104,47 @@ def process_pool(jobs: int, initializer=None, initargs=()) -> ProcessPoolExecuto
     return ProcessPoolExecutor(max_workers=jobs, mp_context=_spawn_context(),
                                initializer=runpy.run_path,
                                initargs=bootstrap_args(initializer, initargs))
+
+
+#: Files being written whole in this process (:func:`whole_writes`), and whether a stop
+#: request arrived meanwhile.
+_WRITING = 0
+_STOP_PENDING = False
+
+
+def _stop_now() -> None:
+    import signal
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _on_stop(signum, frame) -> None:
+    global _STOP_PENDING
+    if _WRITING:
+        _STOP_PENDING = True
+    else:
+        _stop_now()
+
+
+@contextlib.contextmanager
+def whole_writes():
+    """Hold a stop request (SIGTERM) until the block ends: a worker that :func:`stop_pool`
+    terminates while it writes a cache entry would leave its temporary file behind. Only where
+    SIGTERM still has its default action (a pool's worker; the batch command and Blender
+    handle it themselves) and only in the main thread, which runs Python's signal handlers."""
+    import signal
+    import threading
+    global _WRITING
+    if threading.current_thread() is threading.main_thread() \
+            and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, _on_stop)
+    _WRITING += 1
+    try:
+        yield
+    finally:
+        _WRITING -= 1
+        if not _WRITING and _STOP_PENDING:
+            _stop_now()
 
 
 def stop_pool(executor) -> None:

@@ -190,3 +190,33 @@ def test_outputs_are_renamed_all_or_none_with_signals_held(tmp_path, monkeypatch
         with batch.sigterm_as_interrupt():
             outputs.commit()
     assert all(f.read_text() == "x" for f in finals) and outputs.committed
+
+
+def test_a_stopped_worker_finishes_the_file_it_is_writing(tmp_path):
+    """SIGTERM (how ``stop_pool`` ends a worker) that arrives inside ``whole_writes`` waits for
+    the block to end and then ends the process, with the file whole; a process whose SIGTERM is
+    handled elsewhere (the batch command) keeps its own handler."""
+    out = tmp_path / "entry"
+    code = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        from core.workers import whole_writes
+        if len(sys.argv) > 1:
+            signal.signal(signal.SIGTERM, lambda *a: print("own handler", flush=True))
+        with whole_writes():
+            os.kill(os.getpid(), signal.SIGTERM)
+            with open({str(out)!r}, "w") as fh:
+                fh.write("whole")
+        print("after the block", flush=True)
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == -signal.SIGTERM, done.stderr
+    assert out.read_text() == "whole"
+    assert "after the block" not in done.stdout
+    out.unlink()
+    done = subprocess.run([sys.executable, "-c", code, "own"], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["own", "handler", "after", "the", "block"]
+    assert out.read_text() == "whole"

@@ -27,7 +27,7 @@ import trimesh
 
 from ..capture.surface import decimate
 from ..errors import InputError
-from ..workers import Executor, LocalExecutor, process_pool, stop_pool
+from ..workers import Executor, LocalExecutor, process_pool, stop_pool, whole_writes
 from .geodesic import integral_geodesic
 from .perg import Occupancy, build_perg, occupancy_from_mesh
 from .reeb import MultiResolutionSummary, build_mrg
@@ -232,18 +232,19 @@ def _cache_write(cache, key, fs):
     if cache is None or key is None:
         return
     os.makedirs(cache, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=cache, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            pickle.dump(fs, fh, protocol=pickle.HIGHEST_PROTOCOL)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, _cache_path(cache, key))
-    except BaseException as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if not isinstance(exc, OSError):
-            raise
+    with whole_writes():           # a worker stopped meanwhile stops after the rename
+        fd, tmp = tempfile.mkstemp(dir=cache, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                pickle.dump(fs, fh, protocol=pickle.HIGHEST_PROTOCOL)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, _cache_path(cache, key))
+        except BaseException as exc:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            if not isinstance(exc, OSError):
+                raise
 
 
 def _clean_stale(cache, now=None):
