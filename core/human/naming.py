@@ -470,18 +470,24 @@ def elbow_of(P, X, chain, height, links=None, arm_length=None):
     if len(P) < 3 or len(chain) < 3:
         return None
     arc = _arc(X, chain, links)
-    from_tip = (arc[-1] - arc) / height
-    bends = bend_ranges(P, chain)
     window = _ELBOW_WINDOW if not arm_length else \
         tuple(share * arm_length / height for share in _ELBOW_SHARE)
+    return _most_bent(P, chain, (arc[-1] - arc) / height, window)
+
+
+def _most_bent(P, chain, place, window):
+    """Of a chain's interior joints whose ``place`` (one value per chain position) lies in
+    ``window``, the one that bends through the widest range (:func:`bend_ranges`); None when
+    none does or the widest spans less than ``_ELBOW_BEND`` degrees."""
+    bends = bend_ranges(P, chain)
     spreads = {i: bends[i - 1] for i in range(1, len(chain) - 1)
-               if window[0] <= from_tip[i] <= window[1]}
+               if window[0] <= place[i] <= window[1]}
     if not spreads or max(spreads.values()) < _ELBOW_BEND:
         return None
     return max(spreads, key=spreads.get)
 
 
-def knee_of(P, X, chain, links=None):
+def knee_of(P, X, chain):
     """Chain position of the leg's knee, or None: of the leg's joints found by motion within
     ``_KNEE_SHARE`` of its path from the toe's tip, the one that bends through the widest range
     (:func:`bend_ranges`), at least ``_ELBOW_BEND`` degrees (a leg that hardly bends settles
@@ -490,14 +496,8 @@ def knee_of(P, X, chain, links=None):
     chain = list(chain)
     if len(P) < 3 or len(chain) < 3:
         return None
-    arc = _arc(X, chain, links)
-    share = (arc[-1] - arc) / max(arc[-1], 1e-12)
-    bends = bend_ranges(P, chain)
-    spreads = {i: bends[i - 1] for i in range(1, len(chain) - 1)
-               if _KNEE_SHARE[0] <= share[i] <= _KNEE_SHARE[1]}
-    if not spreads or max(spreads.values()) < _ELBOW_BEND:
-        return None
-    return max(spreads, key=spreads.get)
+    arc = _arc(X, chain)
+    return _most_bent(P, chain, (arc[-1] - arc) / max(arc[-1], 1e-12), _KNEE_SHARE)
 
 
 def _rename_axial(out):
@@ -804,7 +804,7 @@ def _name_human(adj, X, P, up, roles, facing, links=None, arm=None):
             if len(P) >= 3:
                 bends = bend_ranges(P, chain)
         elif kind == "leg":
-            knee = knee_of(P, X, chain)           # the leg's own line, as below
+            knee = knee_of(P, X, chain)           # along the leg's own line, as below
             if knee is not None:
                 arc = _arc(X, chain)
                 anchors["shin"] = float(arc[-1] - arc[knee])
