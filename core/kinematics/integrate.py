@@ -12,7 +12,8 @@ for each branch the structure whose motion shows the most joints gives the branc
 placement; trunk variants (4, 3) and (3, 3, 3) meet in the same named trunk. Where motion shows
 no joint the shape does: the head, neck and spine joints from the neck's waist on the axial
 path (:mod:`core.human.axial`), the hips on the thigh's axis and the shoulders where the arm's path
-meets the clavicles' sphere around the neck (:mod:`core.human.limbs`). The arms are then named again
+meets the clavicles' sphere around the neck (:mod:`core.human.limbs`), the ankles over each frame's
+heel (:mod:`core.human.feet`). The arms are then named again
 in the body's own proportions, settled over all intervals: the arm's length from the shape and
 the elbow's place from the intervals whose motion shows it.
 
@@ -35,7 +36,7 @@ import numpy as np
 
 from ..errors import StructureError
 from ..formats.result import KinematicResult, jsonable
-from ..human import axial, limbs, naming
+from ..human import axial, feet, limbs, naming
 from ..shape import topology
 from ..workers import LocalExecutor, process_pool
 from . import clustering, deform, motion, similarity
@@ -626,6 +627,9 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
                                                      height)
             if options.extra.get("elbows", True):
                 targets, _ = limbs.elbows_from_arms(names, targets, weights, occupancies,
+                                                    height)
+            if options.extra.get("ankles", True):
+                targets, _ = feet.ankles_from_heels(names, targets, weights, occupancies,
                                                     height)
         names, parents, targets, weights = limbs.add_clavicles(names, parents, targets, weights)
     rest_index = _rest_index(options, frames, reference)
