@@ -1,6 +1,7 @@
 """Tests of core.human.axial: the neck's waist on the axial path places the head and neck joints."""
 
 import numpy as np
+import pytest
 import trimesh
 
 from core.human import axial
@@ -65,3 +66,23 @@ def test_no_waist_on_a_plain_rod():
     line = np.array([[0, 0, 0.5], [0, 0, -0.5]], float)
     assert axial.waist_arc([line], [occ], 1.0) is None
 
+
+
+@pytest.mark.parametrize("shape", ["slim", "heavy"])
+@pytest.mark.parametrize("abduction", [8.0, 0.0])
+def test_hips_come_to_the_middle_of_the_pelvis(shape, abduction):
+    # a pelvis target forward and to one side of the body's own (as the crotch and the hip
+    # joints put it); hands hanging against the thighs are no part of the pelvis's section
+    H = 1.75
+    pose = body.rest_pose(H, abduction=abduction)
+    occ = _occupancy(body.Body(height=H, shape=body.body_shape(shape)).mesh(pose), H / 128)
+    truth = pose[body.J["hips"]]
+    targets = np.array([[truth + [0.02 * H, -0.04 * H, 0.0], pose[body.J["neck"]]],
+                        [truth + [0.02 * H, -0.04 * H, 0.0], pose[body.J["neck"]]]])
+    weights = np.ones((2, 2))
+    weights[1, 0] = 0.0                       # an unseen pelvis keeps its target
+    new, moved = axial.hips_on_sections(["hips", "neck"], targets, weights, [occ, occ], H)
+    assert moved == 1
+    assert np.linalg.norm(targets[0, 0] - truth) > 0.04 * H
+    assert np.linalg.norm(new[0, 0] - truth) < 0.012 * H
+    assert np.array_equal(new[1], targets[1]) and np.array_equal(new[0, 1], targets[0, 1])

@@ -11,6 +11,13 @@ template's fractions between the hips and the neck's base.
 
 The waist is measured on several frames of the interval (the median of its arc position), so an
 arm touching the head in one frame does not move it.
+
+The pelvis joint (``hips``), placed from the crotch and the hip joints
+(:func:`core.human.limbs.place_pelvis`), sits where the legs' branches and the thighs' axes say,
+which is in front of the pelvis's middle: the hip joints lie forward in the pelvis, the crotch
+under its front. Per frame, :func:`hips_on_sections` moves it to the centre (centroid) of the
+trunk's cross-section through it, normal to the trunk's axis (hips -> neck): the pelvis's
+middle, measured on the body's own girth.
 """
 
 from __future__ import annotations
@@ -32,6 +39,9 @@ SECTION_TILTS = (25.0, 50.0)
 SECTION_EXTENT = 0.08
 #: Frames of an interval on which the waist is measured.
 SAMPLE_FRAMES = 5
+#: Half-width (body heights) of the sampled section through the pelvis: half the broadest
+#: adult hip breadth (0.24 H, :data:`core.synthetic.body.RANGES`) with a margin.
+PELVIS_EXTENT = 0.15
 
 
 def section_radius(occupancy, centre, normal, extent: float) -> float:
@@ -69,6 +79,50 @@ def section_radii(occupancy, centre, normals, extent: float) -> np.ndarray:
         area = np.count_nonzero(labels[k] == labels[k][seed]) * spacing ** 2
         radii[k] = np.sqrt(area / np.pi)
     return radii
+
+
+def section_centre(occupancy, centre, normal, extent: float):
+    """Centroid (3,) of the body's cross-section through ``centre`` normal to ``normal`` (the
+    component at ``centre``, sampled as :func:`section_radii` samples it), or None where the
+    plane misses the body."""
+    spacing = 0.5 * occupancy.pitch
+    g = np.arange(-extent, extent + 0.5 * spacing, spacing)
+    a, b = np.meshgrid(g, g, indexing="ij")
+    u, v = _plane_basis(normal)
+    points = centre + a[..., None] * u + b[..., None] * v
+    inside = occupancy.signed_distance(points.reshape(-1, 3)).reshape(a.shape) < 0
+    if not inside.any():
+        return None
+    labels, _ = ndimage.label(inside)
+    seed = np.unravel_index(np.argmin(np.where(inside, a ** 2 + b ** 2, np.inf)), a.shape)
+    part = labels == labels[seed]
+    return centre + a[part].mean() * u + b[part].mean() * v
+
+
+def hips_on_sections(names, targets, weights, occupancies, height):
+    """The pelvis joint (``hips``) at the centre of the trunk's section through its target,
+    normal to hips -> neck, frame by frame (module docstring).
+
+    Returns a copy of ``targets`` and the number of frames moved.
+    """
+    targets = np.array(targets, dtype=float)
+    if occupancies is None or not all(n in names for n in ("hips", "neck")):
+        return targets, 0
+    hips, neck = names.index("hips"), names.index("neck")
+    moved = 0
+    for f in np.flatnonzero((weights[:, hips] > 0) & (weights[:, neck] > 0)):
+        occupancy = occupancies[f]
+        if occupancy is None:
+            continue
+        axis = targets[f, neck] - targets[f, hips]
+        if np.linalg.norm(axis) < 1e-9:
+            continue
+        centre = section_centre(occupancy, targets[f, hips], axis, PELVIS_EXTENT * height)
+        occupancy.release()
+        if centre is not None:
+            targets[f, hips] = centre
+            moved += 1
+    return targets, moved
 
 
 def _unit(v):

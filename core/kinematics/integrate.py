@@ -13,7 +13,7 @@ placement; trunk variants (4, 3) and (3, 3, 3) meet in the same named trunk. Whe
 no joint the shape does: the head, neck and spine joints from the neck's waist on the axial
 path (:mod:`core.human.axial`), the hips on the thigh's axis and the shoulders where the arm's path
 meets the clavicles' sphere around the neck (:mod:`core.human.limbs`), the ankles over each frame's
-heel (:mod:`core.human.feet`). The arms are then named again
+heel (:mod:`core.human.feet`), the pelvis at the middle of the trunk's section. The arms are then named again
 in the body's own proportions, settled over all intervals: the arm's length from the shape and
 the elbow's place from the intervals whose motion shows it.
 
@@ -630,6 +630,9 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
                                                     height)
             if options.extra.get("ankles", True):
                 targets, _ = feet.ankles_from_heels(names, targets, weights, occupancies,
+                                                    height)
+            if options.extra.get("pelvis", True):
+                targets, _ = axial.hips_on_sections(names, targets, weights, occupancies,
                                                     height)
         names, parents, targets, weights = limbs.add_clavicles(names, parents, targets, weights)
     rest_index = _rest_index(options, frames, reference)
