@@ -11,7 +11,8 @@ result written by a ``batch.py`` that already binds this way carries a fitted ro
 then starts from it. Printed per capture, in % of the body height H (the
 rest mesh's vertical extent): the mean and worst-frame symmetric chamfer to the captured surface
 (``--samples`` points a side) and the largest face stretch (posed / rest edge length) with the
-number of faces stretched beyond 3x.
+number of faces stretched beyond 3x (against the bind's rest shape, and against the captured
+rest frame).
 
     .venv/bin/python batch.py --meshes /work/realdata/samba --json RESULTS/samba.json
     .venv/bin/python bench/bench_bind.py /work/realdata --results RESULTS
@@ -37,20 +38,26 @@ from core.output import bind, refine, skinning  # noqa: E402
 CAPTURES = ("samba", "crane", "pdance", "horse-gallop")
 
 
-def evaluate(capture, rest, weights, rot, trans, result, frames, samples):
-    """Chamfers (in H) and face stretch of the posed rest mesh on the given result frames."""
+def evaluate(capture, rest, weights, rot, trans, result, frames, samples, bound=None):
+    """Chamfers (in H) and face stretch of the posed rest mesh on the given result frames.
+
+    ``bound`` (V, 3): the bind's rest shape (default the captured rest frame); faces are
+    counted stretched against it and, separately, against the captured rest frame."""
     height = float(np.ptp(rest.vertices[:, 2]))
-    chamfers, worst_ratio, stretched = [], 0.0, 0
+    bound = np.asarray(rest.vertices) if bound is None else bound
+    chamfers, worst_ratio, stretched, stretched_captured = [], 0.0, 0, 0
     for frame in frames:
         f = result.frames.index(frame)
-        posed = refine.skin(np.asarray(rest.vertices), weights, rot[f], trans[f])
+        posed = refine.skin(bound, weights, rot[f], trans[f])
         mesh = trimesh.Trimesh(posed, rest.faces, process=False)
         target = capture.load(capture.frames.index(frame))
         chamfers.append(refine.chamfer(mesh, target, samples=samples) / height)
-        mask, ratio = refine.stretched_faces(rest.faces, np.asarray(rest.vertices), posed)
+        mask, ratio = refine.stretched_faces(rest.faces, bound, posed)
         worst_ratio = max(worst_ratio, float(ratio.max()))
         stretched = max(stretched, int(mask.sum()))
-    return np.array(chamfers), worst_ratio, stretched
+        mask = refine.stretched_faces(rest.faces, np.asarray(rest.vertices), posed)[0]
+        stretched_captured = max(stretched_captured, int(mask.sum()))
+    return np.array(chamfers), worst_ratio, stretched, stretched_captured
 
 
 def bench(name, folder, result_path, every, fit_frames, samples, twist=True, roll_every=1,
@@ -78,18 +85,20 @@ def bench(name, folder, result_path, every, fit_frames, samples, twist=True, rol
         try:
             next(steps)
         except StopIteration as stop:
-            refined, new_twist, _, _ = stop.value
+            refined, new_twist, _, _, bound = stop.value
             break
     t_fit = time.time() - t1
     if new_twist is not None:
         result.extras["twist"] = new_twist
     # Scored with the motions the exported armature carries (the result with the fitted roll).
     _, rot, trans = refine.bone_motions(result)
-    after = evaluate(capture, rest, refined, rot, trans, result, frames, samples)
-    for label, (ch, ratio, count) in (("rest-frame weights", before), ("bind", after)):
+    after = evaluate(capture, rest, refined, rot, trans, result, frames, samples, bound)
+    for label, (ch, ratio, count, count_captured) in (("rest-frame weights", before),
+                                                      ("bind", after)):
         print(f"{name:14s} {label:18s} chamfer mean {100 * ch.mean():5.2f}% H  worst "
               f"{100 * ch.max():5.2f}% H (frame {frames[int(ch.argmax())]})  max stretch "
-              f"{ratio:5.2f}x  faces > 3x: {count}")
+              f"{ratio:5.2f}x  faces > 3x: {count} (against the captured rest frame: "
+              f"{count_captured})")
     print(f"{name:14s} H {height:.3f}, {len(verts)} vertices, {len(frames)} frames scored, "
           f"{min(fit_frames, len(result.frames))} fitted, roll on every {roll_every} of "
           f"{len(result.frames)} frames: "

@@ -79,7 +79,7 @@ class Progress:
 @dataclass
 class PipelineOutput:
     result: KinematicResult
-    rest_mesh: object = None            # trimesh.Trimesh of the rest frame
+    rest_mesh: object = None            # trimesh.Trimesh bound (the bind's rest shape)
     skin_weights: np.ndarray | None = None
     bone_names: list = field(default_factory=list)
     structures: list = field(default_factory=list)   # per-frame summaries (for Show Structure)
@@ -172,7 +172,7 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
     rest_mesh = capture.load(rest_index)
     fit = _refine_frames(result, capture, int(options.extra.get("refine_frames", REFINE_FRAMES)))
     available = set(capture.frames)
-    weights, twist, _, _ = yield from relay(
+    weights, twist, _, _, bound = yield from relay(
         bind.fit_bind(result, rest_mesh,
                       lambda frame: (capture.load(capture.frames.index(frame))
                                      if frame in available else None),
@@ -184,6 +184,9 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
     if twist is not None:
         # The bones' fitted roll: the armature, BVH and FBX carry the motion the bind fits.
         result.extras["twist"] = twist
+    # The mesh that is bound: the rest frame's captured surface in the rest shape the bind fits.
+    import trimesh
+    rest_mesh = trimesh.Trimesh(bound, rest_mesh.faces, process=False)
     pose = solve_pose(result)
     yield Progress("skinning", 1, 1, f"skinning weights fitted to {len(fit)} captured frames",
                    fraction("skinning", 1, 1))

@@ -165,14 +165,14 @@ def test_bind_of_a_synthetic_capture_holds():
             messages.append(message)
             assert 0 < done <= total
         except StopIteration as stop:
-            weights, twist, rot, trans = stop.value
+            weights, twist, rot, trans, verts = stop.value
             break
     assert len(messages) >= 16
     assert np.all(weights >= 0) and np.allclose(weights.sum(axis=1), 1.0)
     result.extras["twist"] = twist
     assert np.allclose(refine.bone_motions(result)[1], rot, atol=1e-9)
     assert np.array_equal(result.positions, positions)
-    verts = np.asarray(rest.vertices)
+    assert verts.shape == np.shape(rest.vertices)
     for f in (3, 7, 11, 15):                                 # frames not among the fitted
         posed = refine.skin(verts, weights, rot[f], trans[f])
         mesh = trimesh.Trimesh(posed, rest.faces, process=False)
@@ -317,3 +317,33 @@ def test_surface_targets_return_the_normals_of_the_points_they_pick():
     assert np.allclose(normals[found], cloud[1][idx])
     mesh_normals = refine._vertex_normals(posed, faces)
     assert np.all(np.sum(normals[found] * mesh_normals[found], axis=1) > 0)
+
+
+def test_rest_shape_fit_brings_back_a_misplaced_rest_surface():
+    """fit_rest_shape: frames posed from a rest shape that the given rest mesh misses by a known
+    bump along its normals (a sleeve lying out on every frame but the rest one) bring the rest
+    shape back to it, each vertex moved along its normal only; a strong pull toward the given
+    positions keeps them."""
+    verts, faces = _tube(40, 24)
+    weights = _true_weights(verts)
+    normals = refine._vertex_normals(verts, faces)
+    bump = 0.03 * np.exp(-((verts[:, 0] - 0.5) / 0.25) ** 2)
+    true_rest = verts + bump[:, None] * normals
+    rot, trans = _bends([0, 25, 50, 75])
+    clouds, trees = [], []
+    for f in range(len(rot)):
+        posed = refine.skin(true_rest, weights, rot[f], trans[f])
+        cloud = refine._surface_samples(trimesh.Trimesh(posed, faces, process=False), 20000, f)
+        clouds.append(cloud)
+        trees.append(cKDTree(cloud[0]))
+    fitted = refine.fit_rest_shape(verts, faces, weights, rot, trans, clouds, trees, height=2.0,
+                                   rounds=4, prior=0.1)
+    miss_before = np.linalg.norm(true_rest - verts, axis=1)
+    miss_after = np.linalg.norm(true_rest - fitted, axis=1)
+    on_bump = bump > 0.5 * bump.max()
+    assert miss_after[on_bump].mean() < 0.25 * miss_before[on_bump].mean()
+    assert miss_after.mean() < 0.35 * miss_before.mean()
+    assert np.abs(np.cross(fitted - verts, normals)).max() < 1e-9
+    held = refine.fit_rest_shape(verts, faces, weights, rot, trans, clouds, trees, height=2.0,
+                                 rounds=4, prior=1e3)
+    assert np.linalg.norm(held - verts, axis=1).max() < 0.05 * bump.max()

@@ -24,9 +24,15 @@ axes, which the joints alone do not observe. So:
 4. **Roll on every frame** (:func:`fit_frames_twist`): with those weights, the roll of
    every :data:`ROLL_EVERY`-th frame fitted to that frame's captured surface (a few
    closest-point rounds), the angles interpolated between.
-5. :func:`core.output.refine.relax_stretch` on every frame with those motions: no face of the
-   bound mesh is pulled into a long triangle (few edges are left to even out here).
-6. The rolls go into the result as ``extras["twist"]`` (:func:`twist_extras`), the roll
+5. **Rest shape** (:func:`core.output.refine.fit_rest_shape`): with those weights and every
+   frame's roll, each rest vertex moved along its normal to where the skinning carries it
+   nearest the fitted frames' surfaces, held toward its captured position (:data:`REST_PRIOR`):
+   the rest frame is one sample of how the skin sits on the bones, and every posed frame
+   inherits where it differs from the others.
+6. :func:`core.output.refine.relax_stretch` on every frame with those motions: no face of the
+   bound mesh is pulled into a long triangle against its rest shape (:data:`TEAR`,
+   :data:`TEAR_RINGS`).
+7. The rolls go into the result as ``extras["twist"]`` (:func:`twist_extras`), the roll
    reference :func:`core.output.bvh_export.solve_pose` reads, so the keyed armature, the BVH,
    the FBX and the bind carry one motion. The joints' positions are not touched.
 
@@ -108,6 +114,38 @@ TEAR = 3.0
 #: every third, 1.33% H mean chamfer both; samba every third 1.10% H, every second 1.16% H,
 #: with the other settings of that run; a third of the frames loaded).
 ROLL_EVERY = 3
+
+
+#: Closest-point rounds of the rest shape's fit (:func:`core.output.refine.fit_rest_shape`),
+#: on the fitted frames with every frame's roll (scored as ``bench/bench_bind.py`` on the
+#: result files of ``main`` d8ca27e, weights smoothed WEIGHT_SMOOTH steps, clamp of 8 rings:
+#: samba 1.047 -> 1.003% H mean chamfer, crane 1.125 -> 1.074% H; fitted before the roll
+#: instead, so that the roll sees it: samba 1.018, crane 1.098; with 3 smoothing steps, along
+#: the normal samba 1.014, crane 1.072, the vertex free to move along the surface too 1.016,
+#: 1.082 and an edge of the rest shape 2.6x its captured length, against 1.9x). 0 leaves the
+#: captured rest frame.
+REST_ROUNDS = 4
+
+#: Pull of a rest vertex toward its captured position, per frame it has a target, against one
+#: frame's miss across the surface (a first form of the fit, run after the whole bind with the
+#: step free in 3D and no clamp after it, samba / crane: 0.5 -> 1.020 / 1.076% H mean chamfer,
+#: 12 / 8 faces beyond 3x on the worst scored frame; 0.2 -> 1.016 / 1.067% H, 76 / 38 faces).
+REST_PRIOR = 0.5
+
+#: Laplacian steps smoothing the weights after each of the fit's rounds
+#: (:func:`core.output.refine.refine_weights`' ``smooth_steps``). Samba / crane mean chamfer:
+#: 1 step 1.087 / -, 3 steps 1.061 / 1.129, 6 steps 1.047 / 1.125% H (fewer steps fit the 24
+#: frames closer and the others worse).
+WEIGHT_SMOOTH = 6
+
+#: Rings the tear clamp may widen a torn region by (:func:`core.output.refine.relax_stretch`'s
+#: ``max_rings``): the trade between tears and chamfer. With the rest shape fitted, faces beyond
+#: 3x of the bound rest shape on any of the 175 frames / mean chamfer: 8 rings samba 23 /
+#: 1.003% H, crane 26 / 1.074% H; 12 rings samba 21 / 1.017, crane 8 / 1.096; 16 rings samba
+#: 10 / 1.033-1.04 (the skirt's hem against the right shin, which the captured surface itself
+#: stretches beyond 3x), crane 0 / 1.118-1.13 (the bind before the rest shape, 8 rings: samba
+#: 23 / 1.061, crane 10 / 1.129). Kept at 16: no tear on crane at its previous chamfer.
+TEAR_RINGS = 16
 
 
 def segment_by_motion(vertices, faces, rotation, translation, clouds, trees, height: float,
@@ -278,13 +316,18 @@ def twist_angles(rotation, reference, axes, bones) -> np.ndarray:
 def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int = 6,
              candidates: int = 10, twist: bool = True, roll_every: int = ROLL_EVERY,
              samples: int = SURFACE_SAMPLES, workers: int = 1,
-             segment_every: int = SEGMENT_EVERY, tangential: float = TANGENTIAL):
+             segment_every: int = SEGMENT_EVERY, tangential: float = TANGENTIAL,
+             rest_rounds: int = REST_ROUNDS, rest_prior: float = REST_PRIOR,
+             smooth_steps: int = WEIGHT_SMOOTH, tear_rings: int = TEAR_RINGS):
     """The bind of a result's rest mesh, as a generator of progress.
 
-    Yields ``(done, total, message)`` and returns ``(weights, twist, rotation, translation)``:
-    the (V, B) weights (bones in :func:`core.output.bvh_export.solve_pose` order), the result's
-    new ``extras["twist"]`` (None when ``twist`` is off) and the (F, B, ...) bone motions of every
-    result frame that the armature with that twist carries.
+    Yields ``(done, total, message)`` and returns
+    ``(weights, twist, rotation, translation, rest_vertices)``: the (V, B) weights (bones in
+    :func:`core.output.bvh_export.solve_pose` order), the result's new ``extras["twist"]``
+    (None when ``twist`` is off), the (F, B, ...) bone motions of every result frame that the
+    armature with that twist carries, and the (V, 3) rest shape the weights bind (the rest
+    mesh's vertices moved by :func:`core.output.refine.fit_rest_shape`; the captured ones when
+    no frame was fitted or ``rest_rounds`` is 0).
 
     Parameters
     ----------
@@ -310,6 +353,14 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         Threads of the closest-point queries (the batch command's ``--jobs``; -1 all cores).
     segment_every : int
         The segmentation uses every this many of the fitted frames.
+    tangential : float
+        :data:`TANGENTIAL`, for the weights and the rest shape.
+    rest_rounds, rest_prior : int, float
+        :data:`REST_ROUNDS` and :data:`REST_PRIOR`.
+    smooth_steps : int
+        :data:`WEIGHT_SMOOTH`.
+    tear_rings : int
+        :data:`TEAR_RINGS`.
     """
     pose, rotation, translation = refine.bone_motions(result)
     vertices = np.asarray(rest_mesh.vertices, dtype=float)
@@ -324,8 +375,8 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
     roll_rows = [f for f in range(n_frames) if f != pose.rest_index
                  and (f % step == step // 2 or f == n_frames - 1)] if len(bones) else []
     # Progress: each surface loaded (fitted frames, then the roll's), the segmentation, each
-    # weight round, the stretch relaxation.
-    total = len(fit_frames) + len(roll_rows) + 3 + int(iterations)
+    # weight round, the stretch relaxation, the rest shape, the clamp.
+    total = len(fit_frames) + len(roll_rows) + 4 + int(iterations)
     done = 0
     surfaces, rows, clouds = [], [], []
     for frame in fit_frames:
@@ -350,6 +401,7 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
             iterations=iterations, candidates=candidates, bone_distance=bone_distance,
             twist=(bones, heads[rows], axes[rows]) if len(bones) else None,
             clouds=clouds, trees=trees, workers=workers, tangential=float(tangential),
+            smooth_steps=int(smooth_steps),
             return_motions=True)
         start = done
         weights, fit_rot, fit_trans = yield from relay(fitting, lambda round_, rounds: (
@@ -397,13 +449,21 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         angles = np.stack([np.interp(np.arange(n_frames), known, angles[:, k])
                            for k in range(len(bones))], axis=1)
         rot_out, trans_out = with_twist(rotation, translation, heads, axes, angles, bones)
+    if surfaces and rest_rounds > 0:
+        # The rest shape, with the weights and every frame's roll; the clamp below measures
+        # the tears against it (the rest edge lengths of the mesh that is bound).
+        vertices = refine.fit_rest_shape(vertices, faces, weights, rot_out[rows],
+                                         trans_out[rows], clouds, trees, height,
+                                         rounds=int(rest_rounds), prior=float(rest_prior),
+                                         tangential=float(tangential), workers=workers)
+        yield total - 1, total, f"rest shape fitted to {len(surfaces)} captured frames"
     if not surfaces:
         weights = refine.relax_stretch(vertices, faces, weights, rot_out, trans_out)
     # The clamp on every frame: only edges torn by the issue's own measure, each such region
     # blended harmonically and widened a ring every round it stays torn (the averaging before
     # the roll left few of them; this one costs almost no chamfer where it acts).
     weights = refine.relax_stretch(vertices, faces, weights, rot_out, trans_out, limit=TEAR,
-                                   harmonic=True, grow_after=1)
+                                   harmonic=True, grow_after=1, max_rings=int(tear_rings))
     yield total, total, "stretched faces relaxed on every frame"
     new_twist = twist_extras(result, pose, rot_out, bones) if len(bones) and surfaces else None
-    return weights, new_twist, rot_out, trans_out
+    return weights, new_twist, rot_out, trans_out, vertices

@@ -25,7 +25,9 @@ bone update, free, about the head, or the roll about the bone's axis only, which
 joint); :func:`carried_distances` measures how far each bone carries each vertex from the
 captured surfaces (the segmentation of :mod:`core.output.bind`), and :func:`backward_targets`
 adds the captured surface's pull on its nearest vertices (tried; samba 1.35 -> 1.34% H, not
-used by the bind).
+used by the bind; again with point-to-plane weights: samba 1.061 -> 1.056, crane 1.129 ->
+1.123% H). :func:`fit_rest_shape` fits the rest positions the weights bind to the frames (the
+same closest points, the weights and motions held).
 
 :func:`stretched_faces` finds faces whose edges grow beyond a factor of their rest length and
 :func:`chamfer` measures a posed mesh against a captured surface; ``bench/bench_bind.py`` prints
@@ -791,3 +793,92 @@ def iter_refine_weights(vertices, faces, weights, rotation, translation, surface
     if return_motions:
         return weights, rotation, translation
     return weights
+
+
+def fit_rest_shape(vertices, faces, weights, rotation, translation, clouds, trees,
+                   height: float, rounds: int = 3, prior: float = 0.5, smooth_steps: int = 3,
+                   max_distance: float = 0.05, tangential: float = 1.0, anchor=None,
+                   workers: int = 1, along_normal: bool = True) -> np.ndarray:
+    """Rest positions (V, 3) of the bound mesh fitted to the captured frames: each vertex
+    moved in the rest frame so that the skinning carries it nearer the frames' surfaces.
+
+    The rest frame's captured surface is one sample of how the skin sits on the bones: where it
+    sits otherwise than on the other frames (a joint estimated a little off on that frame,
+    cloth lying differently), every frame the bind poses inherits the difference. With the
+    weights and the bone motions held, a posed vertex is affine in its rest position,
+    ``p_f = A_f x + c_f`` with ``A_f = sum_b w_b R_fb``, so each round (closest points with
+    agreeing normals on every frame, as :func:`refine_weights`) is one small least-squares
+    problem per vertex over the frames: the misses measured as the weight fit measures them
+    (across the target's surface fully, along it by ``tangential``), a pull of ``prior`` per
+    frame with a target toward the ``anchor`` (the captured rest position), the step taken along
+    the rest normal only (``along_normal``: the closest points say how far the surface is, not
+    where along it a vertex belongs, and a step along the surface skews the rest faces), then
+    the steps smoothed ``smooth_steps`` Laplacian steps so neighbours move together.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float array
+        The rest mesh (the start; also the anchor unless ``anchor`` is given).
+    faces : (T, 3) int array
+    weights : (V, B) float array
+    rotation, translation : (F, B, 3, 3), (F, B, 3) float arrays
+        The bone motions of the frames of ``clouds``.
+    clouds, trees : sequences of length F
+        :func:`_surface_samples` of each frame and a ``cKDTree`` of its points.
+    height : float
+        Body height H (``max_distance`` is in H, as :func:`refine_weights`).
+    rounds, prior, smooth_steps, max_distance, tangential, along_normal
+        As above (``prior`` > 0).
+    anchor : (V, 3) float array, optional
+    workers : int
+        Threads of the closest-point queries.
+
+    Returns
+    -------
+    (V, 3) float array
+    """
+    if not prior > 0:
+        raise InputError(f"rest shape: the pull toward the captured rest frame must be > 0, "
+                         f"not {prior}")
+    rest = np.array(vertices, dtype=float, copy=True)
+    anchor = rest.copy() if anchor is None else np.asarray(anchor, dtype=float)
+    weights = np.asarray(weights, dtype=float)
+    n_v = len(rest)
+    blend = np.einsum("vb,fbij->fvij", weights, rotation)                 # A_f (F, V, 3, 3)
+    adj = vertex_adjacency(n_v, faces)
+    degree = np.asarray(adj.sum(axis=1)).ravel()
+    mean_op = sparse.diags(np.where(degree > 0, 1.0 / np.maximum(degree, 1), 0.0)) @ adj
+    limit = max_distance * height
+    eye = np.eye(3)
+    rest_normals = _vertex_normals(anchor, faces)
+    for _ in range(int(rounds)):
+        posed = pose_frames(rest, weights, rotation, translation)
+        normals = _vertex_normals(posed, faces)
+        lhs = np.zeros((n_v, 3, 3))
+        rhs = np.zeros((n_v, 3))
+        count = np.zeros(n_v)
+        for f in range(len(clouds)):
+            target, t_normal = surface_targets(posed[f], faces, clouds[f], trees[f], limit,
+                                               normals=normals[f], workers=workers,
+                                               return_normals=True)
+            seen = np.isfinite(target[:, 0])
+            nrm = np.where(seen[:, None], np.nan_to_num(t_normal), 0.0)
+            nn = nrm[:, :, None] * nrm[:, None, :]
+            metric = nn + tangential ** 2 * (eye - nn)                  # P^T P of the fit
+            a_m = np.matmul(np.swapaxes(blend[f], 1, 2), metric) * seen[:, None, None]
+            lhs += np.matmul(a_m, blend[f])
+            rhs += np.einsum("vij,vj->vi", a_m, np.where(seen[:, None], target - posed[f], 0.0))
+            count += seen
+        lhs += (prior * np.maximum(count, 1.0))[:, None, None] * eye
+        rhs += (prior * count)[:, None] * (anchor - rest)
+        if along_normal:
+            # The same problem restricted to x + s n: one unknown s per vertex (smoothed as a
+            # number, so the step stays on the normal).
+            step = (np.einsum("vi,vi->v", rest_normals, rhs)
+                    / np.einsum("vi,vij,vj->v", rest_normals, lhs, rest_normals))[:, None]
+        else:
+            step = np.linalg.solve(lhs, rhs[..., None])[..., 0]
+        for _ in range(int(smooth_steps)):
+            step = np.where((degree > 0)[:, None], 0.5 * step + 0.5 * (mean_op @ step), step)
+        rest += rest_normals * step if along_normal else step
+    return rest
