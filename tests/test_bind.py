@@ -322,8 +322,8 @@ def test_surface_targets_return_the_normals_of_the_points_they_pick():
 def test_rest_shape_fit_brings_back_a_misplaced_rest_surface():
     """fit_rest_shape: frames posed from a rest shape that the given rest mesh misses by a known
     bump along its normals (a sleeve lying out on every frame but the rest one) bring the rest
-    shape back to it, each vertex moved along its normal only; a strong pull toward the given
-    positions keeps them."""
+    shape back to it, each vertex moved along its normal (smoothed with its neighbours') or
+    freely; a strong pull toward the given positions keeps them."""
     verts, faces = _tube(40, 24)
     weights = _true_weights(verts)
     normals = refine._vertex_normals(verts, faces)
@@ -343,7 +343,14 @@ def test_rest_shape_fit_brings_back_a_misplaced_rest_surface():
     on_bump = bump > 0.5 * bump.max()
     assert miss_after[on_bump].mean() < 0.25 * miss_before[on_bump].mean()
     assert miss_after.mean() < 0.35 * miss_before.mean()
-    assert np.abs(np.cross(fitted - verts, normals)).max() < 1e-9
+    step = fitted - verts
+    along = np.abs(np.einsum("vi,vi->v", step, normals))
+    across = np.linalg.norm(np.cross(step, normals), axis=1)
+    assert across[on_bump].mean() < 0.1 * along[on_bump].mean()        # smoothed normal steps
+    free = refine.fit_rest_shape(verts, faces, weights, rot, trans, clouds, trees, height=2.0,
+                                 rounds=4, prior=0.1, along_normal=False)
+    assert np.linalg.norm(true_rest - free, axis=1)[on_bump].mean() < \
+        0.25 * miss_before[on_bump].mean()
     held = refine.fit_rest_shape(verts, faces, weights, rot, trans, clouds, trees, height=2.0,
                                  rounds=4, prior=1e3)
     assert np.linalg.norm(held - verts, axis=1).max() < 0.05 * bump.max()

@@ -813,7 +813,8 @@ def fit_rest_shape(vertices, faces, weights, rotation, translation, clouds, tree
     frame with a target toward the ``anchor`` (the captured rest position), the step taken along
     the rest normal only (``along_normal``: the closest points say how far the surface is, not
     where along it a vertex belongs, and a step along the surface skews the rest faces), then
-    the steps smoothed ``smooth_steps`` Laplacian steps so neighbours move together.
+    the steps smoothed ``smooth_steps`` Laplacian steps so neighbours move together (so a step
+    leans where the normals turn).
 
     Parameters
     ----------
@@ -872,13 +873,16 @@ def fit_rest_shape(vertices, faces, weights, rotation, translation, clouds, tree
         lhs += (prior * np.maximum(count, 1.0))[:, None, None] * eye
         rhs += (prior * count)[:, None] * (anchor - rest)
         if along_normal:
-            # The same problem restricted to x + s n: one unknown s per vertex (smoothed as a
-            # number, so the step stays on the normal).
-            step = (np.einsum("vi,vi->v", rest_normals, rhs)
-                    / np.einsum("vi,vij,vj->v", rest_normals, lhs, rest_normals))[:, None]
+            # The same problem restricted to x + s n: one unknown s per vertex.
+            step = rest_normals * (np.einsum("vi,vi->v", rest_normals, rhs)
+                                   / np.einsum("vi,vij,vj->v", rest_normals, lhs,
+                                               rest_normals))[:, None]
         else:
             step = np.linalg.solve(lhs, rhs[..., None])[..., 0]
+        # The steps smoothed as vectors (smoothing the lengths along each vertex's own normal
+        # skews the rest faces where the normals turn: samba's largest edge of the rest shape
+        # 2.1x its captured length against 1.4x, crane 2.4x against 1.9x, and more tears).
         for _ in range(int(smooth_steps)):
             step = np.where((degree > 0)[:, None], 0.5 * step + 0.5 * (mean_op @ step), step)
-        rest += rest_normals * step if along_normal else step
+        rest += step
     return rest
