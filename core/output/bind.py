@@ -129,7 +129,10 @@ REST_ROUNDS = 4
 #: Pull of a rest vertex toward its captured position, per frame it has a target, against one
 #: frame's miss across the surface (a first form of the fit, run after the whole bind with the
 #: step free in 3D and no clamp after it, samba / crane: 0.5 -> 1.020 / 1.076% H mean chamfer,
-#: 12 / 8 faces beyond 3x on the worst scored frame; 0.2 -> 1.016 / 1.067% H, 76 / 38 faces).
+#: 12 / 8 faces beyond 3x on the worst scored frame; 0.2 -> 1.016 / 1.067% H, 76 / 38 faces;
+#: the bind as it is, 16 clamp rings: 0.5 -> 1.033 / 1.118% H, 10 / 0 faces beyond 3x on any
+#: frame, rest edges up to 1.4 / 1.9x their captured length; 0.25 -> 1.025 / 1.122% H, 12 / 2
+#: faces, 1.7 / 2.3x).
 REST_PRIOR = 0.5
 
 #: Laplacian steps smoothing the weights after each of the fit's rounds
