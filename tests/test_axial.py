@@ -67,6 +67,22 @@ def test_no_waist_on_a_plain_rod():
     assert axial.waist_arc([line], [occ], 1.0) is None
 
 
+def test_a_head_on_a_short_full_neck_gives_the_neck_where_the_trunk_begins():
+    # no waist: a head sphere sunk into a trunk wider than it; the sections grow from the
+    # head's straight into the trunk's, where the neck's base and the skull's meet
+    H, pitch = 1.0, 0.005
+    origin = np.array([-0.12, -0.12, -0.62])
+    c = origin + pitch * np.stack(np.meshgrid(*(np.arange(n) for n in (49, 49, 126)),
+                                              indexing="ij"), -1)
+    in_head = np.linalg.norm(c - [0.0, 0.0, -0.055], axis=-1) < 0.055
+    in_trunk = (np.hypot(c[..., 0], c[..., 1]) < 0.09) & (c[..., 2] < -0.075) & (c[..., 2] > -0.60)
+    occ = perg.Occupancy(origin, pitch, in_head | in_trunk)
+    line = np.array([[0, 0, 0.0], [0, 0, -0.6]], float)
+    waist = axial.waist_arc([line], [occ], H)
+    assert waist is not None
+    assert 0.07 * H <= waist <= 0.085 * H
+
+
 
 @pytest.mark.parametrize("shape", ["slim", "heavy"])
 @pytest.mark.parametrize("abduction", [8.0, 0.0])

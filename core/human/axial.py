@@ -29,6 +29,10 @@ from scipy import ndimage
 WAIST_WINDOW = (0.06, 0.24)
 #: The waist must be at most this fraction of the head's largest depth above it.
 WAIST_CONTRAST = 0.85
+#: Where no waist shows (a short, full neck), the sections grow from the head's straight into
+#: the trunk's: the first section this much wider than the head's crown (its widest within
+#: ``WAIST_WINDOW[0]`` of the top) marks the neck, as the waist would.
+HEAD_EXIT = 1.1
 #: Half the neck segment's length, in body heights (Winter's neck 0.05 H; mocap skeletons
 #: place the neck's base lower, up to 0.062 H).
 HALF_NECK = 0.028
@@ -207,7 +211,7 @@ def waist_arc(path_points, occupancies, height: float):
         The median over the frames of the waist's arc position, None where no frame shows a
         waist clearly thinner than the head above it.
     """
-    found = []
+    found, exits = [], []
     for points, occupancy in zip(path_points, occupancies):
         s, radii = radius_profile(points, occupancy, height, occupancy.pitch)
         window = s >= WAIST_WINDOW[0] * height
@@ -215,12 +219,19 @@ def waist_arc(path_points, occupancies, height: float):
             continue
         k = int(np.argmin(np.where(window, radii, np.inf)))
         head = float(radii[:k + 1].max())
-        if head <= 0 or radii[k] > WAIST_CONTRAST * head:
+        if head > 0 and radii[k] <= WAIST_CONTRAST * head:
+            found.append(float(s[k]))
             continue
-        found.append(float(s[k]))
-    if not found:
-        return None
-    return float(np.median(found))
+        # no waist: the neck is where the sections grow past the head's into the trunk's
+        crown = float(radii[~window].max())
+        wider = np.flatnonzero(window & (radii > HEAD_EXIT * crown))
+        if crown > 0 and len(wider):
+            exits.append(float(s[wider[0]]))
+    if found:
+        return float(np.median(found))
+    if exits:
+        return float(np.median(exits))
+    return None
 
 
 def axial_arcs(waist: float, height: float, hips_arc: float, spine_fractions) -> dict:
