@@ -9,8 +9,8 @@ integration; motion = frames outside the coherent intervals and the skeleton fit
 the structure stage's CPU seconds in the main process (its workers, which take the
 deformation order's independent branches and the pose similarity, not counted: on a busy
 machine CPU seconds say more than wall seconds), the peak resident memory summed over all
-processes, and the per-frame stage medians (seconds
-on one worker core) with the per-frame time over the vertex count.
+processes, the CPU seconds of the whole run (main process and workers), and the per-frame stage
+medians (wall and CPU seconds on one worker) with the per-frame time over the vertex count.
 
 Cases (real captures are not in the repository: give their folder with ``--real``):
 samba, crane, pdance, horse-gallop (Vlasic et al.; Y up) and elephant-gallop (Sumner and Popovic;
@@ -73,7 +73,9 @@ def run_child(spec: dict) -> dict:
             order.append(progress.stage)
         last[progress.stage] = time.perf_counter()
         last_cpu[progress.stage] = time.process_time()
-    end = time.perf_counter()
+    end, end_cpu = time.perf_counter(), time.process_time()
+    import resource
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
     # A stage runs from the previous stage's last report to its own last report.
     stage_s, stage_cpu, before, before_cpu = {}, {}, start, start_cpu
     for stage in order:
@@ -83,12 +85,17 @@ def run_child(spec: dict) -> dict:
     structures = output.structures
     per_frame = {k: float(np.median([s.timings.get(k, 0.0) for s in structures]))
                  for k in FRAME_STAGES}
+    per_frame_cpu = {k: float(np.median([getattr(s, "cpu_timings", {}).get(k, 0.0)
+                                         for s in structures])) for k in FRAME_STAGES}
     verts = [s.n_vertices for s in structures]
     return {"frames": len(structures), "seconds": end - start, "stages": stage_s,
-            "stages_cpu": stage_cpu,
-            "per_frame": per_frame, "vertices": float(np.median(verts)),
+            "stages_cpu": stage_cpu, "cpu": end_cpu - start_cpu,
+            "workers_cpu": children.ru_utime + children.ru_stime,
+            "per_frame": per_frame, "per_frame_cpu": per_frame_cpu, "vertices": float(np.median(verts)),
             "joints": len(output.result.joint_names),
-            "frame_total": float(np.median([sum(s.timings.values()) for s in structures]))}
+            "frame_total": float(np.median([sum(s.timings.values()) for s in structures])),
+            "frame_total_cpu": float(np.median([sum(getattr(s, "cpu_timings", {}).values())
+                                                for s in structures]))}
 
 
 # ------------------------------------------------------------------ parent: memory sampling
@@ -247,13 +254,21 @@ def main(argv=None) -> int:
               f"{st.get('motion', 0):>9.1f}{r['peak_mb']:>9.0f}{r['joints']:>7}", flush=True)
         rows.append((case, r))
     if rows:
-        print("\nper frame, median seconds on one worker core:")
-        print(f"{'case':<17}{'verts':>7}" + "".join(f"{k:>10}" for k in FRAME_STAGES)
-              + f"{'total':>9}{'s/10k v':>9}")
+        print("\nCPU seconds of the whole run: main process, worker processes (pool workers "
+              "that ended), sum")
         for case, r in rows:
-            pf = r["per_frame"]
-            print(f"{case:<17}{r['vertices']:>7.0f}" + "".join(f"{pf[k]:>10.4f}" for k in FRAME_STAGES)
-                  + f"{r['frame_total']:>9.3f}{1e4 * r['frame_total'] / r['vertices']:>9.3f}")
+            print(f"{case:<17}{r['cpu']:>9.1f}{r['workers_cpu']:>9.1f}"
+                  f"{r['cpu'] + r['workers_cpu']:>9.1f}")
+        for label, key, total in (("wall", "per_frame", "frame_total"),
+                                  ("CPU", "per_frame_cpu", "frame_total_cpu")):
+            print(f"\nper frame, median {label} seconds on one worker:")
+            print(f"{'case':<17}{'verts':>7}" + "".join(f"{k:>10}" for k in FRAME_STAGES)
+                  + f"{'total':>9}{'s/10k v':>9}")
+            for case, r in rows:
+                pf = r[key]
+                print(f"{case:<17}{r['vertices']:>7.0f}"
+                      + "".join(f"{pf[k]:>10.4f}" for k in FRAME_STAGES)
+                      + f"{r[total]:>9.3f}{1e4 * r[total] / r['vertices']:>9.3f}")
     if real is not None and "samba" in cases and os.path.exists(args.dembones_python):
         db = dembones(args.dembones_python, real / "samba")
         samba = dict(rows).get("samba")

@@ -5,6 +5,7 @@ import pytest
 import trimesh
 
 from core.errors import InputError
+from core.capture import surface
 from core.capture.surface import (clean_mesh, decimate, fill_small_holes, largest_component,
                           mesh_from_field, voxel_remesh)
 
@@ -91,3 +92,51 @@ def test_decimation_keeps_closed_shape():
     assert d.volume == pytest.approx(s.volume, rel=0.02)
     out = clean_mesh(s, vertex_budget=5000)
     assert len(out.vertices) <= 5000 and out.is_watertight
+
+
+def _general_path(mesh):
+    return surface._repaired(mesh, True, 20000, "mesh", 64)
+
+
+@pytest.mark.parametrize("inverted", [False, True])
+def test_closed_mesh_short_cut_is_the_general_path(inverted):
+    """A clean closed surface skips trimesh's cleanup and split: the same vertices and faces, in
+    the same order, as the general path gives (faces turned outward when they face in)."""
+    mesh = trimesh.creation.capsule(height=0.5, radius=0.1, count=[24, 24])
+    if inverted:
+        mesh = trimesh.Trimesh(mesh.vertices, mesh.faces[:, ::-1], process=False)
+    given = surface._closed_as_given(mesh)
+    assert given is not None
+    general = _general_path(mesh)
+    np.testing.assert_array_equal(given[0].vertices, general.vertices)
+    np.testing.assert_array_equal(given[0].faces, general.faces)
+    assert given[1] == pytest.approx(general.volume, rel=1e-12)
+    assert general.volume > 0
+    out = surface.clean_mesh(mesh)
+    np.testing.assert_array_equal(out.faces, general.faces)
+    assert out.metadata["pieces"] == 1
+
+
+def test_closed_mesh_short_cut_leaves_the_rest_to_the_general_path():
+    """Open, two-piece, duplicated-vertex, repeated-face and badly wound meshes are not taken."""
+    ball = trimesh.creation.icosphere(subdivisions=2)
+    v, f = np.asarray(ball.vertices), np.asarray(ball.faces)
+    cases = {
+        "open": trimesh.Trimesh(v, f[1:], process=False),
+        "two pieces": trimesh.Trimesh(np.vstack([v, v + 3.0]), np.vstack([f, f + len(v)]),
+                                      process=False),
+        # vertex 0 repeated (the faces use the copy): the cleanup would merge it
+        "duplicate vertex": trimesh.Trimesh(np.vstack([v, v[:1]]),
+                                            np.where(f == 0, np.where(np.arange(len(f))[:, None]
+                                                                      % 2 == 0, 0, len(v)), f),
+                                            process=False),
+        "repeated face": trimesh.Trimesh(v, np.vstack([f, f[:1]]), process=False),
+        "one face flipped": trimesh.Trimesh(v, np.vstack([f[:1, ::-1], f[1:]]), process=False),
+        "unused vertex": trimesh.Trimesh(np.vstack([v, [[5.0, 5, 5]]]), f, process=False),
+    }
+    for name, mesh in cases.items():
+        assert surface._closed_as_given(mesh) is None, name
+    # and the general path still gives one closed outward surface for each
+    for name, mesh in cases.items():
+        out = surface.clean_mesh(mesh)
+        assert out.is_watertight and out.volume > 0, name

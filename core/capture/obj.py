@@ -154,7 +154,11 @@ def read_obj(path: str):
         fbuf = np.where(char & (last == token), np.uint8(_SPACE), fbuf)
     if np.any((fbuf == _DOT) | (fbuf == _MINUS)):
         return None  # relative or non-integer indices
-    faces = parse_numbers(fbuf)
+    # Indices are plain integers: numpy's integer text parser (it stops at the first token
+    # that is not one, which the counts below then show).
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        faces = np.fromstring(fbuf.tobytes(), dtype=np.int64, sep=" ")
     nv, nf = int(is_v.sum()), int(is_f.sum())
     if verts is None or faces is None or nv == 0 or nf == 0:
         return None

@@ -95,6 +95,66 @@ def _basic_cleanup(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return mesh
 
 
+def _closed_as_given(mesh: trimesh.Trimesh) -> tuple | None:
+    """``(mesh, volume)``: the mesh oriented outward and its volume when it already is one
+    clean closed surface, else None.
+
+    What :func:`clean_mesh` would return for such a mesh before its vertex budget (the same
+    vertices and faces in the same order; faces reversed when the volume is negative), with one
+    sort of the directed edges instead of trimesh's cleanup, component split, watertight test
+    and mass properties (each of which sorts or hashes the edges again: most of a frame's
+    load). "Clean" is exactly what ``_basic_cleanup`` leaves unchanged: every vertex used, no
+    two vertices equal at trimesh's merge precision, no face degenerate by trimesh's test or
+    repeated; "closed": every edge in exactly two faces in opposite directions (trimesh's
+    watertight and winding-consistent), the faces one edge-connected piece. Anything else
+    returns None and takes the general path.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    n, nf = len(verts), len(faces)
+    if nf < 4 or faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= n:
+        return None
+    if np.bincount(faces.ravel(), minlength=n).min() == 0:
+        return None
+    digits = trimesh.util.decimal_to_digits(trimesh.tol.merge)
+    grid = (verts * 10 ** digits).round().astype(np.int64)
+    if len(np.unique(trimesh.grouping.hashable_rows(grid))) != n:
+        return None
+    if len(np.unique(trimesh.grouping.hashable_rows(np.sort(faces, axis=1)))) != nf:
+        return None
+    tri = verts[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.sqrt((cross ** 2).sum(1))
+    if not trimesh.triangles.nondegenerate(tri, areas=area, height=trimesh.tol.merge).all():
+        return None
+    # Directed edges (a, b), (b, c), (c, a) as one key per undirected edge and a direction bit.
+    u = faces.ravel()
+    v = faces[:, [1, 2, 0]].ravel()
+    key = (np.minimum(u, v) * n + np.maximum(u, v)) * 2 + (u > v)
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    first, second = k[0::2], k[1::2]
+    if (len(k) % 2 or np.any(first >> 1 != second >> 1) or np.any(first & 1) or
+            not np.all(second & 1) or np.any(np.diff(first >> 1) == 0)):
+        return None
+    pair = order.reshape(-1, 2) // 3
+    graph = coo_matrix((np.ones(len(pair)), (pair[:, 0], pair[:, 1])), shape=(nf, nf))
+    if connected_components(graph, directed=False)[0] != 1:
+        return None
+    # Signed volume (divergence theorem); a volume near zero is left to the general path,
+    # which rejects it or repairs it with trimesh's own mass properties.
+    volume = float(np.einsum("ij,ij->", tri[:, 0], cross)) / 6.0
+    extent = float(np.ptp(verts, axis=0).max())
+    if not abs(volume) > 1e-9 * extent ** 3:
+        return None
+    if volume < 0:
+        faces = np.ascontiguousarray(faces[:, ::-1])
+    return trimesh.Trimesh(vertices=verts, faces=faces, process=False), abs(volume)
+
+
 def _is_closed(mesh: trimesh.Trimesh) -> bool:
     return bool(len(mesh.faces) >= 4 and mesh.is_watertight and mesh.is_winding_consistent)
 
@@ -201,6 +261,38 @@ def decimate(mesh: trimesh.Trimesh, vertex_budget: int) -> trimesh.Trimesh:
     return out
 
 
+def _repaired(mesh: trimesh.Trimesh, repair: bool, vertex_budget: int | None, source: str,
+              max_hole: int) -> trimesh.Trimesh:
+    """:func:`clean_mesh`'s general path before the vertex budget: cleaned, largest piece
+    kept (``metadata["pieces"]`` counts them), closed and oriented outward."""
+    out = _basic_cleanup(mesh)
+    if len(out.faces) == 0:
+        raise InputError(f"{source}: the mesh has only degenerate faces")
+    parts = out.split(only_watertight=False) if face_components(out) > 1 else [out]
+    pieces = 1
+    if len(parts) > 1:
+        if not repair:
+            raise InputError(f"{source}: the mesh has {len(parts)} separate parts")
+        pieces = count_pieces([m.area for m in parts])
+        out = max(parts, key=lambda m: m.area)
+    if not _is_closed(out):
+        if not repair:
+            raise InputError(f"{source}: the mesh is not closed (open or non-manifold edges)")
+        fixed = out.copy()
+        trimesh.repair.fix_winding(fixed)
+        fixed = _basic_cleanup(fill_small_holes(fixed, max_hole))
+        if not _is_closed(fixed):
+            extent = float(np.max(out.extents))
+            budget = vertex_budget or 20000
+            pitch = max(extent / 200.0, float(np.sqrt(out.area / budget)))
+            fixed = voxel_remesh(out, pitch=pitch, closing=2, source=source)
+        out = fixed
+    with np.errstate(invalid="ignore", divide="ignore"):  # a flat surface has no volume
+        out = _orient_outward(out)
+    out.metadata["pieces"] = pieces
+    return out
+
+
 def clean_mesh(mesh: trimesh.Trimesh, repair: bool = True, vertex_budget: int | None = 20000,
                source: str = "mesh", max_hole: int = 64) -> trimesh.Trimesh:
     """A frame's mesh as one closed, outward-oriented surface within the vertex budget.
@@ -226,30 +318,13 @@ def clean_mesh(mesh: trimesh.Trimesh, repair: bool = True, vertex_budget: int | 
         raise InputError(f"{source}: the mesh is empty (no faces)")
     if not np.all(np.isfinite(np.asarray(mesh.vertices))):
         raise InputError(f"{source}: the mesh has non-finite vertex coordinates")
-    out = _basic_cleanup(mesh)
-    if len(out.faces) == 0:
-        raise InputError(f"{source}: the mesh has only degenerate faces")
-    parts = out.split(only_watertight=False) if face_components(out) > 1 else [out]
-    pieces = 1
-    if len(parts) > 1:
-        if not repair:
-            raise InputError(f"{source}: the mesh has {len(parts)} separate parts")
-        pieces = count_pieces([m.area for m in parts])
-        out = max(parts, key=lambda m: m.area)
-    if not _is_closed(out):
-        if not repair:
-            raise InputError(f"{source}: the mesh is not closed (open or non-manifold edges)")
-        fixed = out.copy()
-        trimesh.repair.fix_winding(fixed)
-        fixed = _basic_cleanup(fill_small_holes(fixed, max_hole))
-        if not _is_closed(fixed):
-            extent = float(np.max(out.extents))
-            budget = vertex_budget or 20000
-            pitch = max(extent / 200.0, float(np.sqrt(out.area / budget)))
-            fixed = voxel_remesh(out, pitch=pitch, closing=2, source=source)
-        out = fixed
-    with np.errstate(invalid="ignore", divide="ignore"):  # a flat surface has no volume
-        out = _orient_outward(out)
+    pieces, volume = 1, None
+    given = _closed_as_given(mesh)
+    if given is not None:
+        out, volume = given
+    else:
+        out = _repaired(mesh, repair, vertex_budget, source, max_hole)
+        pieces = out.metadata.pop("pieces")
     if vertex_budget is not None and len(out.vertices) > vertex_budget:
         dec = decimate(out, vertex_budget)
         if not _is_closed(dec) or len(dec.split(only_watertight=False)) > 1:
@@ -260,8 +335,10 @@ def clean_mesh(mesh: trimesh.Trimesh, repair: bool = True, vertex_budget: int | 
                 pitch = max(np.sqrt(out.area / (0.8 * vertex_budget)), extent / 400)
                 dec = decimate(voxel_remesh(out, pitch=pitch, source=source), vertex_budget)
         out = _orient_outward(dec)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        volume = abs(out.volume)
+        volume = None
+    if volume is None:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            volume = abs(out.volume)
     if not volume > 0:
         raise InputError(f"{source}: the mesh encloses no volume")
     out.metadata["pieces"] = pieces  # the largest was kept; named when no structure is found

@@ -109,7 +109,10 @@ class FrameStructure:
     n_vertices : int
         Vertices of the analysed surface.
     timings : dict
-        Seconds per stage.
+        Seconds per stage (wall clock).
+    cpu_timings : dict
+        CPU seconds of the analysing process per stage (on a shared machine the wall seconds
+        also count the time spent waiting for a core).
     pieces : int
         Separate pieces of the frame's surface before the largest was kept (named when no
         structure is found).
@@ -128,8 +131,23 @@ class FrameStructure:
     bounds: np.ndarray
     n_vertices: int = 0
     timings: dict = field(default_factory=dict)
+    cpu_timings: dict = field(default_factory=dict)
     pieces: int = 1
     mrg: MultiResolutionSummary | None = None
+
+
+class _Clock:
+    """Wall and CPU seconds between laps, by stage."""
+
+    def __init__(self):
+        self.wall, self.cpu = {}, {}
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+
+    def lap(self, stage: str) -> None:
+        wall, cpu = time.perf_counter(), time.process_time()
+        self.wall[stage] = wall - self._wall
+        self.cpu[stage] = cpu - self._cpu
+        self._wall, self._cpu = wall, cpu
 
 
 def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame: int = 0,
@@ -155,37 +173,33 @@ def analyse_mesh(mesh: trimesh.Trimesh, params: ShapeParams | None = None, frame
     index into ``list(structure.perg.nodes)`` (-1 for none).
     """
     params = params or ShapeParams()
-    t = {}
-    t0 = time.perf_counter()
+    clock = _Clock()
     if len(mesh.vertices) < 4 or len(mesh.faces) < 4:
         raise InputError(f"{source}: the mesh is empty or degenerate")
     work = mesh
     if params.vertex_budget and len(mesh.vertices) > params.vertex_budget:
         work = decimate(mesh, params.vertex_budget)
-    t["decimate"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    clock.lap("decimate")
     mu = integral_geodesic(work, n_base=params.n_base)
-    t["geodesic"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    clock.lap("geodesic")
     mrg = build_mrg(work, mu, resolution=params.resolution, prune_area=params.prune_area,
                     prune_mu=params.prune_mu, prune_minima=params.prune_minima,
                     max_regions=params.max_graph, source=source)
-    t["reeb"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    clock.lap("reeb")
     pitch = float(np.max(work.extents)) / params.voxels
     occ = occupancy_from_mesh(work, pitch)
-    t["occupancy"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    clock.lap("occupancy")
     perg, labels, _ = build_perg(mrg, occ, base_level=params.base_level,
                                  refine_limbs=params.refine_limbs)
     genus = max(0, (2 - int(work.euler_number)) // 2)
     top = topology_of(perg, genus=genus)
-    t["perg"] = time.perf_counter() - t0
+    clock.lap("perg")
     occ.release()
     fs = FrameStructure(frame=int(frame), source=str(source), perg=perg,
                         topology=top, occupancy=occ, area=float(work.area),
                         bounds=np.asarray(work.bounds, dtype=float), n_vertices=len(work.vertices),
-                        timings=t, pieces=int(mesh.metadata.get("pieces", 1)),
+                        timings=clock.wall, cpu_timings=clock.cpu,
+                        pieces=int(mesh.metadata.get("pieces", 1)),
                         mrg=mrg.summary() if keep_mrg else None)
     if not keep_regions:
         return fs
@@ -345,11 +359,12 @@ def _analyse_index(i, capture=None, params=None, cache=None, key=None):
             return claimed
         lock = claimed
     try:
-        t0 = time.perf_counter()
+        clock = _Clock()
         mesh = capture.load(i)
-        load = time.perf_counter() - t0
+        clock.lap("load")
         fs = analyse_mesh(mesh, params, frame=capture.frames[i], source=capture.name(i))
-        fs.timings = {"load": load, **fs.timings}
+        fs.timings = {**clock.wall, **fs.timings}
+        fs.cpu_timings = {**clock.cpu, **fs.cpu_timings}
         _cache_write(cache, key, fs)
         return fs
     finally:
