@@ -1,5 +1,7 @@
 """Tests of core.kinematics.motion: one fixed skeleton fitted to every frame (sec. 2.5)."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -527,3 +529,64 @@ def test_surface_targets_draw_bone_samples_to_the_middle_of_their_surface():
     cloth = np.array([[0.2, 0.0, 0.5]])
     with_cloth, _ = motion.surface_targets(off, radii, np.vstack([surface, cloth]), 1.0)
     assert np.allclose(with_cloth, targets)
+
+
+class _FailingExecutor:
+    """An executor whose workers are gone: every result raises its ``lost`` error."""
+    lost = (RuntimeError,)
+
+    def __init__(self):
+        self.submitted = 0
+
+    def submit(self, fn, *args, key=None):
+        self.submitted += 1
+        return SimpleNamespace(result=lambda: (_ for _ in ()).throw(RuntimeError("gone")),
+                               cancel=lambda: None)
+
+    def cancel(self, futures):
+        pass
+
+
+def test_body_fit_chunks_in_workers_give_the_serial_fit(monkeypatch):
+    """The fit to the body runs its chunks of frames in a pool's workers (each with only its
+    frames' occupancies): the serial fit's answer; a pool that fails is finished here."""
+    from core.shape.frames import Occupancy
+    from core.workers import LocalExecutor, process_pool
+
+    F = 20
+    phi = np.linspace(0.0, 1.2, F)
+    cx = (0.3 ** 2 - 0.25 ** 2 + 0.45 ** 2) / (2 * 0.45)
+    rad = np.sqrt(0.3 ** 2 - cx ** 2)
+    el = np.stack([np.full(F, cx), rad * np.cos(phi), rad * np.sin(phi)], -1)
+    truth = np.stack([np.zeros((F, 3)), el, np.tile([0.45, 0.0, 0.0], (F, 1))], 1)
+    parents = np.array([-1, 0, 1])
+    w = np.ones((F, 3))
+    w[6:, 1] = 0
+    targets = truth.copy()
+    targets[6:, 1] = np.nan
+    pitch = 0.01
+    origin = np.array([-0.1, -0.25, -0.25])
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in (70, 50, 50)], indexing="ij"), -1)
+    pts = origin + pitch * idx.reshape(-1, 3)
+
+    def bodies():
+        return [Occupancy(origin, pitch, (_capsule_sdf(truth[f, :2], truth[f, 1:], 0.03)(pts)
+                                          < 0).reshape(70, 50, 50)) for f in range(F)]
+
+    monkeypatch.setattr(motion, "BODY_CHUNK", 6)          # four chunks
+    serial = motion.fit_motion(parents, targets, w, inside=bodies(), surface_weight=0.5)
+    pool = LocalExecutor(process_pool(2))
+    try:
+        pooled = motion.fit_motion(parents, targets, w, inside=bodies(), surface_weight=0.5,
+                                   executor=pool)
+    finally:
+        pool.close()
+    np.testing.assert_allclose(pooled.positions, serial.positions, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pooled.outside, serial.outside, rtol=0, atol=1e-12)
+    failing = _FailingExecutor()
+    rescued = motion.fit_motion(parents, targets, w, inside=bodies(), surface_weight=0.5,
+                                executor=failing)
+    assert failing.submitted == 3
+    np.testing.assert_array_equal(rescued.positions, serial.positions)
+    # the fit's own accuracy: the unseen elbow held by the body
+    assert np.linalg.norm(serial.positions[6:, 1] - truth[6:, 1], axis=-1).max() < 0.045

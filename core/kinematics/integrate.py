@@ -525,7 +525,24 @@ def _distance_order(n_frames: int, solved: np.ndarray) -> list:
 def kinematic_structure(structures, coherent, intervals, options, params, progress,
                         close_stage):
     """Steps 5-7 of the paper; a generator of progress returning the ``KinematicResult`` and
-    the index of its rest frame."""
+    the index of its rest frame. One pool of workers (``options.executor``, else a local
+    spawn pool) serves the intervals, the deformation's branches and the motion fit's chunks
+    of frames."""
+    executor, own = options.executor, False
+    if executor is None:
+        executor = _structure_pool(options.jobs)
+        own = executor is not None
+    try:
+        return (yield from _kinematic_structure(structures, coherent, intervals, options,
+                                                params, progress, close_stage, executor))
+    finally:
+        if own:
+            executor.close()
+
+
+def _kinematic_structure(structures, coherent, intervals, options, params, progress,
+                         close_stage, executor):
+    """:func:`kinematic_structure` with its pool (or None)."""
     frames = [s.frame for s in structures]
     n = len(structures)
     mode = options.topology
@@ -536,23 +553,15 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
     models = []
     coherent_runs = sorted((iv for iv in intervals if iv.coherent), key=lambda iv: iv.start)
     runs = [[i for i, f in enumerate(frames) if iv.start <= f <= iv.end] for iv in coherent_runs]
-    executor, own = options.executor, False
-    if executor is None:
-        executor = _structure_pool(options.jobs)
-        own = executor is not None
-    try:
-        for k, (iv, model) in enumerate(zip(coherent_runs, interval_models(
-                structures, runs, cluster_params, deform_params, executor))):
-            model.interval = iv
-            extend_ends_to_surface(model, structures)
-            model.named = name_interval(model, mode)
-            models.append(model)
-            yield progress("structure", k + 1, len(coherent_runs),
-                           f"piecewise structure of frames {iv.start}-{iv.end}: "
-                           f"{model.piece.n_articulations} joints from motion")
-    finally:
-        if own:
-            executor.close()
+    for k, (iv, model) in enumerate(zip(coherent_runs, interval_models(
+            structures, runs, cluster_params, deform_params, executor))):
+        model.interval = iv
+        extend_ends_to_surface(model, structures)
+        model.named = name_interval(model, mode)
+        models.append(model)
+        yield progress("structure", k + 1, len(coherent_runs),
+                       f"piecewise structure of frames {iv.start}-{iv.end}: "
+                       f"{model.piece.n_articulations} joints from motion")
     settle_naming(models, mode)
     for model in models:
         model.prepare_named(structures)
@@ -631,6 +640,7 @@ def kinematic_structure(structures, coherent, intervals, options, params, progre
     rest_index = _rest_index(options, frames, reference)
     fit = motion.fit_motion(parents, targets, weights,
                             inside=[s.occupancy for s in structures], rest_frame=rest_index,
+                            executor=executor,
                             **{"mirror": mirror_pairs(names), "surface_weight": SURFACE_WEIGHT,
                                **options.extra.get("motion", {})})
     yield progress("motion", 1, 1, "one skeleton fitted to every frame")

@@ -933,32 +933,76 @@ class _Problem:
         return r, d
 
 
-def _solve_in_chunks(prob, r, d, T, W, G, lam, r0, lam_r, iterations, chunk=48):
+def _solve_chunk(prob, r, d, T, W, G, lam, r0, lam_r, iterations):
+    """:meth:`_Problem.solve` of one chunk of frames (``prob.inside`` and ``prob.surface``
+    hold that chunk's entries); returns (r, d, worst outside distance per frame). Distance
+    fields built here are released afterwards; fields built before are kept."""
+    owners = [getattr(fn, "__self__", None) for fn in prob.inside]
+    fresh = [o is not None and hasattr(o, "release") and getattr(o, "_sdf", 1) is None
+             for o in owners]
+    r, d = prob.solve(r, d, T, W, G, lam, r0, lam_r, iterations)
+    worst = prob.inside_terms(r, d)[3]
+    for o, fr in zip(owners, fresh):
+        if fr:
+            o.release()
+    return r, d, worst
+
+
+#: Frames per chunk of the fit to the body: the distance fields of a chunk's frames are held at
+#: once (about 1 MB each on samba), and the chunks share out among the workers.
+BODY_CHUNK = 48
+
+
+def _solve_in_chunks(prob, r, d, T, W, G, lam, r0, lam_r, iterations, chunk=None,
+                     executor=None):
     """Solve with the body test a few frames at a time, releasing their distance fields.
 
     Returns (r, d, worst outside distance per frame). Distance fields that an ``inside`` object
     (e.g. ``core.shape.perg.Occupancy``) builds here are released after their chunk, so memory stays
-    bounded on long sequences; fields the caller had built before are kept.
+    bounded on long sequences; fields the caller had built before are kept. The chunks are
+    independent (every frame is its own problem): with an ``executor``
+    (``core.workers.Executor``) all but the first run in its workers meanwhile, each task
+    carrying only its own frames' bodies, and a chunk whose worker fails runs here. The same
+    chunks either way, so the same answer (to round-off where BLAS runs with another number of
+    threads in the workers).
     """
+    import copy
+
     F = len(r)
+    chunk = int(chunk or BODY_CHUNK)
     r, d = r.copy(), d.copy()
     worst = np.zeros(F)
     inside, surface = prob.inside, prob.surface
-    for s in range(0, F, chunk):
-        idx = np.arange(s, min(F, s + chunk))
-        owners = [getattr(fn, "__self__", None) for fn in (inside[f] for f in idx)]
-        fresh = [o is not None and hasattr(o, "release") and getattr(o, "_sdf", 1) is None
-                 for o in owners]
-        prob.inside = [inside[f] for f in idx]
-        if surface is not None:
-            prob.surface = [surface[f] for f in idx]
-        r[idx], d[idx] = prob.solve(r[idx], d[idx], T[idx], W[idx], G[idx], lam[idx], r0[idx],
-                                    lam_r[idx], iterations)
-        worst[idx] = prob.inside_terms(r[idx], d[idx])[3]
-        for o, fr in zip(owners, fresh):
-            if fr:
-                o.release()
-    prob.inside, prob.surface = inside, surface
+    chunks = [np.arange(s, min(F, s + chunk)) for s in range(0, F, chunk)]
+
+    def part(idx):
+        sub = copy.copy(prob)
+        sub.inside = [inside[f] for f in idx]
+        sub.surface = [surface[f] for f in idx] if surface is not None else None
+        return (sub, r[idx], d[idx], T[idx], W[idx], G[idx], lam[idx], r0[idx], lam_r[idx],
+                iterations)
+
+    futures = {}
+    try:
+        if executor is not None:
+            for c, idx in enumerate(chunks[1:], 1):
+                try:
+                    futures[c] = executor.submit(_solve_chunk, *part(idx))
+                except executor.lost:
+                    break
+        for c, idx in enumerate(chunks):
+            out = None
+            if c in futures:
+                try:
+                    out = futures.pop(c).result()
+                except executor.lost:
+                    out = None
+            if out is None:
+                out = _solve_chunk(*part(idx))
+            r[idx], d[idx], worst[idx] = out
+    finally:
+        if futures:
+            executor.cancel(list(futures.values()))
     return r, d, worst
 
 
@@ -1122,7 +1166,7 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
                iterations: int = 8, samples=(0.25, 0.5, 0.75, 1.0), inside_weight: float = 4.0,
                inside_step: Optional[float] = None, margin: float = 0.0,
                twist=None, despike: Optional[float] = 4.0, mirror=(),
-               rigid: bool = True, surface_weight: float = 0.0) -> MotionFit:
+               rigid: bool = True, surface_weight: float = 0.0, executor=None) -> MotionFit:
     """Fit one skeleton with fixed bone lengths to every frame (module docstring, steps 1-5).
 
     Parameters
@@ -1180,6 +1224,9 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
         the middle of the surface around it, at the radius measured around it in the rest
         frame (:func:`body_radii`), so a limb that touches the body stays where its surface is.
         0 disables it.
+    executor : core.workers.Executor, optional
+        Workers for the fit to the body (its chunks of frames are independent:
+        :func:`_solve_in_chunks`).
 
     Returns
     -------
@@ -1332,7 +1379,7 @@ def fit_motion(parents, targets, weights=None, inside: Optional[Sequence[Callabl
                 body.radii = body_radii(q_rest, body.surface[rest_frame])
                 body.w_surface = float(surface_weight) * wmean
         r, d, worst = _solve_in_chunks(body, r, d, final_T, final_W, prior_d, lam, final_r0,
-                                       final_lr, iterations)
+                                       final_lr, iterations, executor=executor)
     else:
         worst = np.full(F, np.nan)
         if final_T is not None:
