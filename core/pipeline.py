@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Generator
 
 import numpy as np
@@ -104,6 +104,19 @@ class _Fraction:
         self._since = now
 
 
+class FrameLoader:
+    """``load(frame_number)`` of a capture: the frame's cleaned surface, or None where the
+    capture has no such frame. Pickles with its capture, so workers load frames themselves."""
+
+    def __init__(self, capture):
+        self.capture = capture
+        self._index = {int(f): i for i, f in enumerate(capture.frames)}
+
+    def __call__(self, frame):
+        i = self._index.get(int(frame))
+        return None if i is None else self.capture.load(i)
+
+
 def open_source(options: PipelineOptions):
     """The capture object for the options: a given object, a mesh folder or a multi-view folder,
     with the frames x vertices guard checked (``check_size``) before any frame is analysed."""
@@ -163,24 +176,33 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
                    fraction("intervals", 1, 1))
     fraction.close("intervals")
 
-    result, rest_index = yield from integrate.kinematic_structure(
-        structures, coherent, intervals, options, params,
-        lambda stage, done, total, message: Progress(stage, done, total, message,
-                                                     fraction(stage, done, total)),
-        fraction.close)
+    # One pool of workers for the structure stage, the motion fit and the bind (a local spawn
+    # pool unless the options give an executor; its workers start on the first task).
+    pool = integrate._structure_pool(options.jobs) if options.executor is None else None
+    staged = replace(options, executor=pool) if pool is not None else options
+    try:
+        result, rest_index = yield from integrate.kinematic_structure(
+            structures, coherent, intervals, staged, params,
+            lambda stage, done, total, message: Progress(stage, done, total, message,
+                                                         fraction(stage, done, total)),
+            fraction.close)
 
-    rest_mesh = capture.load(rest_index)
-    fit = _refine_frames(result, capture, int(options.extra.get("refine_frames", REFINE_FRAMES)))
-    available = set(capture.frames)
-    weights, twist, _, _ = yield from relay(
-        bind.fit_bind(result, rest_mesh,
-                      lambda frame: (capture.load(capture.frames.index(frame))
-                                     if frame in available else None),
-                      fit, refine_height(rest_mesh),
-                      twist=bool(options.extra.get("refine_twist", True)),
-                      workers=int(options.jobs) if options.jobs and options.jobs > 0 else -1),
-        lambda done, total, message: Progress("skinning", done, total, message,
-                                              fraction("skinning", done, total)))
+        rest_mesh = capture.load(rest_index)
+        fit = _refine_frames(result, capture,
+                             int(options.extra.get("refine_frames", REFINE_FRAMES)))
+        # Workers of the bind load their own frames: only a capture opened here from files
+        # (a given capture object may not pickle, or may hold every frame in memory).
+        own_capture = not (hasattr(options.source, "load") and hasattr(options.source, "frames"))
+        weights, twist, _, _ = yield from relay(
+            bind.fit_bind(result, rest_mesh, FrameLoader(capture), fit, refine_height(rest_mesh),
+                          twist=bool(options.extra.get("refine_twist", True)),
+                          workers=int(options.jobs) if options.jobs and options.jobs > 0 else -1,
+                          executor=staged.executor if own_capture else None),
+            lambda done, total, message: Progress("skinning", done, total, message,
+                                                  fraction("skinning", done, total)))
+    finally:
+        if pool is not None:
+            pool.close()
     if twist is not None:
         # The bones' fitted roll: the armature, BVH and FBX carry the motion the bind fits.
         result.extras["twist"] = twist

@@ -1,5 +1,7 @@
 """The bind fitted to captured frames (core/output/bind.py and its pieces in refine.py)."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import trimesh
@@ -317,3 +319,66 @@ def test_surface_targets_return_the_normals_of_the_points_they_pick():
     assert np.allclose(normals[found], cloud[1][idx])
     mesh_normals = refine._vertex_normals(posed, faces)
     assert np.all(np.sum(normals[found] * mesh_normals[found], axis=1) > 0)
+
+
+class _LostExecutor:
+    """An executor whose workers are gone: every result raises its ``lost`` error."""
+    lost = (RuntimeError,)
+
+    def __init__(self):
+        self.submitted = 0
+
+    def submit(self, fn, *args, key=None):
+        self.submitted += 1
+        return SimpleNamespace(result=lambda: (_ for _ in ()).throw(RuntimeError("gone")),
+                               cancel=lambda: None)
+
+    def cancel(self, futures):
+        pass
+
+
+def _drain(steps):
+    while True:
+        try:
+            next(steps)
+        except StopIteration as stop:
+            return stop.value
+
+
+def test_roll_chunks_in_workers_give_the_serial_bind(monkeypatch):
+    """The roll's chunks of frames run in a pool's workers, which load their own frames
+    (``core.pipeline.FrameLoader`` of an in-memory capture): the serial bind's weights, twist
+    and motions; a pool that fails is finished here."""
+    from core.capture.meshes import MeshArraysCapture
+    from core.pipeline import FrameLoader
+    from core.synthetic import body
+    from core.workers import LocalExecutor, process_pool
+
+    result, canonical = _walk_result(12)
+    shape = body.Body(HEIGHT, voxel=HEIGHT / 40)
+    meshes = [shape.mesh(canonical[f - 1]) for f in result.frames]
+    capture = MeshArraysCapture(result.frames, [m.vertices for m in meshes],
+                                [m.faces for m in meshes])
+    load = FrameLoader(capture)
+    rest = load(1)
+    monkeypatch.setattr(bind, "ROLL_CHUNK", 2)                 # three chunks of roll frames
+
+    def run(executor=None):
+        return _drain(bind.fit_bind(result, rest, load, fit_frames=[1, 5, 9], height=HEIGHT,
+                                    roll_every=2, iterations=2, executor=executor))
+
+    serial = run()
+    pool = LocalExecutor(process_pool(2))
+    try:
+        pooled = run(pool)
+    finally:
+        pool.close()
+    lost = _LostExecutor()
+    rescued = run(lost)
+    assert lost.submitted == 2
+    assert serial[1] is not None
+    for got in (pooled, rescued):
+        for a, b in zip(got, serial):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    # the roll was fitted: the twist differs from the one the result had before (none)
+    assert np.abs(serial[1]).max() > 0

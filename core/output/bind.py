@@ -275,10 +275,41 @@ def twist_angles(rotation, reference, axes, bones) -> np.ndarray:
     return np.arctan2(np.einsum("fki,fki->fk", vee, axes[:, bones]), cos)
 
 
+def _roll_chunk(vertices, faces, weights, rows, rotation, translation, heads, axes, frames,
+                seeds, bones, height, samples, load, workers, cached=None):
+    """The roll of one chunk of frames (:func:`fit_frames_twist`), loading their surfaces.
+
+    ``rows`` are the frames' positions in the result, ``rotation`` ... ``axes`` theirs,
+    ``frames`` their frame numbers and ``seeds`` their surface samples' seeds; ``cached`` maps a
+    row to its (cloud, tree) already at hand. Returns ``(kept, rotation, translation)`` of the
+    rows that have a captured surface."""
+    at, kept, c_clouds, c_trees = [], [], [], []
+    for k, (row, frame, seed) in enumerate(zip(rows, frames, seeds)):
+        if cached is not None and row in cached:
+            cloud, tree = cached[row]
+        else:
+            surface = load(frame)
+            cloud = None if surface is None else refine._surface_samples(surface, samples,
+                                                                         seed=seed)
+            tree = None if cloud is None else cKDTree(cloud[0])
+        if cloud is not None:
+            at.append(k)
+            kept.append(row)
+            c_clouds.append(cloud)
+            c_trees.append(tree)
+    if not kept:
+        return [], None, None
+    rot, trans = fit_frames_twist(vertices, faces, weights, rotation[at], translation[at],
+                                  heads[at], axes[at], c_clouds, c_trees, bones, height,
+                                  workers=workers)
+    return kept, rot, trans
+
+
 def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int = 6,
              candidates: int = 10, twist: bool = True, roll_every: int = ROLL_EVERY,
              samples: int = SURFACE_SAMPLES, workers: int = 1,
-             segment_every: int = SEGMENT_EVERY, tangential: float = TANGENTIAL):
+             segment_every: int = SEGMENT_EVERY, tangential: float = TANGENTIAL,
+             executor=None):
     """The bind of a result's rest mesh, as a generator of progress.
 
     Yields ``(done, total, message)`` and returns ``(weights, twist, rotation, translation)``:
@@ -310,6 +341,9 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
         Threads of the closest-point queries (the batch command's ``--jobs``; -1 all cores).
     segment_every : int
         The segmentation uses every this many of the fitted frames.
+    executor : core.workers.Executor, optional
+        Workers for the roll's chunks of frames (each task loads its own frames, so ``load``
+        must then pickle: :class:`core.pipeline.FrameLoader`).
     """
     pose, rotation, translation = refine.bone_motions(result)
     vertices = np.asarray(rest_mesh.vertices, dtype=float)
@@ -366,30 +400,45 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
     if len(bones) and surfaces:
         seen = np.zeros(n_frames, dtype=bool)
         seen[pose.rest_index] = True              # the rest frame's rotations are the identity
+        seeds = {r: k for k, r in enumerate(rows)}   # the fitted frames' samples' seeds
         cached = {r: (c, t) for r, c, t in zip(rows, clouds, trees)}
-        # The roll, a chunk of frames at a time (one set of array operations per chunk).
-        for start in range(0, len(roll_rows), ROLL_CHUNK):
-            chunk, c_clouds, c_trees = [], [], []
-            for f in roll_rows[start:start + ROLL_CHUNK]:
-                frame = result.frames[f]
-                if f in cached:
-                    cloud, tree = cached[f]
-                else:
-                    surface = load(frame)
-                    cloud = None if surface is None else refine._surface_samples(
-                        surface, samples, seed=f)
-                    tree = None if cloud is None else cKDTree(cloud[0])
-                if cloud is not None:
-                    chunk.append(f)
-                    c_clouds.append(cloud)
-                    c_trees.append(tree)
-                done += 1
-                yield done, total, f"roll of the bones on frame {frame}"
-            if chunk:
-                rot_out[chunk], trans_out[chunk] = fit_frames_twist(
-                    vertices, faces, weights, rotation[chunk], translation[chunk], heads[chunk],
-                    axes[chunk], c_clouds, c_trees, bones, height, workers=workers)
-                seen[chunk] = True
+        chunks = [roll_rows[s:s + ROLL_CHUNK] for s in range(0, len(roll_rows), ROLL_CHUNK)]
+
+        def task(chunk):
+            return (vertices, faces, weights, chunk, rotation[chunk], translation[chunk],
+                    heads[chunk], axes[chunk], [result.frames[f] for f in chunk],
+                    [seeds.get(f, f) for f in chunk], bones, height, samples, load, workers)
+
+        # The roll a chunk of frames at a time (one set of array operations per chunk); the
+        # chunks are independent: with an executor all but the first run in its workers
+        # meanwhile (each loads its own frames), a chunk whose worker fails runs here.
+        futures = {}
+        if executor is not None:
+            for c, chunk in enumerate(chunks[1:], 1):
+                try:
+                    futures[c] = executor.submit(_roll_chunk, *task(chunk))
+                except executor.lost:
+                    break
+        try:
+            for c, chunk in enumerate(chunks):
+                out = None
+                if c in futures:
+                    try:
+                        out = futures.pop(c).result()
+                    except executor.lost:
+                        out = None
+                if out is None:
+                    out = _roll_chunk(*task(chunk), cached=cached)
+                kept, rot_c, trans_c = out
+                if kept:
+                    rot_out[kept], trans_out[kept] = rot_c, trans_c
+                    seen[kept] = True
+                for f in chunk:
+                    done += 1
+                    yield done, total, f"roll of the bones on frame {result.frames[f]}"
+        finally:
+            if futures:
+                executor.cancel(list(futures.values()))
         # Frames without a captured surface take their neighbours' roll (angles interpolated).
         known = np.flatnonzero(seen)
         angles = np.unwrap(twist_angles(rot_out[known], rotation[known], axes[known], bones),
