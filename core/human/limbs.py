@@ -570,17 +570,24 @@ def elbows_from_arms(names, targets, weights, occupancies, height):
     targets = np.array(targets, dtype=float)
     hips, neck = names.index("hips"), names.index("neck")
     changed = {}
+    sides = []
     for side in (".L", ".R"):
         keys = [f"upper_arm{side}", f"forearm{side}", f"hand{side}"]
         if not all(k in names for k in keys):
             continue
         s, e, w = (names.index(k) for k in keys)
         seen = np.flatnonzero((weights[:, s] > 0) & (weights[:, e] > 0) & (weights[:, w] > 0))
-        depth = np.full(len(targets), np.nan)
-        for f in seen:
-            if occupancies[f] is not None:
-                depth[f] = -float(occupancies[f].signed_distance(targets[f, e][None])[0])
-                occupancies[f].release()
+        sides.append((side, s, e, w, seen))
+    # Both elbows' depths with one distance field a frame (a side changes only its own
+    # elbow's targets, so the other side's depths are the same before and after).
+    depths = {side: np.full(len(targets), np.nan) for side, *_ in sides}
+    for f, of_side in _frames_of_sides(sides):
+        if occupancies[f] is not None:
+            for side, _, e, _, _ in of_side:
+                depths[side][f] = -float(occupancies[f].signed_distance(targets[f, e][None])[0])
+            occupancies[f].release()
+    for side, s, e, w, seen in sides:
+        depth = depths[side]
         good = seen[np.nan_to_num(depth[seen], nan=np.inf) <= ELBOW_DEPTH * height]
         upper, lower = _arm_lengths(targets, good, seen, s, e, w)
         if upper is None:
@@ -647,6 +654,7 @@ def arms_from_surface(names, targets, weights, occupancies, height):
     hips, neck = names.index("hips"), names.index("neck")
     radius = UPPER_ARM_RADIUS * height
     changed = {}
+    sides = []
     for side in (".L", ".R"):
         keys = [sided(stem, side) for stem in ("upper_arm",) + _DISTAL_ARM]
         if not all(k in names for k in keys):
@@ -654,20 +662,28 @@ def arms_from_surface(names, targets, weights, occupancies, height):
         s, e, w, tip = (names.index(k) for k in keys)
         seen = np.flatnonzero((weights[:, s] > 0) & (weights[:, e] > 0) & (weights[:, w] > 0)
                               & (weights[:, hips] > 0) & (weights[:, neck] > 0))
-        deep = {}
-        for f in seen:
-            if occupancies[f] is not None:
-                deep[f] = -occupancies[f].signed_distance(targets[f, [e, w]])
-                occupancies[f].release()
-        good = [f for f, d in deep.items() if np.all(d <= ELBOW_DEPTH * height)]
+        sides.append((side, s, e, w, seen))
+    # Each pass takes both arms with one distance field a frame: a side changes only its own
+    # elbow and wrist targets, which the other side does not read.
+    deep = {side: {} for side, *_ in sides}
+    for f, of_side in _frames_of_sides(sides):
+        if occupancies[f] is not None:
+            for side, _, e, w, _ in of_side:
+                deep[side][f] = -occupancies[f].signed_distance(targets[f, [e, w]])
+            occupancies[f].release()
+    fitted = []
+    for side, s, e, w, seen in sides:
+        good = [f for f, d in deep[side].items() if np.all(d <= ELBOW_DEPTH * height)]
         upper, lower = _arm_lengths(targets, good, seen, s, e, w)
-        if upper is None:
-            continue
-        count = 0
-        for f, d in deep.items():
+        if upper is not None:
+            fitted.append((side, s, e, w, np.array(sorted(deep[side]), dtype=int), upper,
+                           lower))
+            changed[side] = 0
+    for f, of_side in _frames_of_sides(fitted):
+        for side, s, e, w, _, upper, lower in of_side:
+            d = deep[side][f]
             found = _hanging_arm(occupancies[f], targets[f, s], targets[f, hips],
                                  targets[f, neck], upper, lower, radius)
-            occupancies[f].release()
             if found is None:
                 continue
             # drawn in: deeper than an elbow can lie, or nearer the trunk's axis than the arm
@@ -680,9 +696,18 @@ def arms_from_surface(names, targets, weights, occupancies, height):
             if np.all(d <= ELBOW_DEPTH * height) and not medial:
                 continue
             targets[f, e], targets[f, w] = found
-            count += 1
-        changed[side] = count
+            changed[side] += 1
+        occupancies[f].release()
     return targets, changed
+
+
+def _frames_of_sides(sides):
+    """``(frame, sides that take it)`` in ascending frame order, over the sides' frame lists
+    (each side's fifth entry, ascending)."""
+    frames = sorted({int(f) for side in sides for f in side[4]})
+    members = [set(int(f) for f in side[4]) for side in sides]
+    for f in frames:
+        yield f, [side for side, m in zip(sides, members) if f in m]
 
 
 def _arm_lengths(targets, good, seen, s, e, w):
