@@ -91,7 +91,8 @@ def run_child(spec: dict) -> dict:
     return {"frames": len(structures), "seconds": end - start, "stages": stage_s,
             "stages_cpu": stage_cpu, "cpu": end_cpu - start_cpu,
             "workers_cpu": children.ru_utime + children.ru_stime,
-            "per_frame": per_frame, "per_frame_cpu": per_frame_cpu, "vertices": float(np.median(verts)),
+            "per_frame": per_frame, "per_frame_cpu": per_frame_cpu,
+            "vertices": float(np.median(verts)),
             "joints": len(output.result.joint_names),
             "frame_total": float(np.median([sum(s.timings.values()) for s in structures])),
             "frame_total_cpu": float(np.median([sum(getattr(s, "cpu_timings", {}).values())
