@@ -20,8 +20,9 @@ so the interface redraws and Esc cancels, the batch command and ``execute()`` dr
 from __future__ import annotations
 
 import hashlib
+import os
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable, Generator
 
 import numpy as np
@@ -104,6 +105,17 @@ class _Fraction:
         self._since = now
 
 
+def _one_worker():
+    """A local spawn pool of one worker as an executor, or None where none can be made."""
+    from .workers import LocalExecutor, process_pool
+    if (os.cpu_count() or 1) < 2:
+        return None
+    try:
+        return LocalExecutor(process_pool(1))
+    except (OSError, ValueError, ImportError, NotImplementedError):
+        return None
+
+
 class FrameLoader:
     """``load(frame_number)`` of a capture: the frame's cleaned surface, or None where the
     capture has no such frame. Pickles with its capture, so workers load frames themselves."""
@@ -176,33 +188,35 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
                    fraction("intervals", 1, 1))
     fraction.close("intervals")
 
-    # One pool of workers for the structure stage, the motion fit and the bind (a local spawn
-    # pool unless the options give an executor; its workers start on the first task).
-    pool = integrate._structure_pool(options.jobs) if options.executor is None else None
-    staged = replace(options, executor=pool) if pool is not None else options
-    try:
-        result, rest_index = yield from integrate.kinematic_structure(
-            structures, coherent, intervals, staged, params,
-            lambda stage, done, total, message: Progress(stage, done, total, message,
-                                                         fraction(stage, done, total)),
-            fraction.close)
+    result, rest_index = yield from integrate.kinematic_structure(
+        structures, coherent, intervals, options, params,
+        lambda stage, done, total, message: Progress(stage, done, total, message,
+                                                     fraction(stage, done, total)),
+        fraction.close)
 
-        rest_mesh = capture.load(rest_index)
-        fit = _refine_frames(result, capture,
-                             int(options.extra.get("refine_frames", REFINE_FRAMES)))
-        # Workers of the bind load their own frames: only a capture opened here from files
-        # (a given capture object may not pickle, or may hold every frame in memory).
-        own_capture = not (hasattr(options.source, "load") and hasattr(options.source, "frames"))
+    rest_mesh = capture.load(rest_index)
+    fit = _refine_frames(result, capture, int(options.extra.get("refine_frames", REFINE_FRAMES)))
+    # The bind's roll chunks go to workers that load their own frames: only for a capture
+    # opened here from files (a given capture object may not pickle, or may hold every frame
+    # in memory), on the given executor or one local worker beside this process (its spawn
+    # starts with the first chunk; one worker: the two processes fill two cores, and each
+    # worker holds its own copy of the libraries, about 200 MB).
+    own_capture = not (hasattr(options.source, "load") and hasattr(options.source, "frames"))
+    roll_pool = None
+    if own_capture and options.executor is None and (options.jobs is None or options.jobs <= 0
+                                                     or options.jobs >= 2):
+        roll_pool = _one_worker()
+    try:
         weights, twist, _, _ = yield from relay(
             bind.fit_bind(result, rest_mesh, FrameLoader(capture), fit, refine_height(rest_mesh),
                           twist=bool(options.extra.get("refine_twist", True)),
                           workers=int(options.jobs) if options.jobs and options.jobs > 0 else -1,
-                          executor=staged.executor if own_capture else None),
+                          executor=(options.executor if own_capture else None) or roll_pool),
             lambda done, total, message: Progress("skinning", done, total, message,
                                                   fraction("skinning", done, total)))
     finally:
-        if pool is not None:
-            pool.close()
+        if roll_pool is not None:
+            roll_pool.close()
     if twist is not None:
         # The bones' fitted roll: the armature, BVH and FBX carry the motion the bind fits.
         result.extras["twist"] = twist

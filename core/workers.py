@@ -164,6 +164,49 @@ def stop_pool(executor) -> None:
         process.join(timeout=5)
 
 
+def share_out(executor, fn, count: int, args_of, here=None):
+    """``fn(*args_of(c))`` for ``c`` in ``range(count)``, yielded in order, shared between this
+    process and an executor's workers.
+
+    With an executor of ``slots`` workers, ``w = max(1, slots - 1)`` of every ``w + 1`` calls
+    run in the workers (at most ``w`` at a time, each submitted before this process takes the
+    call before it) and the others here: with one worker per spare core every core has one
+    process, and a worker holds one call's data at a time. A call whose worker fails (the
+    executor's ``lost`` errors) runs here too, as every call does without an executor.
+    ``here(c)`` (default ``fn(*args_of(c))``) is how a call runs in this process.
+    """
+    run_here = here or (lambda c: fn(*args_of(c)))
+    spare = max(1, int(executor.slots) - 1) if executor is not None else 0
+    pending = [c for c in range(count) if spare and c % (spare + 1)]
+    futures = {}
+
+    def top_up():
+        while pending and len(futures) < spare:
+            c = pending.pop(0)
+            try:
+                futures[c] = executor.submit(fn, *args_of(c))
+            except executor.lost:
+                pending.clear()
+
+    try:
+        for c in range(count):
+            top_up()
+            out, done = None, False
+            if c in futures:
+                try:
+                    out, done = futures.pop(c).result(), True
+                except executor.lost:
+                    pending.clear()
+            if not done:
+                if c in pending:
+                    pending.remove(c)
+                out = run_here(c)
+            yield out
+    finally:
+        if futures:
+            executor.cancel(list(futures.values()))
+
+
 class Executor:
     """What the per-frame and per-interval stages need of a pool of workers.
 

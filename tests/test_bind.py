@@ -324,6 +324,7 @@ def test_surface_targets_return_the_normals_of_the_points_they_pick():
 class _LostExecutor:
     """An executor whose workers are gone: every result raises its ``lost`` error."""
     lost = (RuntimeError,)
+    slots = 1
 
     def __init__(self):
         self.submitted = 0
@@ -375,7 +376,7 @@ def test_roll_chunks_in_workers_give_the_serial_bind(monkeypatch):
         pool.close()
     lost = _LostExecutor()
     rescued = run(lost)
-    assert lost.submitted == 2
+    assert lost.submitted == 1             # the first loss: the rest run here
     assert serial[1] is not None
     for got in (pooled, rescued):
         for a, b in zip(got, serial):

@@ -534,6 +534,7 @@ def test_surface_targets_draw_bone_samples_to_the_middle_of_their_surface():
 class _FailingExecutor:
     """An executor whose workers are gone: every result raises its ``lost`` error."""
     lost = (RuntimeError,)
+    slots = 1
 
     def __init__(self):
         self.submitted = 0
@@ -586,7 +587,7 @@ def test_body_fit_chunks_in_workers_give_the_serial_fit(monkeypatch):
     failing = _FailingExecutor()
     rescued = motion.fit_motion(parents, targets, w, inside=bodies(), surface_weight=0.5,
                                 executor=failing)
-    assert failing.submitted == 3
+    assert failing.submitted == 1          # the first loss: the rest run here
     np.testing.assert_array_equal(rescued.positions, serial.positions)
     # the fit's own accuracy: the unseen elbow held by the body
     assert np.linalg.norm(serial.positions[6:, 1] - truth[6:, 1], axis=-1).max() < 0.045

@@ -194,3 +194,53 @@ def test_section_radii_of_many_planes_are_each_planes_radius(bent_occ):
                                 / np.pi) if inside.any() else 0.0)
         assert np.array_equal(got, np.array(want)), trial
         assert got.max() > 0.03
+
+
+class _RecordingExecutor:
+    """Runs each call at once in this process and records which ran "in a worker"; calls
+    listed in ``fail`` raise its ``lost`` error."""
+    lost = (RuntimeError,)
+
+    def __init__(self, slots, fail=()):
+        self.slots, self.fail, self.remote = slots, set(fail), []
+
+    def submit(self, fn, *args, key=None):
+        from concurrent.futures import Future
+        future = Future()
+        c = args[0]
+        self.remote.append(c)
+        if c in self.fail:
+            future.set_exception(RuntimeError("worker gone"))
+        else:
+            future.set_result(fn(*args))
+        return future
+
+    def cancel(self, futures):
+        pass
+
+
+@pytest.mark.parametrize("slots, remote", [(1, [1, 3, 5]), (2, [1, 3, 5]), (3, [1, 2, 4, 5])])
+def test_share_out_keeps_one_process_a_core_and_the_order(slots, remote):
+    """Of every ``slots`` calls (one worker per spare core, at least one) all but one go to the
+    workers; the answers come back in order whoever ran them, and without an executor all run
+    here."""
+    from core.workers import share_out
+    here = []
+
+    def local(c):
+        here.append(c)
+        return c * c
+
+    ex = _RecordingExecutor(slots)
+    out = list(share_out(ex, lambda c: c * c, 6, lambda c: (c,), here=local))
+    assert out == [c * c for c in range(6)]
+    assert ex.remote == remote and sorted(here + remote) == list(range(6))
+    assert list(share_out(None, lambda c: c + 1, 3, lambda c: (c,))) == [1, 2, 3]
+
+
+def test_share_out_finishes_here_when_a_worker_is_lost():
+    from core.workers import share_out
+    ex = _RecordingExecutor(2, fail={3})
+    out = list(share_out(ex, lambda c: -c, 6, lambda c: (c,)))
+    assert out == [0, -1, -2, -3, -4, -5]
+    assert ex.remote == [1, 3]          # after the loss nothing more is sent

@@ -52,6 +52,7 @@ from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
 from ..errors import InputError
+from ..workers import share_out
 
 __all__ = ["MotionFit", "fit_motion", "forward_kinematics", "bone_lengths", "fill_directions",
            "rigid_groups", "rigid_directions",
@@ -961,10 +962,10 @@ def _solve_in_chunks(prob, r, d, T, W, G, lam, r0, lam_r, iterations, chunk=None
     (e.g. ``core.shape.perg.Occupancy``) builds here are released after their chunk, so memory stays
     bounded on long sequences; fields the caller had built before are kept. The chunks are
     independent (every frame is its own problem): with an ``executor``
-    (``core.workers.Executor``) all but the first run in its workers meanwhile, each task
-    carrying only its own frames' bodies, and a chunk whose worker fails runs here. The same
-    chunks either way, so the same answer (to round-off where BLAS runs with another number of
-    threads in the workers).
+    (``core.workers.Executor``) they are shared out between its workers and this process
+    (:func:`core.workers.share_out`), each task carrying only its own frames' bodies. The
+    same chunks either way, so the same answer (to round-off where BLAS runs with another
+    number of threads in the workers).
     """
     import copy
 
@@ -982,27 +983,9 @@ def _solve_in_chunks(prob, r, d, T, W, G, lam, r0, lam_r, iterations, chunk=None
         return (sub, r[idx], d[idx], T[idx], W[idx], G[idx], lam[idx], r0[idx], lam_r[idx],
                 iterations)
 
-    futures = {}
-    try:
-        if executor is not None:
-            for c, idx in enumerate(chunks[1:], 1):
-                try:
-                    futures[c] = executor.submit(_solve_chunk, *part(idx))
-                except executor.lost:
-                    break
-        for c, idx in enumerate(chunks):
-            out = None
-            if c in futures:
-                try:
-                    out = futures.pop(c).result()
-                except executor.lost:
-                    out = None
-            if out is None:
-                out = _solve_chunk(*part(idx))
-            r[idx], d[idx], worst[idx] = out
-    finally:
-        if futures:
-            executor.cancel(list(futures.values()))
+    for idx, out in zip(chunks, share_out(executor, _solve_chunk, len(chunks),
+                                          lambda c: part(chunks[c]))):
+        r[idx], d[idx], worst[idx] = out
     return r, d, worst
 
 

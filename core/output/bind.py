@@ -44,6 +44,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..generators import relay
+from ..workers import share_out
 from . import refine, skinning
 from .bvh_export import frame_from
 
@@ -410,35 +411,17 @@ def fit_bind(result, rest_mesh, load, fit_frames, height: float, iterations: int
                     [seeds.get(f, f) for f in chunk], bones, height, samples, load, workers)
 
         # The roll a chunk of frames at a time (one set of array operations per chunk); the
-        # chunks are independent: with an executor all but the first run in its workers
-        # meanwhile (each loads its own frames), a chunk whose worker fails runs here.
-        futures = {}
-        if executor is not None:
-            for c, chunk in enumerate(chunks[1:], 1):
-                try:
-                    futures[c] = executor.submit(_roll_chunk, *task(chunk))
-                except executor.lost:
-                    break
-        try:
-            for c, chunk in enumerate(chunks):
-                out = None
-                if c in futures:
-                    try:
-                        out = futures.pop(c).result()
-                    except executor.lost:
-                        out = None
-                if out is None:
-                    out = _roll_chunk(*task(chunk), cached=cached)
-                kept, rot_c, trans_c = out
-                if kept:
-                    rot_out[kept], trans_out[kept] = rot_c, trans_c
-                    seen[kept] = True
-                for f in chunk:
-                    done += 1
-                    yield done, total, f"roll of the bones on frame {result.frames[f]}"
-        finally:
-            if futures:
-                executor.cancel(list(futures.values()))
+        # chunks are independent: with an executor they are shared out between its workers
+        # (each loads its own frames) and this process (core.workers.share_out).
+        rolled = share_out(executor, _roll_chunk, len(chunks), lambda c: task(chunks[c]),
+                           here=lambda c: _roll_chunk(*task(chunks[c]), cached=cached))
+        for chunk, (kept, rot_c, trans_c) in zip(chunks, rolled):
+            if kept:
+                rot_out[kept], trans_out[kept] = rot_c, trans_c
+                seen[kept] = True
+            for f in chunk:
+                done += 1
+                yield done, total, f"roll of the bones on frame {result.frames[f]}"
         # Frames without a captured surface take their neighbours' roll (angles interpolated).
         known = np.flatnonzero(seen)
         angles = np.unwrap(twist_angles(rot_out[known], rotation[known], axes[known], bones),
