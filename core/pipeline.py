@@ -80,7 +80,7 @@ class Progress:
 @dataclass
 class PipelineOutput:
     result: KinematicResult
-    rest_mesh: object = None            # trimesh.Trimesh of the rest frame
+    rest_mesh: object = None            # trimesh.Trimesh bound (the bind's rest shape)
     skin_weights: np.ndarray | None = None
     bone_names: list = field(default_factory=list)
     structures: list = field(default_factory=list)   # per-frame summaries (for Show Structure)
@@ -207,7 +207,7 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
                                                      or options.jobs >= 2):
         roll_pool = _one_worker()
     try:
-        weights, twist, _, _ = yield from relay(
+        weights, twist, _, _, bound = yield from relay(
             bind.fit_bind(result, rest_mesh, FrameLoader(capture), fit, refine_height(rest_mesh),
                           twist=bool(options.extra.get("refine_twist", True)),
                           workers=int(options.jobs) if options.jobs and options.jobs > 0 else -1,
@@ -220,6 +220,9 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
     if twist is not None:
         # The bones' fitted roll: the armature, BVH and FBX carry the motion the bind fits.
         result.extras["twist"] = twist
+    # The mesh that is bound: the rest frame's captured surface in the rest shape the bind fits.
+    import trimesh
+    rest_mesh = trimesh.Trimesh(bound, rest_mesh.faces, process=False)
     pose = solve_pose(result)
     yield Progress("skinning", 1, 1, f"skinning weights fitted to {len(fit)} captured frames",
                    fraction("skinning", 1, 1))
