@@ -20,6 +20,7 @@ so the interface redraws and Esc cancels, the batch command and ``execute()`` dr
 from __future__ import annotations
 
 import hashlib
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Generator
@@ -104,6 +105,30 @@ class _Fraction:
         self._since = now
 
 
+def _one_worker():
+    """A local spawn pool of one worker as an executor, or None where none can be made."""
+    from .workers import LocalExecutor, process_pool
+    if (os.cpu_count() or 1) < 2:
+        return None
+    try:
+        return LocalExecutor(process_pool(1))
+    except (OSError, ValueError, ImportError, NotImplementedError):
+        return None
+
+
+class FrameLoader:
+    """``load(frame_number)`` of a capture: the frame's cleaned surface, or None where the
+    capture has no such frame. Pickles with its capture, so workers load frames themselves."""
+
+    def __init__(self, capture):
+        self.capture = capture
+        self._index = {int(f): i for i, f in enumerate(capture.frames)}
+
+    def __call__(self, frame):
+        i = self._index.get(int(frame))
+        return None if i is None else self.capture.load(i)
+
+
 def open_source(options: PipelineOptions):
     """The capture object for the options: a given object, a mesh folder or a multi-view folder,
     with the frames x vertices guard checked (``check_size``) before any frame is analysed."""
@@ -171,16 +196,27 @@ def iter_pipeline(options: PipelineOptions) -> Generator[Progress, None, Pipelin
 
     rest_mesh = capture.load(rest_index)
     fit = _refine_frames(result, capture, int(options.extra.get("refine_frames", REFINE_FRAMES)))
-    available = set(capture.frames)
-    weights, twist, _, _, bound = yield from relay(
-        bind.fit_bind(result, rest_mesh,
-                      lambda frame: (capture.load(capture.frames.index(frame))
-                                     if frame in available else None),
-                      fit, refine_height(rest_mesh),
-                      twist=bool(options.extra.get("refine_twist", True)),
-                      workers=int(options.jobs) if options.jobs and options.jobs > 0 else -1),
-        lambda done, total, message: Progress("skinning", done, total, message,
-                                              fraction("skinning", done, total)))
+    # The bind's roll chunks go to workers that load their own frames: only for a capture
+    # opened here from files (a given capture object may not pickle, or may hold every frame
+    # in memory), on the given executor or one local worker beside this process (its spawn
+    # starts with the first chunk; one worker: the two processes fill two cores, and each
+    # worker holds its own copy of the libraries, about 200 MB).
+    own_capture = not (hasattr(options.source, "load") and hasattr(options.source, "frames"))
+    roll_pool = None
+    if own_capture and options.executor is None and (options.jobs is None or options.jobs <= 0
+                                                     or options.jobs >= 2):
+        roll_pool = _one_worker()
+    try:
+        weights, twist, _, _, bound = yield from relay(
+            bind.fit_bind(result, rest_mesh, FrameLoader(capture), fit, refine_height(rest_mesh),
+                          twist=bool(options.extra.get("refine_twist", True)),
+                          workers=int(options.jobs) if options.jobs and options.jobs > 0 else -1,
+                          executor=(options.executor if own_capture else None) or roll_pool),
+            lambda done, total, message: Progress("skinning", done, total, message,
+                                                  fraction("skinning", done, total)))
+    finally:
+        if roll_pool is not None:
+            roll_pool.close()
     if twist is not None:
         # The bones' fitted roll: the armature, BVH and FBX carry the motion the bind fits.
         result.extras["twist"] = twist
