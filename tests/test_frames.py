@@ -3,6 +3,7 @@ parallel runs and the cache."""
 
 import os
 import pickle
+from dataclasses import replace
 
 import networkx as nx
 import numpy as np
@@ -69,6 +70,18 @@ def test_structure_fields(walk):
         if d["parent"] is not None:
             assert d["parent"][0] == d["level"] - 1
     assert set(s.timings) >= {"load", "geodesic", "reeb", "occupancy", "perg"}
+
+
+def test_a_structure_cached_before_a_field_was_added_reads_with_its_default(walk):
+    # an entry pickled by a version without ``cpu_timings`` (or ``pieces``) loads, and the
+    # sequence's own ``replace`` of it works
+    s = walk[1][0]
+    old = FrameStructure.__new__(FrameStructure)
+    old.__dict__.update({k: v for k, v in s.__dict__.items() if k not in ("cpu_timings", "pieces")})
+    back = pickle.loads(pickle.dumps(old))
+    assert back.cpu_timings == {} and back.pieces == 1
+    moved = replace(back, frame=99)
+    assert moved.frame == 99 and moved.timings == s.timings
 
 
 def test_contact_frames_have_loops(contact):

@@ -19,7 +19,7 @@ import pickle
 import socket
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 
 import networkx as nx
 import numpy as np
@@ -134,6 +134,16 @@ class FrameStructure:
     cpu_timings: dict = field(default_factory=dict)
     pieces: int = 1
     mrg: MultiResolutionSummary | None = None
+
+    def __setstate__(self, state):
+        # a cache entry written before a field with a default was added gets that default
+        for f in fields(self):
+            if f.name not in state:
+                if f.default_factory is not MISSING:
+                    state[f.name] = f.default_factory()
+                elif f.default is not MISSING:
+                    state[f.name] = f.default
+        self.__dict__.update(state)
 
 
 class _Clock:
