@@ -1,6 +1,5 @@
 """The bind fitted to captured frames (core/output/bind.py and its pieces in refine.py)."""
 
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from core.output import bind, refine, skinning
 from core.output.bvh_export import bvh_text, check_bvh_text, solve_pose
 from tests.test_refine import HEIGHT, _walk_result
+from tests.lost_executor import LostExecutor
 
 JOINT_WIDTH = 0.08          # the tube's true blend zone (logistic scale, in tube lengths)
 
@@ -358,23 +358,6 @@ def test_rest_shape_fit_brings_back_a_misplaced_rest_surface():
     assert np.linalg.norm(held - verts, axis=1).max() < 0.05 * bump.max()
 
 
-class _LostExecutor:
-    """An executor whose workers are gone: every result raises its ``lost`` error."""
-    lost = (RuntimeError,)
-    slots = 1
-
-    def __init__(self):
-        self.submitted = 0
-
-    def submit(self, fn, *args, key=None):
-        self.submitted += 1
-        return SimpleNamespace(result=lambda: (_ for _ in ()).throw(RuntimeError("gone")),
-                               cancel=lambda: None)
-
-    def cancel(self, futures):
-        pass
-
-
 def _drain(steps):
     while True:
         try:
@@ -411,7 +394,7 @@ def test_roll_chunks_in_workers_give_the_serial_bind(monkeypatch):
         pooled = run(pool)
     finally:
         pool.close()
-    lost = _LostExecutor()
+    lost = LostExecutor()
     rescued = run(lost)
     assert lost.submitted == 1             # the first loss: the rest run here
     assert serial[1] is not None

@@ -1,6 +1,5 @@
 """Tests of core.kinematics.motion: one fixed skeleton fitted to every frame (sec. 2.5)."""
 
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -8,6 +7,7 @@ from scipy.spatial.transform import Rotation
 
 from core.kinematics import motion
 from core.errors import InputError
+from tests.lost_executor import LostExecutor
 
 BVH = "tests/data/cmu_131_01.bvh"
 HEIGHT = 1.75
@@ -531,23 +531,6 @@ def test_surface_targets_draw_bone_samples_to_the_middle_of_their_surface():
     assert np.allclose(with_cloth, targets)
 
 
-class _FailingExecutor:
-    """An executor whose workers are gone: every result raises its ``lost`` error."""
-    lost = (RuntimeError,)
-    slots = 1
-
-    def __init__(self):
-        self.submitted = 0
-
-    def submit(self, fn, *args, key=None):
-        self.submitted += 1
-        return SimpleNamespace(result=lambda: (_ for _ in ()).throw(RuntimeError("gone")),
-                               cancel=lambda: None)
-
-    def cancel(self, futures):
-        pass
-
-
 def test_body_fit_chunks_in_workers_give_the_serial_fit(monkeypatch):
     """The fit to the body runs its chunks of frames in a pool's workers (each with only its
     frames' occupancies): the serial fit's answer; a pool that fails is finished here."""
@@ -584,7 +567,7 @@ def test_body_fit_chunks_in_workers_give_the_serial_fit(monkeypatch):
         pool.close()
     np.testing.assert_allclose(pooled.positions, serial.positions, rtol=0, atol=1e-12)
     np.testing.assert_allclose(pooled.outside, serial.outside, rtol=0, atol=1e-12)
-    failing = _FailingExecutor()
+    failing = LostExecutor()
     rescued = motion.fit_motion(parents, targets, w, inside=bodies(), surface_weight=0.5,
                                 executor=failing)
     assert failing.submitted == 1          # the first loss: the rest run here

@@ -631,18 +631,13 @@ def _kinematic_structure(structures, coherent, intervals, options, params, progr
             targets, weights, _ = limbs.legs_follow_shoulders(names, targets, weights, runs_of,
                                                               both)
             targets, weights, _ = limbs.untangle_arms(names, targets, weights)
-            if options.extra.get("arms", True):
-                targets, _ = limbs.arms_from_surface(names, targets, weights, occupancies,
-                                                     height)
-            if options.extra.get("elbows", True):
-                targets, _ = limbs.elbows_from_arms(names, targets, weights, occupancies,
-                                                    height)
-            if options.extra.get("ankles", True):
-                targets, _ = feet.ankles_from_heels(names, targets, weights, occupancies,
-                                                    height)
-            if options.extra.get("pelvis", True):
-                targets, _ = axial.hips_on_sections(names, targets, weights, occupancies,
-                                                    height)
+            # the joints the frame's surface shows, each one switchable in ``extra``
+            for flag, measure in (("arms", limbs.arms_from_surface),
+                                  ("elbows", limbs.elbows_from_arms),
+                                  ("ankles", feet.ankles_from_heels),
+                                  ("pelvis", axial.hips_on_sections)):
+                if options.extra.get(flag, True):
+                    targets, _ = measure(names, targets, weights, occupancies, height)
         names, parents, targets, weights = limbs.add_clavicles(names, parents, targets, weights)
     rest_index = _rest_index(options, frames, reference)
     fit = motion.fit_motion(parents, targets, weights,
