@@ -107,13 +107,8 @@ class _Fraction:
 
 def _one_worker():
     """A local spawn pool of one worker as an executor, or None where none can be made."""
-    from .workers import LocalExecutor, process_pool
-    if (os.cpu_count() or 1) < 2:
-        return None
-    try:
-        return LocalExecutor(process_pool(1))
-    except (OSError, ValueError, ImportError, NotImplementedError):
-        return None
+    from .workers import local_executor
+    return local_executor(1) if (os.cpu_count() or 1) >= 2 else None
 
 
 class FrameLoader:

@@ -259,6 +259,16 @@ class LocalExecutor(Executor):
         stop_pool(self._pool)
 
 
+def local_executor(jobs: int):
+    """A :class:`LocalExecutor` over a spawn pool of ``jobs`` workers, or None where this
+    platform cannot make one (the caller then runs its work in this process). The workers
+    start on the first task, so a run that gives them none pays nothing."""
+    try:
+        return LocalExecutor(process_pool(jobs))
+    except (OSError, ValueError, ImportError, NotImplementedError):
+        return None
+
+
 def _boot(globals_: dict) -> None:
     """In a worker: register the package, then run the pickled initializer."""
     import signal

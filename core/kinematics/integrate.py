@@ -38,7 +38,7 @@ from ..errors import StructureError
 from ..formats.result import KinematicResult, jsonable
 from ..human import axial, feet, limbs, naming
 from ..shape import topology
-from ..workers import LocalExecutor, process_pool
+from ..workers import local_executor
 from . import clustering, deform, motion, similarity
 
 #: Confidence of joints in frames reached by deformation outside a coherent interval.
@@ -449,12 +449,7 @@ def _structure_pool(jobs):
     independent branches), or None for one job or where no pool can be made. Its workers start
     on the first task, so a run that gives them none pays nothing."""
     jobs = int(jobs) if jobs is not None and jobs > 0 else (os.cpu_count() or 1)
-    if jobs < 2:
-        return None
-    try:
-        return LocalExecutor(process_pool(jobs))
-    except (OSError, ValueError, ImportError, NotImplementedError):
-        return None
+    return local_executor(jobs) if jobs >= 2 else None
 
 
 def extend_ends_to_surface(model: IntervalModel, structures, reach: float = 0.3) -> None:
