@@ -63,44 +63,47 @@ def section_radii(occupancy, centre, normals, extent: float) -> np.ndarray:
     samples in one signed-distance call and one labelling (each plane its own components),
     the same values as one call per plane."""
     spacing = 0.5 * occupancy.pitch
-    g = np.arange(-extent, extent + 0.5 * spacing, spacing)
-    a, b = np.meshgrid(g, g, indexing="ij")
-    bases = [_plane_basis(normal) for normal in normals]
-    points = np.stack([centre + a[..., None] * u + b[..., None] * v for u, v in bases])
-    inside = occupancy.signed_distance(points.reshape(-1, 3)).reshape(points.shape[:3]) < 0
-    radii = np.zeros(len(normals))
-    if not inside.any():
-        return radii
-    # 4-connected within each plane (ndimage.label's default in 2D), never across planes
-    structure = np.zeros((3, 3, 3), bool)
-    structure[1] = ndimage.generate_binary_structure(2, 1)
-    labels, _ = ndimage.label(inside, structure=structure)
-    r2 = a ** 2 + b ** 2
-    for k in range(len(normals)):
-        if not inside[k].any():
-            continue
-        seed = np.unravel_index(np.argmin(np.where(inside[k], r2, np.inf)), a.shape)
-        area = np.count_nonzero(labels[k] == labels[k][seed]) * spacing ** 2
-        radii[k] = np.sqrt(area / np.pi)
-    return radii
+    _, _, _, parts = _central_sections(occupancy, centre, normals, extent)
+    return np.array([0.0 if part is None else np.sqrt(np.count_nonzero(part) * spacing ** 2
+                                                        / np.pi) for part in parts])
 
 
 def section_centre(occupancy, centre, normal, extent: float):
     """Centroid (3,) of the body's cross-section through ``centre`` normal to ``normal`` (the
     component at ``centre``, sampled as :func:`section_radii` samples it), or None where the
     plane misses the body."""
+    a, b, ((u, v),), (part,) = _central_sections(occupancy, centre, [normal], extent)
+    if part is None:
+        return None
+    return centre + a[part].mean() * u + b[part].mean() * v
+
+
+def _central_sections(occupancy, centre, normals, extent: float):
+    """The body's sections through ``centre`` normal to each of ``normals``, sampled on a
+    square grid of half-width ``extent`` at half the occupancy's pitch: the grid's offsets
+    ``a``, ``b`` (G, G), each plane's basis ``(u, v)``, and each plane's inside samples
+    4-connected to the one nearest ``centre`` (a (G, G) mask; None where the plane misses the
+    body). All planes' samples in one signed-distance call and one labelling, never connected
+    across planes."""
     spacing = 0.5 * occupancy.pitch
     g = np.arange(-extent, extent + 0.5 * spacing, spacing)
     a, b = np.meshgrid(g, g, indexing="ij")
-    u, v = _plane_basis(normal)
-    points = centre + a[..., None] * u + b[..., None] * v
-    inside = occupancy.signed_distance(points.reshape(-1, 3)).reshape(a.shape) < 0
+    bases = [_plane_basis(normal) for normal in normals]
+    points = np.stack([centre + a[..., None] * u + b[..., None] * v for u, v in bases])
+    inside = occupancy.signed_distance(points.reshape(-1, 3)).reshape(points.shape[:3]) < 0
+    parts = [None] * len(normals)
     if not inside.any():
-        return None
-    labels, _ = ndimage.label(inside)
-    seed = np.unravel_index(np.argmin(np.where(inside, a ** 2 + b ** 2, np.inf)), a.shape)
-    part = labels == labels[seed]
-    return centre + a[part].mean() * u + b[part].mean() * v
+        return a, b, bases, parts
+    # 4-connected within each plane (ndimage.label's default in 2D), never across planes
+    structure = np.zeros((3, 3, 3), bool)
+    structure[1] = ndimage.generate_binary_structure(2, 1)
+    labels, _ = ndimage.label(inside, structure=structure)
+    r2 = a ** 2 + b ** 2
+    for k in range(len(normals)):
+        if inside[k].any():
+            seed = np.unravel_index(np.argmin(np.where(inside[k], r2, np.inf)), a.shape)
+            parts[k] = labels[k] == labels[k][seed]
+    return a, b, bases, parts
 
 
 def hips_on_sections(names, targets, weights, occupancies, height):

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .axial import _unit
 from .limbs import LIMB_ROOTS, PELVIS_RISE
 
 __all__ = ["ANKLE_HEIGHT", "ankles_from_heels", "heel_depth"]
@@ -65,21 +66,6 @@ MIN_SLOPE = 0.5
 HEEL_MIN_VOXELS = 5
 
 _LEG_JOINTS = ("thigh", "shin", "foot", "toe")
-
-
-def _unit(v):
-    return v / max(float(np.linalg.norm(v)), 1e-12)
-
-
-def _points_near(occupancy, centre, radius):
-    """Centres (N, 3) of the inside voxels within the axis-aligned cube of half-side
-    ``radius`` about ``centre`` (the occupancy's grid cropped, not all of its voxels)."""
-    lo = np.floor((centre - radius - occupancy.origin) / occupancy.pitch).astype(int)
-    hi = np.ceil((centre + radius - occupancy.origin) / occupancy.pitch).astype(int) + 1
-    lo = np.clip(lo, 0, occupancy.shape)
-    hi = np.clip(hi, 0, occupancy.shape)
-    grid = occupancy.grid[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-    return occupancy.origin + occupancy.pitch * (np.argwhere(grid) + lo)
 
 
 def heel_depth(points, ankle, toe, knee, other, height, pitch):
@@ -149,7 +135,7 @@ def ankles_from_heels(names, targets, weights, occupancies, height):
             if occupancy is None:
                 continue
             ankle = original[f, an]
-            points = _points_near(occupancy, ankle, reach)
+            points = occupancy.inside_points_near(ankle, reach)
             moved = False
             for _ in range(HEEL_PASSES):
                 depth, normal = heel_depth(points, ankle, original[f, to], original[f, kn],

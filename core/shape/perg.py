@@ -104,6 +104,15 @@ class Occupancy:
         """Centres (N, 3) of the inside voxels."""
         return self.origin + self.pitch * np.argwhere(self.grid)
 
+    def inside_points_near(self, centre, radius: float) -> np.ndarray:
+        """Centres (N, 3) of the inside voxels within the axis-aligned cube of half-side
+        ``radius`` about ``centre``: :meth:`inside_points` of the grid cropped to it."""
+        lo = np.floor((centre - radius - self.origin) / self.pitch).astype(int)
+        hi = np.ceil((centre + radius - self.origin) / self.pitch).astype(int) + 1
+        lo, hi = np.clip(lo, 0, self.shape), np.clip(hi, 0, self.shape)
+        grid = self.grid[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        return self.origin + self.pitch * (np.argwhere(grid) + lo)
+
     def contains(self, points) -> np.ndarray:
         """True for points whose nearest voxel centre is inside (False outside the grid)."""
         idx = np.round(self._index(points)).astype(np.int64)
